@@ -1,0 +1,24 @@
+"""One error root for the project (python-can style: everything is an SdcError)."""
+
+
+class SdcError(Exception):
+    """Root of every error sdc-hil raises on purpose."""
+
+
+class ConfigError(SdcError, ValueError):
+    """A configuration or scenario file is wrong: names the file, the key and the reason."""
+
+    def __init__(self, source: str, key: str, reason: str) -> None:
+        self.source = source
+        self.key = key
+        self.reason = reason
+        where = f"{source}: {key}" if key else source
+        super().__init__(f"{where}: {reason}")
+
+
+class FrameError(SdcError, ValueError):
+    """A CAN frame failed validation (wrong DLC, unknown id, out-of-range value, bad counter)."""
+
+
+class FeedbackTimeout(SdcError, TimeoutError):
+    """No valid feedback arrived within the allowed number of cycles."""
