@@ -1,0 +1,267 @@
+"""The true rig: flexible-joint plant, eqs. (8)-(9) of the paper, and its encoders.
+
+State x = [theta, theta_dot, q, q_dot]: motor angle before the gear and link angle, rad and rad/s.
+
+    J_m theta'' = u + Delta - tau / N_m,     Delta = -(motor friction)
+    I_m q''     = Gamma_q + tau,             Gamma_q = load torque - (link friction)
+    tau         = K_m (theta / N_m - q)      elastic torque on the link, eq. (3)
+
+This module holds the *true* parameters and deliberately imports nothing from sdc_hil: the
+controller knows only its nominal model, and the two must not share code by accident.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+# Largest h*lambda on the negative real axis where classical RK4 is stable is about 2.785;
+# keep a margin so the smoothed friction decays monotonically instead of ringing.
+_RK4_REAL_LIMIT = 2.5
+
+
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(message)
+
+
+def _finite_positive(name: str, value: float) -> None:
+    _require(math.isfinite(value) and value > 0.0, f"{name} must be finite and > 0, got {value!r}")
+
+
+def _finite_non_negative(name: str, value: float) -> None:
+    _require(
+        math.isfinite(value) and value >= 0.0, f"{name} must be finite and >= 0, got {value!r}"
+    )
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """True physical parameters of the rig (SI units)."""
+
+    J_m: float  # motor rotor inertia, kg m^2
+    I_m: float  # link inertia, kg m^2
+    K_m: float  # joint stiffness, N m/rad
+    N_m: float  # gear ratio (theta = N_m q when undeflected)
+    coulomb_motor: float = 0.0  # N m
+    viscous_motor: float = 0.0  # N m s/rad
+    coulomb_link: float = 0.0  # N m
+    viscous_link: float = 0.0  # N m s/rad
+    # Coulomb friction is F_c*tanh(v/friction_smoothing), not F_c*sign(v): a fixed-step RK4 across
+    # a discontinuity loses its order and chatters around v = 0 (the sign flips every substep).
+    # The smoothing must stay above what the step can integrate; Plant checks it.
+    friction_smoothing: float = 1e-3  # rad/s
+    substeps: int = 10  # RK4 substeps per sample period
+
+    def __post_init__(self) -> None:
+        for name in ("J_m", "I_m", "K_m", "N_m", "friction_smoothing"):
+            _finite_positive(name, getattr(self, name))
+        for name in ("coulomb_motor", "viscous_motor", "coulomb_link", "viscous_link"):
+            _finite_non_negative(name, getattr(self, name))
+        _require(
+            isinstance(self.substeps, int) and self.substeps >= 1,
+            f"substeps must be an int >= 1, got {self.substeps!r}",
+        )
+
+
+def _as_state(x: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
+    arr = np.asarray(x, dtype=float)
+    _require(arr.shape == (4,), f"state must have shape (4,), got {arr.shape}")
+    _require(bool(np.all(np.isfinite(arr))), f"state must be finite, got {arr}")
+    return float(arr[0]), float(arr[1]), float(arr[2]), float(arr[3])
+
+
+class Plant:
+    """Flexible joint integrated by classical RK4 with the inputs held over each period (ZOH)."""
+
+    def __init__(
+        self, params: PlantParams, ts: float, x0: Sequence[float] | np.ndarray | None = None
+    ) -> None:
+        _finite_positive("ts", ts)
+        p = params
+        h = ts / p.substeps
+        # Near v = 0 the smoothed Coulomb term acts as a damper of rate F_c/(eps*J); explicit RK4
+        # is only stable for h*rate below ~2.785, beyond it the rotor rings instead of sticking.
+        for side, coulomb, viscous, inertia in (
+            ("motor", p.coulomb_motor, p.viscous_motor, p.J_m),
+            ("link", p.coulomb_link, p.viscous_link, p.I_m),
+        ):
+            rate = (coulomb / p.friction_smoothing + viscous) / inertia
+            _require(
+                h * rate <= _RK4_REAL_LIMIT,
+                f"{side} friction too stiff for the integration step: h*rate = {h * rate:.3g} > "
+                f"{_RK4_REAL_LIMIT} (h = {h:g} s); raise friction_smoothing or substeps",
+            )
+        self.params = params
+        self.ts = float(ts)
+        self._h = h
+        self._x0 = (0.0, 0.0, 0.0, 0.0) if x0 is None else _as_state(x0)
+        self.reset()
+
+    def reset(self, x0: Sequence[float] | np.ndarray | None = None) -> None:
+        """Return to x0, or to the initial state given at construction; time restarts at 0."""
+        if x0 is not None:
+            self._x0 = _as_state(x0)
+        self._th, self._thd, self._q, self._qd = self._x0
+        self._steps = 0
+
+    @property
+    def state(self) -> np.ndarray:
+        return np.array([self._th, self._thd, self._q, self._qd])
+
+    @property
+    def time(self) -> float:
+        """Simulated time, s (counted in steps so it does not drift by summation)."""
+        return self._steps * self.ts
+
+    @property
+    def elastic_torque(self) -> float:
+        """K_m (theta/N_m - q): spring torque on the link, N m."""
+        p = self.params
+        return p.K_m * (self._th / p.N_m - self._q)
+
+    def step(self, motor_torque: float, load_torque: float = 0.0) -> None:
+        """Advance by exactly ts; load_torque is the external torque on the link (in Gamma_q)."""
+        u = float(motor_torque)
+        w = float(load_torque)
+        _require(math.isfinite(u) and math.isfinite(w), f"torques must be finite: {u}, {w}")
+        p = self.params
+        # Plain floats on purpose: numpy's per-call overhead on 4-vectors would dominate at 1 kHz.
+        K, N, inv_j, inv_i = p.K_m, p.N_m, 1.0 / p.J_m, 1.0 / p.I_m
+        fcm, bm, fcl, bl = p.coulomb_motor, p.viscous_motor, p.coulomb_link, p.viscous_link
+        inv_eps = 1.0 / p.friction_smoothing
+        tanh = math.tanh
+
+        def accel(th: float, thd: float, q: float, qd: float) -> tuple[float, float]:
+            tau = K * (th / N - q)
+            thdd = (u - tau / N - fcm * tanh(thd * inv_eps) - bm * thd) * inv_j
+            qdd = (w + tau - fcl * tanh(qd * inv_eps) - bl * qd) * inv_i
+            return thdd, qdd
+
+        h = self._h
+        h2 = 0.5 * h
+        h6 = h / 6.0
+        th, thd, q, qd = self._th, self._thd, self._q, self._qd
+        for _ in range(p.substeps):
+            a1, b1 = accel(th, thd, q, qd)
+            v2, r2 = thd + h2 * a1, qd + h2 * b1
+            a2, b2 = accel(th + h2 * thd, v2, q + h2 * qd, r2)
+            v3, r3 = thd + h2 * a2, qd + h2 * b2
+            a3, b3 = accel(th + h2 * v2, v3, q + h2 * r2, r3)
+            v4, r4 = thd + h * a3, qd + h * b3
+            a4, b4 = accel(th + h * v3, v4, q + h * r3, r4)
+            th += h6 * (thd + 2.0 * (v2 + v3) + v4)
+            q += h6 * (qd + 2.0 * (r2 + r3) + r4)
+            thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+            qd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
+        self._th, self._thd, self._q, self._qd = th, thd, q, qd
+        self._steps += 1
+
+
+@dataclass(frozen=True)
+class EncoderParams:
+    motor_counts_per_rev: int = 2**17
+    link_counts_per_rev: int = 2**17
+    noise_counts: float = 0.0  # std of Gaussian noise added in counts, before quantization
+    velocity_filter_hz: float = 0.0  # first-order low-pass on the velocity estimate; 0 = none
+    # "difference": backward difference of the sampled counts (a bare 1 kHz estimate, lags half
+    # a sample). "tracking": the drive's own high-rate estimator (a PLL at 10-40 kHz on real
+    # drives), whose lag at the 1 kHz sample is negligible: modelled as the true velocity plus
+    # Gaussian noise of std velocity_noise. Measured: with "difference" the high-gain MPC limit
+    # cycles near the angle limits.
+    velocity_source: str = "difference"
+    velocity_noise: float = 0.0  # rad/s, for "tracking"
+
+    def __post_init__(self) -> None:
+        _require(
+            self.velocity_source in ("difference", "tracking"),
+            f"velocity_source must be 'difference' or 'tracking', got {self.velocity_source!r}",
+        )
+        _finite_non_negative("velocity_noise", self.velocity_noise)
+        for name in ("motor_counts_per_rev", "link_counts_per_rev"):
+            value = getattr(self, name)
+            _require(
+                isinstance(value, int) and value >= 1, f"{name} must be an int >= 1, got {value!r}"
+            )
+        _finite_non_negative("noise_counts", self.noise_counts)
+        _finite_non_negative("velocity_filter_hz", self.velocity_filter_hz)
+
+
+@dataclass(frozen=True)
+class EncoderSample:
+    """One reading of both encoders: the raw counts and what the drive reports from them."""
+
+    motor_counts: int  # multi-turn, not wrapped
+    link_counts: int
+    theta: float  # motor_counts * resolution, rad
+    theta_dot: float  # drive's velocity estimate, rad/s
+    q: float
+    q_dot: float
+
+    def as_tuple(self) -> tuple[float, float, float, float]:
+        return self.theta, self.theta_dot, self.q, self.q_dot
+
+
+class Encoders:
+    """Quantizing, optionally noisy position encoders plus the drive's velocity estimate.
+
+    Velocity is the backward difference of consecutive measured positions over ts, optionally
+    low-pass filtered. The first sample after construction or reset() has no predecessor and
+    reports 0.0 velocity (the filter, if any, also starts from 0).
+    """
+
+    def __init__(self, params: EncoderParams, ts: float, seed: int | None = None) -> None:
+        _finite_positive("ts", ts)
+        self.params = params
+        self.ts = float(ts)
+        self.seed = seed
+        self.motor_resolution = 2.0 * math.pi / params.motor_counts_per_rev
+        self.link_resolution = 2.0 * math.pi / params.link_counts_per_rev
+        # Exact discretization of the first-order low-pass pole; 1.0 means no filter.
+        fc = params.velocity_filter_hz
+        self._alpha = 1.0 - math.exp(-2.0 * math.pi * fc * ts) if fc > 0.0 else 1.0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous sample and restart the noise stream from the seed."""
+        self._rng = np.random.default_rng(self.seed)
+        self._prev: tuple[int, int] | None = None
+        self._vel = (0.0, 0.0)
+
+    def sample(self, state: Sequence[float] | np.ndarray) -> EncoderSample:
+        """Read both encoders once (one noise draw): call once per sample period."""
+        theta, q = float(state[0]), float(state[2])
+        sigma = self.params.noise_counts
+        cm_true = theta / self.motor_resolution
+        cl_true = q / self.link_resolution
+        if sigma > 0.0:
+            nm, nl = self._rng.normal(0.0, sigma, 2).tolist()
+            cm_true += nm
+            cl_true += nl
+        cm, cl = round(cm_true), round(cl_true)
+        if self.params.velocity_source == "tracking":
+            nv = self.params.velocity_noise
+            dm, dl = self._rng.normal(0.0, nv, 2).tolist() if nv > 0.0 else (0.0, 0.0)
+            raw_m, raw_l = float(state[1]) + dm, float(state[3]) + dl
+        elif self._prev is None:
+            raw_m = raw_l = 0.0
+        else:
+            # Difference the integer counts: exact, so the estimate is a multiple of res/ts.
+            raw_m = (cm - self._prev[0]) * self.motor_resolution / self.ts
+            raw_l = (cl - self._prev[1]) * self.link_resolution / self.ts
+        a = self._alpha
+        if a < 1.0:
+            vm = self._vel[0] + a * (raw_m - self._vel[0])
+            vl = self._vel[1] + a * (raw_l - self._vel[1])
+        else:
+            vm, vl = raw_m, raw_l
+        self._prev = (cm, cl)
+        self._vel = (vm, vl)
+        return EncoderSample(cm, cl, cm * self.motor_resolution, vm, cl * self.link_resolution, vl)
+
+    def measure(self, state: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
+        """(theta, theta_dot, q, q_dot) as the drive reports them; takes one sample()."""
+        return self.sample(state).as_tuple()

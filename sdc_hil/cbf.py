@@ -1,0 +1,143 @@
+"""Discrete high-order control barrier function on the joint angle, both limits.
+
+Barriers h_up(x) = y_max - m - C x and h_lo(x) = C x - y_min - m, with m >= 0 a margin.
+Following Zeng, Zhang & Sreenath (ACC 2021) rather than the single bound (30) of the paper
+(paper-notes 9), the second-order condition is imposed along the horizon on predicted outputs:
+
+    psi_1(k) = h(k+1) - (1 - g1) h(k)
+    psi_2(k) = psi_1(k+1) - (1 - g2) psi_1(k)
+             = h(k+2) - (2 - g1 - g2) h(k+1) + (1 - g1)(1 - g2) h(k)  >=  -s,   k = 0..N-2
+    and psi_1(0) >= -s when u_0 enters h(1) (ZOH; see psi_matrix)
+
+With Y = Ox x0 + Ou U + Od d_hat each row is affine in the stacked inputs U, so the CBF stays a
+QP whatever the discretization: with ZOH, CB != 0 and u_1 enters h(1) (paper-notes 7); the
+stacked form keeps that term instead of dropping it. s >= 0 is the slack of the soft variant.
+
+Disturbance-aware margin (the paper claims one but gives no formula, paper-notes 10): a first
+order observer with eigenvalue lam has error e(t) = lam^t e(0), so the present error can be
+estimated from the last increment of the estimate, e_hat = lam / (1 - lam) |d_hat(t) -
+d_hat(t-1)|. Its effect on the predicted output k steps ahead is bounded by |Od_k| e_hat,
+which tightens both barriers while the observer is still catching up with a disturbance and
+vanishes once it has converged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .prediction import Prediction
+
+
+def psi_matrix(horizon: int, g1: float, g2: float, first_order_row: bool) -> np.ndarray:
+    """Rows map [h(0) .. h(N)] to psi_2(k), k = 0..N-2, after an optional psi_1(0) row.
+
+    The high-order condition only keeps h >= 0 from states where psi_1 >= 0 too. Under Euler
+    psi_1(0) is fixed by the measured state (CB = 0); under ZOH it depends on u_0, and without
+    the psi_1(0) >= 0 row the optimizer may trade it away (measured: 34 mrad overshoot).
+    """
+    if not (0 < g1 <= 1 and 0 < g2 <= 1):
+        raise ValueError(f"CBF rates must lie in (0, 1], got {g1}, {g2}")
+    N = horizon
+    rows = []
+    if first_order_row:
+        row = np.zeros(N + 1)
+        row[0], row[1] = -(1 - g1), 1.0
+        rows.append(row)
+    for k in range(N - 1):
+        row = np.zeros(N + 1)
+        row[k] = (1 - g1) * (1 - g2)
+        row[k + 1] = -(2 - g1 - g2)
+        row[k + 2] = 1.0
+        rows.append(row)
+    return np.array(rows).reshape(len(rows), N + 1)
+
+
+@dataclass(frozen=True)
+class CbfRows:
+    """G_u U - s <= base(limits, margin) + Hx x0 + Hd d_hat  (upper rows, then lower rows)."""
+
+    Gu: np.ndarray  # (2 rows, N): rows = N-1, plus one under ZOH
+    Hx: np.ndarray  # (2(N-1), n)
+    Hd: np.ndarray  # (2(N-1), n_d)
+    Psi: np.ndarray  # (N-1, N+1)
+    margin_gain: np.ndarray  # (N+1, n_d): |Od|, output effect of a unit disturbance error
+
+    @property
+    def rows(self) -> int:
+        return self.Gu.shape[0]
+
+    def base(self, y_min: float, y_max: float, margin: np.ndarray) -> np.ndarray:
+        """Constant part of the right-hand side for the limits and margin profile m_0..m_N."""
+        g = self.Psi.sum(axis=1)  # g1 g2 on psi_2 rows, g1 on the psi_1 row
+        pm = self.Psi @ margin
+        return np.concatenate([g * y_max - pm, -g * y_min - pm])
+
+
+def horizon_rows(pred: Prediction, g1: float, g2: float) -> CbfRows:
+    first_order_row = bool(np.any(np.abs(pred.Ou[1]) > 1e-12))  # h(1) depends on u_0
+    Psi = psi_matrix(pred.horizon, g1, g2, first_order_row)
+    PO_u, PO_x, PO_d = Psi @ pred.Ou, Psi @ pred.Ox, Psi @ pred.Od
+    return CbfRows(
+        Gu=np.vstack([PO_u, -PO_u]),
+        Hx=np.vstack([-PO_x, PO_x]),
+        Hd=np.vstack([-PO_d, PO_d]),
+        Psi=Psi,
+        margin_gain=np.abs(pred.Od),
+    )
+
+
+class AdaptiveMargin:
+    """Margin profile m_k = min(scale |Od_k| e_hat, cap) driven by the observer (see module doc)."""
+
+    def __init__(self, rows: CbfRows, eigenvalue: float, scale: float, cap: float) -> None:
+        self._gain = rows.margin_gain * scale
+        self._ratio = eigenvalue / (1.0 - eigenvalue)
+        self._cap = cap
+        self._last: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._last = None
+
+    def __call__(self, d_hat: np.ndarray) -> np.ndarray:
+        if self._last is None:
+            err = np.zeros_like(d_hat)
+        else:
+            err = self._ratio * np.abs(d_hat - self._last)
+        self._last = d_hat.copy()
+        return np.minimum(self._gain @ err, self._cap)
+
+
+def fixed_margin(rows: CbfRows, d_max: np.ndarray) -> np.ndarray:
+    """Worst-case tightening of a robust MPC: the output effect of |d| <= d_max at every step."""
+    return rows.margin_gain @ np.abs(d_max)
+
+
+def one_step_bounds(
+    A: np.ndarray,
+    B: np.ndarray,
+    C: np.ndarray,
+    x: np.ndarray,
+    y_min: float,
+    y_max: float,
+    g1: float,
+    g2: float,
+) -> tuple[float, float]:
+    """Input interval from psi_2(0) >= 0 for a filter that holds u over two samples.
+
+    This is (28)-(31) generalized: with u(t+1) = u(t) the u(t+1) term is kept (CB != 0 under
+    ZOH); under Euler CB = 0 and the bound is exactly beta_CBF of (30). Returns (lo, hi).
+    """
+    c1 = 2 - g1 - g2
+    c0 = (1 - g1) * (1 - g2)
+    a = float(C @ (A @ B + B) - c1 * (C @ B))  # coefficient of u in -psi_2(0)
+    y0 = float(C @ x)
+    y1 = float(C @ (A @ x))
+    y2 = float(C @ (A @ (A @ x)))
+    # psi_2^up(0) = (g1 g2) y_max - [y2 - c1 y1 + c0 y0] - a u >= 0
+    free = y2 - c1 * y1 + c0 * y0
+    g = g1 * g2
+    hi = (g * y_max - free) / a
+    lo = (g * y_min - free) / a
+    return lo, hi

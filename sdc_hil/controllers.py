@@ -1,0 +1,56 @@
+"""Named controllers: SDC-MPC, the paper's baselines and the Table 4 ablations."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from .controller import Controller
+from .lqr import LqrCbfController
+from .model import DiscreteModel
+from .mpc import MpcController, MpcFeatures
+from .settings import ControllerSettings, Limits, Margin
+
+Factory = Callable[[DiscreteModel, ControllerSettings, Limits], Controller]
+
+
+def _mpc(features: MpcFeatures) -> Callable[[str], Factory]:
+    return lambda name: lambda m, s, lim: MpcController(name, m, s, lim, features)
+
+
+_MPC_VARIANTS: dict[str, tuple[str, MpcFeatures]] = {
+    "sdc_mpc": ("SDC-MPC (DOB + soft CBF + adaptive margin)", MpcFeatures()),
+    "mpc": ("MPC (no DOB, no CBF)", MpcFeatures(dob=False, cbf=False)),
+    "mpc_dob": ("MPC + DOB", MpcFeatures(dob=True, cbf=False)),
+    "mpc_cbf": ("MPC + CBF (hard, no DOB)", MpcFeatures(dob=False, soft=False,
+                                                         margin=Margin.NONE)),
+    "robust_mpc": ("Robust MPC (fixed worst-case margin, hard)",
+                   MpcFeatures(dob=False, soft=False, margin=Margin.FIXED)),
+    "sdc_mpc_nomargin": ("SDC-MPC without the adaptive margin", MpcFeatures(margin=Margin.NONE)),
+    "sdc_mpc_hard": ("SDC-MPC with a hard CBF (no slack)", MpcFeatures(soft=False)),
+}
+
+LABELS: dict[str, str] = {name: label for name, (label, _) in _MPC_VARIANTS.items()}
+LABELS["lqr_cbf"] = "LQR + CBF"
+
+SHORT: dict[str, str] = {
+    "sdc_mpc": "SDC-MPC", "mpc": "MPC", "mpc_dob": "MPC + DOB", "mpc_cbf": "MPC + CBF",
+    "robust_mpc": "Robust MPC", "sdc_mpc_nomargin": "SDC-MPC, no margin",
+    "sdc_mpc_hard": "SDC-MPC, hard CBF", "lqr_cbf": "LQR + CBF",
+}
+
+FACTORIES: dict[str, Factory] = {
+    name: _mpc(features)(name) for name, (_, features) in _MPC_VARIANTS.items()
+}
+FACTORIES["lqr_cbf"] = lambda m, s, lim: LqrCbfController("lqr_cbf", m, s, lim)
+
+
+def make_controller(
+    name: str, model: DiscreteModel, settings: ControllerSettings, limits: Limits
+) -> Controller:
+    try:
+        factory = FACTORIES[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown controller {name!r}; choose from {', '.join(FACTORIES)}"
+        ) from None
+    return factory(model, settings, limits)

@@ -1,0 +1,92 @@
+"""Metrics of a closed-loop run (SI units; defined in the README, "Metrics").
+
+y is the true gear-output angle theta / N_m, e = y - r_c with r_c the reference clipped to
+the limits (or the raw reference, per scenario). Velocity fluctuation is y_dot - r_c_dot.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .runner import Trace
+from .scenario import DisturbanceKind, ErrorReference, Scenario
+
+METRICS = ("rmse", "mae", "iae", "mvf", "mad", "msf", "settling_time", "max_violation",
+           "steady_state_error", "solver_failures", "slack_steps")
+
+
+def tracking_reference(s: Scenario, reference: np.ndarray) -> np.ndarray:
+    if s.metrics.error_against is ErrorReference.RAW:
+        return reference
+    return np.clip(reference, s.limits.lower, s.limits.upper)
+
+
+def compute(s: Scenario, tr: Trace) -> dict[str, float | None]:
+    ts = s.ts
+    y = tr.x[:, 0] / s.plant.N_m
+    y_dot = tr.x[:, 1] / s.plant.N_m
+    r = tracking_reference(s, tr.reference)
+    r_dot = np.gradient(r, ts)
+    e = y - r
+    v = y_dot - r_dot
+    window = max(1, int(round(s.metrics.steady_window / ts)))
+    e_ss = float(np.mean(e[-window:]))
+    out: dict[str, float | None] = {
+        "rmse": float(np.sqrt(np.mean(e**2))),
+        "mae": float(np.max(np.abs(e))),
+        "iae": float(np.sum(np.abs(e)) * ts),
+        "mvf": float(np.max(np.abs(v))),
+        "mad": None,
+        "msf": None,
+        "settling_time": None,
+        "max_violation": float(max(0.0, np.max(y - s.limits.upper), np.max(s.limits.lower - y))),
+        "steady_state_error": abs(e_ss),
+        "solver_failures": float(tr.solver_failures),
+        "slack_steps": float(tr.slack_steps),
+    }
+    d = s.disturbance
+    if d.kind is not DisturbanceKind.NONE and d.time < tr.t[-1]:
+        after = tr.t >= d.time
+        out["mad"] = float(np.max(np.abs(e[after])))
+        out["msf"] = float(np.max(np.abs(v[after])))
+        out["settling_time"] = settling_time(tr.t, e, d.time, s.metrics.settle_band)
+    return out
+
+
+def settling_time(t: np.ndarray, e: np.ndarray, t0: float, band: float) -> float | None:
+    """Time from t0 until |e| stays within band to the end; None if it never does.
+
+    Against the reference, not the controller's own final value: a controller that recovers to
+    a steady offset larger than the band has not recovered.
+    """
+    after = t >= t0
+    outside = np.nonzero(after & (np.abs(e) > band))[0]
+    if outside.size == 0:
+        return 0.0
+    last = outside[-1]
+    if last + 1 >= t.size:
+        return None
+    return float(t[last + 1] - t0)
+
+
+def step_time_us(traces: list[Trace]) -> dict[str, float]:
+    st = np.concatenate([tr.step_time for tr in traces]) * 1e6
+    return {"p50": float(np.percentile(st, 50)), "p99": float(np.percentile(st, 99))}
+
+
+def summarize(s: Scenario, traces: list[Trace]) -> dict[str, object]:
+    """Mean over trials of each metric (None stays None), plus pooled step-time percentiles."""
+    per_trial = [compute(s, tr) for tr in traces]
+    out: dict[str, object] = {}
+    for key in METRICS:
+        vals = [m[key] for m in per_trial]
+        if any(v is None for v in vals):
+            out[key] = None
+        else:
+            out[key] = float(np.mean([float(v) for v in vals]))  # type: ignore[arg-type]
+    for key in ("solver_failures", "slack_steps"):
+        if out[key] is not None:
+            out[key] = int(round(sum(m[key] for m in per_trial)))  # type: ignore[misc]
+    out["step_time_us"] = step_time_us(traces)
+    out["trials"] = len(traces)
+    return out

@@ -1,0 +1,93 @@
+"""Lockstep closed loop without a bus: simulated time, the true plant of firmware_sim.
+
+Each sample: the encoders measure the plant, the controller computes a torque from that
+measurement, the torque (saturated to the drive's bounds) is held over one period while the
+plant integrates. This is the loop the CAN link later runs frame by frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_sim.plant import EncoderParams, Encoders, Plant, PlantParams
+
+from ..controller import Controller
+from ..controllers import make_controller
+from ..model import discretize
+from .scenario import Channel, Scenario
+
+
+@dataclass(frozen=True)
+class Trace:
+    """One closed-loop run; arrays of length `steps`, sampled at the start of each period."""
+
+    controller: str
+    seed: int
+    t: np.ndarray
+    reference: np.ndarray
+    x: np.ndarray  # true plant state (steps, 4)
+    u: np.ndarray  # torque applied
+    d_hat: np.ndarray  # (steps, 2)
+    slack: np.ndarray
+    margin: np.ndarray
+    step_time: np.ndarray  # s, the controller's whole step
+    solver_failures: int
+    slack_steps: int
+
+
+def plant_of(s: Scenario) -> Plant:
+    p = s.plant
+    params = PlantParams(
+        J_m=p.J_m, I_m=p.I_m, K_m=p.K_m, N_m=p.N_m,
+        coulomb_motor=p.coulomb_motor, viscous_motor=p.viscous_motor,
+        coulomb_link=p.coulomb_link, viscous_link=p.viscous_link,
+        friction_smoothing=p.friction_smoothing, substeps=p.substeps,
+    )
+    return Plant(params, s.ts, x0=p.initial_state)
+
+
+def encoders_of(s: Scenario, seed: int) -> Encoders:
+    e = s.encoders
+    params = EncoderParams(
+        motor_counts_per_rev=e.motor_counts_per_rev, link_counts_per_rev=e.link_counts_per_rev,
+        noise_counts=e.noise_counts, velocity_filter_hz=e.velocity_filter_hz,
+        velocity_source=e.velocity_source.value, velocity_noise=e.velocity_noise,
+    )
+    return Encoders(params, s.ts, seed=seed)
+
+
+def controller_of(s: Scenario, name: str) -> Controller:
+    model = discretize(s.nominal.params(), s.ts, s.discretization)
+    return make_controller(name, model, s.controller, s.limits.limits())
+
+
+def run(s: Scenario, name: str, seed: int) -> Trace:
+    plant, enc, ctrl = plant_of(s), encoders_of(s, seed), controller_of(s, name)
+    n = s.steps
+    t = np.arange(n) * s.ts
+    ref = s.reference(t)
+    x = np.zeros((n, 4))
+    u = np.zeros(n)
+    d_hat = np.zeros((n, 2))
+    slack, margin, step_time = np.zeros(n), np.zeros(n), np.zeros(n)
+    lo, hi = s.limits.torque_min, s.limits.torque_max
+    dist = s.disturbance
+    on_link = dist.channel is Channel.LINK
+    info = ctrl.info
+    for k in range(n):
+        x[k] = plant.state
+        torque = ctrl.step(np.asarray(enc.measure(x[k])), float(ref[k]))
+        torque = min(max(torque, lo), hi)
+        load = dist.torque(float(t[k]))
+        if on_link:
+            plant.step(torque, load)
+        else:
+            plant.step(torque + load, 0.0)
+        u[k] = torque
+        d_hat[k] = info.d_hat
+        slack[k], margin[k], step_time[k] = info.slack, info.margin, info.step_time
+    c = ctrl.counters
+    return Trace(name, seed, t, ref, x, u, d_hat, slack, margin, step_time,
+                 c.solver_failures, c.slack_steps)

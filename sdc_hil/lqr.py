@@ -1,0 +1,43 @@
+"""LQR + CBF baseline: state feedback from the DARE with a one-step CBF safety filter.
+
+The LQR tracks the target (42) computed without a disturbance estimate (no DOB), and a CBF
+filter clips its torque to the interval of `cbf.one_step_bounds`. When that interval and the
+torque bounds do not intersect the filter keeps the torque bound on the side of the violated
+limit ("filter-dependent" feasibility, Table 4) and counts the step as relaxed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .cbf import one_step_bounds
+from .controller import Controller, StepInfo
+from .model import DiscreteModel, steady_state_map
+from .mpc import lqr_gain
+from .settings import ControllerSettings, Limits
+
+
+class LqrCbfController(Controller):
+    def __init__(
+        self, name: str, model: DiscreteModel, settings: ControllerSettings, limits: Limits
+    ) -> None:
+        super().__init__(name)
+        self.model, self.settings, self.limits = model, settings, limits
+        self.K = lqr_gain(model, settings)
+        T = steady_state_map(model)
+        self._x_bar_r = T[: model.n, model.n]
+        self._u_bar_r = float(T[model.n, model.n])
+
+    def _compute(self, x: np.ndarray, reference: float, info: StepInfo) -> float:
+        m, lim, s = self.model, self.limits, self.settings
+        reference = min(max(reference, lim.y_min), lim.y_max)  # as MpcController with a CBF
+        u_nom = self._u_bar_r * reference - float(self.K @ (x - self._x_bar_r * reference))
+        lo, hi = one_step_bounds(m.A, m.B, m.C, x, lim.y_min, lim.y_max, s.gamma1, s.gamma2)
+        lo_t, hi_t = max(lo, lim.u_min), min(hi, lim.u_max)
+        y = float(m.C @ x)
+        info.h_upper, info.h_lower = lim.y_max - y, y - lim.y_min
+        info.status = "filtered"
+        if lo_t <= hi_t:
+            return min(max(u_nom, lo_t), hi_t)
+        info.slack = max(lo_t - hi_t, 0.0)
+        return lim.u_min if info.h_upper < info.h_lower else lim.u_max

@@ -1,0 +1,126 @@
+"""Nominal flexible-joint model: continuous form (15) and its discretizations.
+
+State x = [theta, theta_dot, q, q_dot] (motor angle before the gear, link angle), input u the
+motor torque, disturbance d = [d1, d2] in rad/s^2 (motor and link channels, eq. (13)-(14)).
+
+The controller only ever sees the *nominal* parameters (J_0, I_m, K_m, N_m); the true ones
+belong to the plant in firmware_sim. The output is the gear-output angle y = theta / N_m, so
+limits and references are joint angles whatever the gear ratio (for N_m = 1 this is the
+paper's C = [1 0 0 0]). The link angle q would have relative degree 4, too high for a
+second-order CBF (paper-notes 7).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+from scipy.linalg import expm
+
+
+class Discretization(str, Enum):
+    EULER = "euler"  # eq. (16): reproduces the paper, unstable for this plant (paper-notes 1)
+    ZOH = "zoh"  # exact zero-order hold: neutral, the default
+
+
+@dataclass(frozen=True)
+class JointParams:
+    """Nominal model parameters, SI units."""
+
+    J_0: float  # nominal motor inertia, kg m^2
+    I_m: float  # link inertia, kg m^2
+    K_m: float  # joint stiffness, N m/rad
+    N_m: float = 1.0  # gear ratio
+
+    def __post_init__(self) -> None:
+        for name in ("J_0", "I_m", "K_m", "N_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+
+    @property
+    def mode_frequency(self) -> float:
+        """Undamped flexible-mode frequency, rad/s (about 331 rad/s for the paper's rig)."""
+        return float(np.sqrt(self.K_m / (self.J_0 * self.N_m**2) + self.K_m / self.I_m))
+
+
+@dataclass(frozen=True)
+class ContinuousModel:
+    Ac: np.ndarray
+    Bc: np.ndarray
+    Bdc: np.ndarray
+    C: np.ndarray
+
+
+@dataclass(frozen=True)
+class DiscreteModel:
+    """x(t+1) = A x + B u + Bd d,  y = C x."""
+
+    A: np.ndarray
+    B: np.ndarray  # shape (4,)
+    Bd: np.ndarray  # shape (4, 2)
+    C: np.ndarray  # shape (4,)
+    ts: float
+    method: Discretization
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+
+def continuous(p: JointParams) -> ContinuousModel:
+    """Matrices of eq. (15) with the nominal J_0 (eq. (13))."""
+    J, I, K, N = p.J_0, p.I_m, p.K_m, p.N_m
+    Ac = np.array(
+        [
+            [0.0, 1.0, 0.0, 0.0],
+            [-K / (J * N**2), 0.0, K / (J * N), 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+            [K / (I * N), 0.0, -K / I, 0.0],
+        ]
+    )
+    Bc = np.array([0.0, 1.0 / J, 0.0, 0.0])
+    Bdc = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
+    C = np.array([1.0 / N, 0.0, 0.0, 0.0])
+    return ContinuousModel(Ac, Bc, Bdc, C)
+
+
+def discretize(p: JointParams, ts: float, method: Discretization | str) -> DiscreteModel:
+    """Forward Euler as eq. (16), or the exact zero-order hold of (15)."""
+    if not ts > 0:
+        raise ValueError(f"sample time must be positive, got {ts}")
+    method = Discretization(method)
+    cm = continuous(p)
+    n = cm.Ac.shape[0]
+    if method is Discretization.EULER:
+        A = np.eye(n) + cm.Ac * ts
+        B = cm.Bc * ts
+        Bd = cm.Bdc * ts
+    else:
+        # Van Loan: expm([[Ac, [Bc Bdc]], [0, 0]] ts) holds A and the ZOH input integrals.
+        inputs = np.column_stack([cm.Bc, cm.Bdc])
+        m = inputs.shape[1]
+        big = np.zeros((n + m, n + m))
+        big[:n, :n] = cm.Ac
+        big[:n, n:] = inputs
+        e = expm(big * ts)
+        A = e[:n, :n]
+        B = e[:n, n]
+        Bd = e[:n, n + 1 :]
+    return DiscreteModel(A=A, B=B, Bd=Bd, C=cm.C.copy(), ts=ts, method=method)
+
+
+def steady_state_map(m: DiscreteModel) -> np.ndarray:
+    """Inverse of the target system (42), so [x_bar; u_bar] = T @ [-Bd d_hat; y_r].
+
+    The 5x5 matrix [[A - I, B], [C, 0]] is invertible for this plant (no transmission zero at
+    z = 1 from u to theta); raises if a model breaks that.
+    """
+    n = m.n
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n] = m.A - np.eye(n)
+    M[:n, n] = m.B
+    M[n, :n] = m.C
+    if np.linalg.cond(M) > 1e12:
+        raise ValueError("steady-state target system (42) is singular for this model")
+    return np.linalg.inv(M)

@@ -1,0 +1,243 @@
+"""Offset-free MPC in the state form (41), condensed and solved with PIQP.
+
+Cost over the horizon, with the steady-state target (x_bar, u_bar) of (42):
+
+    J = sum_{k=0}^{N-1} |x_k - x_bar|_Q^2 + |u_k - u_bar|_R^2  +  |x_N - x_bar|_F^2  (+ slack)
+
+F solves the DARE (38). Because (x_bar, u_bar) is an equilibrium of the prediction model with
+the same d_hat, x_k - x_bar = A^k (x0 - x_bar) + sum A^(k-1-j) B (u_j - u_bar), so the cost
+Hessian P is constant and the linear term is affine in (x0, d_hat, y_r): the QP is set up once
+and each step only updates vectors (c, and h_u when the CBF rows are on).
+
+Decision vector v = [U; s]: s >= 0 is one slack shared by all CBF rows (an l-infinity soft
+constraint) with cost slack_linear * s + slack_quadratic * s^2. With slack_linear larger than
+the l1 norm of the CBF multipliers the penalty is exact (Kerrigan & Maciejowski 2000): s is 0
+whenever the hard problem is feasible, and the QP is always feasible.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import piqp
+from scipy.linalg import solve_discrete_are
+
+from .cbf import AdaptiveMargin, CbfRows, fixed_margin, horizon_rows
+from .controller import Controller, StepInfo
+from .model import DiscreteModel, steady_state_map
+from .observer import DisturbanceObserver
+from .prediction import condense
+from .settings import ControllerSettings, Limits, Margin
+
+
+
+def state_weight(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
+    """Q = q_angle C^T C + small velocity weights (paper-notes 3)."""
+    Q = s.q_angle * np.outer(m.C, m.C)
+    Q[1, 1] += s.q_velocity
+    Q[3, 3] += s.q_velocity
+    return Q
+
+
+def terminal_weight(m: DiscreteModel, Q: np.ndarray, r: float) -> np.ndarray:
+    """F of the DARE (38)."""
+    return solve_discrete_are(m.A, m.B[:, None], Q, np.array([[r]]))
+
+
+def _gain(m: DiscreteModel, F: np.ndarray, r: float) -> np.ndarray:
+    B = m.B[:, None]
+    return np.linalg.solve(r + B.T @ F @ B, B.T @ F @ m.A).ravel()
+
+
+def lqr_gain(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
+    """K of u = u_bar - K (x - x_bar), the infinite-horizon law behind F (eq. (47))."""
+    return _gain(m, terminal_weight(m, state_weight(m, s), s.r), s.r)
+
+
+@dataclass(frozen=True)
+class QpData:
+    """The condensed QP and the affine maps from (x0, d_hat, y_r) to its vectors."""
+
+    P: np.ndarray
+    c_x: np.ndarray  # linear term: c = c_x x0 + c_d d_hat + c_r y_r
+    c_d: np.ndarray
+    c_r: np.ndarray
+    x_bar_d: np.ndarray  # x_bar = x_bar_d d_hat + x_bar_r y_r
+    x_bar_r: np.ndarray
+    u_bar_d: np.ndarray  # u_bar = u_bar_d . d_hat + u_bar_r y_r
+    u_bar_r: float
+    cbf: CbfRows | None
+    k_lqr: np.ndarray  # LQR gain of (Q, R, F): the unconstrained law, used as the fallback
+
+
+def build_qp(m: DiscreteModel, s: ControllerSettings, with_cbf: bool) -> QpData:
+    N, n = s.horizon, m.n
+    pred = condense(m, N)
+    Q = state_weight(m, s)
+    F = terminal_weight(m, Q, s.r)
+    Qbar = np.kron(np.eye(N + 1), Q)
+    Qbar[N * n :, N * n :] = F
+    P = 2.0 * (pred.Su.T @ Qbar @ pred.Su + s.r * np.eye(N))
+    P = 0.5 * (P + P.T)
+    Gx = 2.0 * pred.Su.T @ Qbar @ pred.Sx  # gradient w.r.t. U per unit (x0 - x_bar)
+    p1 = P @ np.ones(N)
+
+    T = steady_state_map(m)
+    x_bar_d = -T[:n, :n] @ m.Bd
+    x_bar_r = T[:n, n]
+    u_bar_d = -T[n, :n] @ m.Bd
+    u_bar_r = float(T[n, n])
+    # c = Gx (x0 - x_bar) - P 1 u_bar
+    c_d = -Gx @ x_bar_d - np.outer(p1, u_bar_d)
+    c_r = -Gx @ x_bar_r - p1 * u_bar_r
+    cbf = horizon_rows(pred, s.gamma1, s.gamma2) if with_cbf and N >= 2 else None
+    return QpData(P, Gx, c_d, c_r, x_bar_d, x_bar_r, u_bar_d, u_bar_r, cbf, _gain(m, F, s.r))
+
+
+@dataclass(frozen=True)
+class MpcFeatures:
+    """Which parts of SDC-MPC are switched on (the baselines and Table 4 rows)."""
+
+    dob: bool = True
+    cbf: bool = True
+    soft: bool = True
+    margin: Margin = Margin.ADAPTIVE
+
+
+class MpcController(Controller):
+    """SDC-MPC and its ablations behind `step(measurement, reference) -> torque`."""
+
+    def __init__(
+        self,
+        name: str,
+        model: DiscreteModel,
+        settings: ControllerSettings,
+        limits: Limits,
+        features: MpcFeatures,
+    ) -> None:
+        super().__init__(name)
+        self.model, self.settings, self.limits, self.features = model, settings, limits, features
+        self.qp = build_qp(model, settings, features.cbf)
+        N = settings.horizon
+        n_d = model.Bd.shape[1]
+        self._n_u = N
+        self._soft = self.qp.cbf is not None and features.soft
+        self._nv = N + (1 if self._soft else 0)
+        self.observer = DisturbanceObserver(model, settings.pole) if features.dob else None
+        self._zero_d = np.zeros(n_d)
+        self._margin_fn: AdaptiveMargin | None = None
+        self._margin_fixed = np.zeros(N + 1)
+        if self.qp.cbf is not None:
+            if features.margin is Margin.ADAPTIVE and self.observer is not None:
+                self._margin_fn = AdaptiveMargin(
+                    self.qp.cbf, self.observer.eigenvalue, settings.margin_scale,
+                    settings.margin_cap,
+                )
+            elif features.margin is Margin.FIXED:
+                d_max = np.array([settings.robust_d1_max, settings.robust_d2_max])
+                self._margin_fixed = np.minimum(
+                    fixed_margin(self.qp.cbf, d_max), settings.margin_cap
+                )
+        self._setup_solver()
+        self.reset()
+
+    # -- QP set-up: once -------------------------------------------------------------------
+    def _setup_solver(self) -> None:
+        N, nv = self._n_u, self._nv
+        P = np.zeros((nv, nv))
+        P[:N, :N] = self.qp.P
+        self._c = np.zeros(nv)
+        self._x_l = np.full(nv, self.limits.u_min)
+        self._x_u = np.full(nv, self.limits.u_max)
+        if self._soft:
+            P[N, N] = 2.0 * self.settings.slack_quadratic
+            self._c[N] = self.settings.slack_linear
+            # Never updated, so an infinite bound (dropped by PIQP at setup) is safe here.
+            self._x_l[N], self._x_u[N] = 0.0, np.inf
+        solver = piqp.DenseSolver()
+        solver.settings.verbose = False
+        solver.settings.compute_timings = False
+        solver.settings.eps_abs = self.settings.solver_eps
+        solver.settings.eps_rel = self.settings.solver_eps
+        solver.settings.max_iter = self.settings.solver_max_iter
+        kwargs: dict[str, np.ndarray] = {}
+        cbf = self.qp.cbf
+        if cbf is not None:
+            G = np.zeros((cbf.rows, nv))
+            G[:, :N] = cbf.Gu
+            if self._soft:
+                G[:, N] = -1.0
+            self._h_u = np.zeros(cbf.rows)
+            self._G = G
+            # One-sided rows: h_l is left out. A huge finite h_l (1e29, even 1e10) makes PIQP
+            # report PRIMAL_INFEASIBLE or stall on feasible problems (measured, PIQP 0.7.0).
+            kwargs = {"G": np.asfortranarray(G), "h_u": self._h_u}
+        solver.setup(P=np.asfortranarray(P), c=self._c, x_l=self._x_l, x_u=self._x_u, **kwargs)
+        self._solver = solver
+
+    def reset(self) -> None:
+        super().reset()
+        if self.observer is not None:
+            self.observer.reset()
+        if self._margin_fn is not None:
+            self._margin_fn.reset()
+
+    # -- one control step ----------------------------------------------------------------
+    def _compute(self, x: np.ndarray, reference: float, info: StepInfo) -> float:
+        qp, lim = self.qp, self.limits
+        if self.observer is not None:
+            d_hat = self.observer.estimate(x)
+        else:
+            d_hat = self._zero_d
+        N = self._n_u
+        if qp.cbf is not None:
+            # Aim at the reference projected onto the safe set: the CBF then guards the approach
+            # instead of being pushed against by a target beyond the limit (README, "Targets").
+            reference = min(max(reference, lim.y_min), lim.y_max)
+        self._c[:N] = qp.c_x @ x + qp.c_d @ d_hat + qp.c_r * reference
+        update: dict[str, np.ndarray] = {"c": self._c}
+        cbf = qp.cbf
+        if cbf is not None:
+            margin = self._margin_fn(d_hat) if self._margin_fn is not None else self._margin_fixed
+            self._h_u[:] = cbf.base(lim.y_min, lim.y_max, margin) + cbf.Hx @ x + cbf.Hd @ d_hat
+            update["h_u"] = self._h_u
+            info.margin = float(margin[-1])
+            y = float(self.model.C @ x)
+            info.h_upper = lim.y_max - y
+            info.h_lower = y - lim.y_min
+        t0 = time.perf_counter()
+        self._solver.update(**update)
+        status = self._solver.solve()
+        info.solve_time = time.perf_counter() - t0
+        info.status = status.name if hasattr(status, "name") else str(status)
+        if status == piqp.PIQP_SOLVED:
+            v = self._solver.result.x
+            u = float(v[0])
+            info.slack = float(v[N]) if self._soft else 0.0
+        else:
+            u = self._fallback(x, reference, d_hat)
+            info.fallback = True
+        if self.observer is not None:
+            u_applied = min(max(u, lim.u_min), lim.u_max)
+            self.observer.advance(x, d_hat, u_applied)
+        info.d_hat = d_hat
+        return u
+
+    def _fallback(self, x: np.ndarray, reference: float, d_hat: np.ndarray) -> float:
+        """The terminal LQR law on the target, saturated.
+
+        Closed-loop on purpose: replaying a shifted previous plan open loop for many failed
+        steps in a row ran the joint away (measured with the hard CBF under a load step).
+        """
+        x_bar, u_bar = self.targets(d_hat, reference)
+        u = u_bar - float(self.qp.k_lqr @ (x - x_bar))
+        return min(max(u, self.limits.u_min), self.limits.u_max)
+
+    def targets(self, d_hat: np.ndarray, reference: float) -> tuple[np.ndarray, float]:
+        """(x_bar, u_bar) of (42) for a disturbance estimate and reference."""
+        qp = self.qp
+        return qp.x_bar_d @ d_hat + qp.x_bar_r * reference, float(
+            qp.u_bar_d @ d_hat + qp.u_bar_r * reference
+        )

@@ -1,0 +1,66 @@
+"""Typed, frozen parameter objects for the controllers (validated where they are built)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+
+class Margin(str, Enum):
+    NONE = "none"
+    ADAPTIVE = "adaptive"  # disturbance-aware, driven by the observer (cbf.AdaptiveMargin)
+    FIXED = "fixed"  # worst-case tightening of a robust MPC
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Joint-angle limits (the CBF bounds, rad) and torque bounds (N m)."""
+
+    y_min: float = -0.5
+    y_max: float = 0.5
+    u_min: float = -12.0
+    u_max: float = 12.0
+
+    def __post_init__(self) -> None:
+        if not self.y_min < self.y_max:
+            raise ValueError(f"lower limit {self.y_min} must be below upper limit {self.y_max}")
+        if not self.u_min < self.u_max:
+            raise ValueError(f"torque min {self.u_min} must be below torque max {self.u_max}")
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """Controller tuning: the paper's N = 10, Q = 1e4, p = -100, but R = 1e-2 (see r)."""
+
+    horizon: int = 10
+    q_angle: float = 1e4  # weight on the output angle error, 1/rad^2
+    q_velocity: float = 1e-2  # small weight on both velocities (paper-notes 3)
+    # Input weight, 1/(N m)^2. The paper's 1e-3 limit-cycles at ~220 Hz near the angle limits
+    # on the emulated rig (measured, README "Tuning"); 1e-2 keeps the same tracking.
+    r: float = 1e-2
+    pole: float = -100.0  # DOB continuous pole, 1/s
+    gamma1: float = 0.5  # CBF rates in (0, 1] (the paper's rho_1, rho_2)
+    gamma2: float = 0.5
+    slack_linear: float = 1e6  # exact-penalty weight of the CBF slack, per rad
+    slack_quadratic: float = 1e8  # per rad^2
+    margin_scale: float = 1.0  # multiplies the disturbance-aware margin
+    margin_cap: float = 0.05  # rad: the margin never tightens a limit by more than this
+    robust_d1_max: float = 0.0  # rad/s^2: worst-case |d1| for the fixed-margin robust MPC
+    robust_d2_max: float = 0.0  # rad/s^2: worst-case |d2|
+    solver_eps: float = 1e-8
+    solver_max_iter: int = 100
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"horizon N must be at least 1, got {self.horizon}")
+        if not self.pole < 0:
+            raise ValueError(f"pole must be negative (a stable observer), got {self.pole}")
+        if not self.r > 0:
+            raise ValueError(f"r (input weight) must be positive, got {self.r}")
+        for name in ("q_angle", "q_velocity", "slack_linear", "slack_quadratic",
+                     "margin_scale", "margin_cap", "robust_d1_max", "robust_d2_max"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
+        for name in ("gamma1", "gamma2"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ValueError(f"{name} must lie in (0, 1], got {getattr(self, name)}")
