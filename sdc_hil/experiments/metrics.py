@@ -1,7 +1,8 @@
 """Metrics of a closed-loop run (SI units; defined in the README, "Metrics").
 
 y is the true gear-output angle theta / N_m, e = y - r_c with r_c the reference clipped to
-the limits (or the raw reference, per scenario). Velocity fluctuation is y_dot - r_c_dot.
+the limits (or the raw reference, per scenario). MVF and MSF are peak joint speeds max |y_dot|
+(the paper: "the lowest peak velocity", "the peak speed after the disturbance").
 """
 
 from __future__ import annotations
@@ -26,9 +27,8 @@ def compute(s: Scenario, tr: Trace) -> dict[str, float | None]:
     y = tr.x[:, 0] / s.plant.N_m
     y_dot = tr.x[:, 1] / s.plant.N_m
     r = tracking_reference(s, tr.reference)
-    r_dot = np.gradient(r, ts)
     e = y - r
-    v = y_dot - r_dot
+    v = y_dot
     window = max(1, int(round(s.metrics.steady_window / ts)))
     e_ss = float(np.mean(e[-window:]))
     out: dict[str, float | None] = {

@@ -1,0 +1,142 @@
+"""`sdc-hil reproduce`: Tables 1-3 in the paper's layout, our figures beside the paper's,
+the ablations (margin on/off, Euler vs ZOH, the Table 4 rows), the infeasible-for-hard
+scenario, and the plots of Figures 3-8.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from importlib import resources
+from pathlib import Path
+from typing import TextIO
+
+from ..controllers import SHORT
+from ..model import Discretization
+from .experiment import ControllerResult, as_json, fmt, print_table, run_experiment
+from .plots import plot_scenario
+from .scenario import Scenario, load_scenario
+
+TABLE1 = ("table1_limit_0.50", "table1_limit_0.45")
+TABLE2 = ("table2_group1", "table2_group2")
+INFEASIBLE = "infeasible_load"
+BASELINES = ("mpc", "lqr_cbf", "sdc_mpc")  # the paper's column order
+
+# The paper's published figures (Tables 1-3), for the side-by-side columns.
+PAPER_T1 = {"mpc": (0.055, 0.151, 0.118, 14.019), "lqr_cbf": (0.112, 0.300, 0.245, 21.177),
+            "sdc_mpc": (0.019, 0.051, 0.032, 8.732)}  # RMSE, MAE, IAE, MVF (0.5 rad only)
+PAPER_T2 = {"table2_group1": {"mpc": (0.165, 13.5, 0.32), "lqr_cbf": (0.300, 19.5, 0.55),
+                              "sdc_mpc": (0.055, 8.5, 0.15)},
+            "table2_group2": {"mpc": (0.170, 13.7, 0.33), "lqr_cbf": (0.305, 19.8, 0.56),
+                              "sdc_mpc": (0.056, 8.6, 0.16)}}  # MAD, MSF, ST
+PAPER_T3_N = {5: (0.035, 9.2, 3.1), 10: (0.019, 8.7, 6.7), 20: (0.018, 8.6, 14.2)}
+PAPER_T3_P = {-50.0: (0.028, 5.1, 6.7), -100.0: (0.019, 8.7, 6.7), -200.0: (0.017, 15.3, 6.7)}
+FIGURES = {"table1_limit_0.50": ("fig3", "fig5a"), "table1_limit_0.45": ("fig4", "fig5b"),
+           "table2_group1": ("fig6", "fig8a"), "table2_group2": ("fig7", "fig8b")}
+TABLE4 = ("mpc_dob", "mpc_cbf", "robust_mpc", "sdc_mpc")
+# Worst-case disturbance bound of the robust-MPC row: |d1| from a 30 % inertia error at full
+# torque, |d2| the 6.66 N m load step over the nominal link inertia (rad/s^2).
+ROBUST_D = {"robust_d1_max": 0.3 * 12.0 / 0.70e-3, "robust_d2_max": 6.66 / 1.0e-3}
+
+
+def scenario_dir() -> Path:
+    """config/scenarios of a checkout, else the copy shipped inside the package."""
+    here = Path(__file__).resolve().parents[2] / "config" / "scenarios"
+    if here.is_dir():
+        return here
+    return Path(str(resources.files("sdc_hil") / "data" / "scenarios"))
+
+
+def load_named(name: str, trials: int | None) -> Scenario:
+    s = load_scenario(scenario_dir() / f"{name}.yaml")
+    return replace(s, trials=trials) if trials else s
+
+
+def _pair(ours: object, paper: float | None) -> str:
+    text = fmt(ours, never="never")
+    return text if paper is None else f"{text} ({paper:g})"
+
+
+def _summary(results: list[ControllerResult], name: str) -> dict[str, object]:
+    return next(r.summary for r in results if r.name == name)
+
+
+def reproduce(out: TextIO, plots: Path | None = None, trials: int | None = None) -> dict:
+    report: dict[str, object] = {}
+    runs: dict[str, list[ControllerResult]] = {}
+
+    out.write("== Table 1: parametric uncertainty ==\n")
+    for name in TABLE1 + TABLE2:
+        s = load_named(name, trials)
+        runs[name] = run_experiment(s, BASELINES)
+        report[name] = as_json(s, runs[name])
+        if plots is not None:
+            fig, vel = FIGURES[name]
+            plot_scenario(s, runs[name], plots / f"{fig}_{name}.png")
+            plot_scenario(s, runs[name], plots / f"{vel}_{name}_velocity.png",
+                          title=f"{s.name}: velocity")
+    out.write("cells: ours (paper); the paper gives figures for the 0.5 rad limit only\n")
+    for name in TABLE1:
+        out.write(f"-- {name} --\n")
+        out.write(f"{'method':<12}{'RMSE rad':>18}{'MAE rad':>18}{'IAE rad s':>18}"
+                  f"{'MVF rad/s':>18}{'viol mrad':>11}\n")
+        for c in BASELINES:
+            m = _summary(runs[name], c)
+            paper = PAPER_T1[c] if name == TABLE1[0] else (None,) * 4
+            cells = [_pair(m[k], p) for k, p in zip(("rmse", "mae", "iae", "mvf"), paper)]
+            out.write(f"{SHORT[c]:<12}" + "".join(f"{x:>18}" for x in cells)
+                      + f"{fmt(m['max_violation'], 1e3):>11}\n")
+
+    out.write("\n== Table 2: external disturbance (6.66 N m at t = 1.6 s) ==\n")
+    for name in TABLE2:
+        out.write(f"-- {name}: ours (paper) --\n")
+        out.write(f"{'method':<12}{'MAD rad':>18}{'MSF rad/s':>18}{'ST s':>18}{'SSE mrad':>11}"
+                  f"{'viol mrad':>11}\n")
+        for c in BASELINES:
+            m = _summary(runs[name], c)
+            p = PAPER_T2[name][c]
+            out.write(f"{SHORT[c]:<12}{_pair(m['mad'], p[0]):>18}{_pair(m['msf'], p[1]):>18}"
+                      f"{_pair(m['settling_time'], p[2]):>18}"
+                      f"{fmt(m['steady_state_error'], 1e3):>11}"
+                      f"{fmt(m['max_violation'], 1e3):>11}\n")
+        out.write("ST 'never': the error did not stay inside the settling band to the end\n")
+
+    out.write("\n== Table 3: sensitivity of SDC-MPC (table1_limit_0.50) ==\n")
+    out.write(f"{'setting':<12}{'RMSE rad':>18}{'MVF rad/s':>18}{'step p50 us (paper ms)':>26}\n")
+    base = load_named(TABLE1[0], trials)
+    t3: dict[str, object] = {}
+    for label, changes, paper in (
+        *((f"N = {n}", {"horizon": n}, PAPER_T3_N[n]) for n in (5, 10, 20)),
+        *((f"p = {p:g}", {"pole": p}, PAPER_T3_P[p]) for p in (-50.0, -100.0, -200.0)),
+    ):
+        s = replace(base, controller=replace(base.controller, **changes))
+        m = run_experiment(s, ("sdc_mpc",))[0].summary
+        t3[label] = m
+        st = m["step_time_us"]
+        assert isinstance(st, dict)
+        timing = f"{st['p50']:.0f} ({paper[2]} ms)"
+        out.write(f"{label:<12}{_pair(m['rmse'], paper[0]):>18}{_pair(m['mvf'], paper[1]):>18}"
+                  f"{timing:>26}\n")
+    report["table3"] = t3
+
+    out.write("\n== Ablations ==\n")
+    abl: dict[str, object] = {}
+    for name in TABLE1 + TABLE2:
+        s = load_named(name, trials)
+        s = replace(s, controller=replace(s.controller, **ROBUST_D))
+        res = run_experiment(s, TABLE4 + ("sdc_mpc_nomargin",))
+        euler = replace(s, discretization=Discretization.EULER)
+        res_e = run_experiment(euler, ("sdc_mpc", "mpc"))
+        res_e = [ControllerResult(r.name + "@euler", r.summary, r.traces) for r in res_e]
+        out.write("\n")
+        print_table(s, res + res_e, out)
+        abl[name] = as_json(s, res + res_e)
+    report["ablations"] = abl
+
+    out.write("\n== Soft vs hard CBF where a hard CBF is infeasible ==\n")
+    s = load_named(INFEASIBLE, trials)
+    res = run_experiment(s, ("sdc_mpc", "sdc_mpc_hard"))
+    print_table(s, res, out)
+    report[INFEASIBLE] = as_json(s, res)
+    if plots is not None:
+        plot_scenario(s, res, plots / f"{INFEASIBLE}.png")
+    return report
