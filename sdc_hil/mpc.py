@@ -32,7 +32,6 @@ from .prediction import condense
 from .settings import ControllerSettings, Limits, Margin
 
 
-
 def state_weight(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
     """Q = q_angle C^T C + small velocity weights (paper-notes 3)."""
     Q = s.q_angle * np.outer(m.C, m.C)
@@ -149,8 +148,8 @@ class MpcController(Controller):
         P = np.zeros((nv, nv))
         P[:N, :N] = self.qp.P
         self._c = np.zeros(nv)
-        self._x_l = np.full(nv, self.limits.u_min)
-        self._x_u = np.full(nv, self.limits.u_max)
+        self._x_l = np.full(nv, float(self.limits.u_min))
+        self._x_u = np.full(nv, float(self.limits.u_max))
         if self._soft:
             P[N, N] = 2.0 * self.settings.slack_quadratic
             self._c[N] = self.settings.slack_linear

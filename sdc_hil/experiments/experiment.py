@@ -18,7 +18,9 @@ class ControllerResult:
     traces: list[Trace]
 
 
-def run_experiment(s: Scenario, controllers: tuple[str, ...] | None = None) -> list[ControllerResult]:
+def run_experiment(
+    s: Scenario, controllers: tuple[str, ...] | None = None
+) -> list[ControllerResult]:
     names = controllers or s.controllers
     results = []
     for name in names:
@@ -59,7 +61,8 @@ def print_table(s: Scenario, results: list[ControllerResult], out: TextIO) -> No
     disturbed = any(r.summary.get("mad") is not None for r in results)
     cols = [c for c in COLUMNS if disturbed or c[0] not in ("mad", "msf", "settling_time")]
     out.write(f"{s.name}: {s.description} ({s.trials} trials, {s.discretization.value})\n")
-    head = f"{'controller':<20}" + "".join(f"{c[1] + (' ' + c[2] if c[2] else ''):>13}" for c in cols)
+    head = f"{'controller':<20}"
+    head += "".join(f"{c[1] + (' ' + c[2] if c[2] else ''):>13}" for c in cols)
     out.write(head + f"{'step p50/p99 us':>18}\n")
     for r in results:
         row = f"{SHORT.get(r.name, r.name):<20}"

@@ -82,7 +82,8 @@ def reproduce(out: TextIO, plots: Path | None = None, trials: int | None = None)
         for c in BASELINES:
             m = _summary(runs[name], c)
             paper = PAPER_T1[c] if name == TABLE1[0] else (None,) * 4
-            cells = [_pair(m[k], p) for k, p in zip(("rmse", "mae", "iae", "mvf"), paper)]
+            keys = ("rmse", "mae", "iae", "mvf")
+            cells = [_pair(m[k], p) for k, p in zip(keys, paper, strict=True)]
             out.write(f"{SHORT[c]:<12}" + "".join(f"{x:>18}" for x in cells)
                       + f"{fmt(m['max_violation'], 1e3):>11}\n")
 

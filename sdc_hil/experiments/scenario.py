@@ -98,7 +98,8 @@ class ReferenceSpec:
     def __call__(self, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)
         if self.kind is ReferenceKind.SINE:
-            return self.offset + self.amplitude * np.sin(2 * math.pi * self.frequency * t + self.phase)
+            phase = 2 * math.pi * self.frequency * t + self.phase
+            return self.offset + self.amplitude * np.sin(phase)
         s = np.clip((t - self.start) / self.rise_time, 0.0, 1.0)
         return self.offset + (self.target - self.offset) * 0.5 * (1 - np.cos(math.pi * s))
 

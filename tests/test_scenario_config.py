@@ -1,0 +1,258 @@
+"""Acceptance of scenario files: every operator mistake is one ConfigError naming file and key."""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sdc_hil.config import build
+from sdc_hil.errors import ConfigError, SdcError
+from sdc_hil.experiments.runner import controller_of, encoders_of, plant_of
+from sdc_hil.experiments.scenario import Scenario, load_scenario
+from sdc_hil.model import Discretization
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def write(tmp_path: Path, text: str, name: str = "scenario.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def config_error(path: Path) -> ConfigError:
+    with pytest.raises(ConfigError) as info:
+        load_scenario(path)
+    return info.value
+
+
+# (YAML body after "name: t", dotted key expected in the message, words of the reason)
+BAD = [
+    pytest.param("foo: 1", "foo", "unknown key", id="unknown-top-level-key"),
+    pytest.param("controller: {horizn: 10}", "controller.horizn", "unknown key",
+                 id="unknown-nested-key"),
+    pytest.param("plant: {J_m: 1e-3, Jm: 2}", "plant.Jm", "unknown key", id="unknown-in-plant"),
+    pytest.param("duration: fast", "duration", "expected a number", id="string-for-number"),
+    pytest.param("controller: {r: abc}", "controller.r", "expected a number",
+                 id="nested-string-for-number"),
+    pytest.param("plant: [1, 2]", "plant", "expected a mapping", id="list-for-mapping"),
+    pytest.param("reference: {amplitude: [1]}", "reference.amplitude", "expected a number",
+                 id="list-for-number"),
+    pytest.param("duration: true", "duration", "expected a number", id="bool-for-number"),
+    pytest.param("controller: {horizon: 10.5}", "controller.horizon", "expected an integer",
+                 id="float-for-int"),
+    pytest.param("controllers: sdc_mpc", "controllers", "expected a list", id="string-for-list"),
+    pytest.param("plant: {initial_state: [0, 0, 0]}", "plant.initial_state", "4 values",
+                 id="short-tuple"),
+    pytest.param("plant: {J_m: 0}", "plant.J_m", "positive", id="zero-plant-inertia"),
+    pytest.param("plant: {I_m: -1e-3}", "plant.I_m", "positive", id="negative-link-inertia"),
+    pytest.param("nominal: {J_0: -1e-3}", "nominal.J_0", "positive",
+                 id="negative-nominal-inertia"),
+    pytest.param("nominal: {J_0: 0.0}", "nominal.J_0", "positive", id="zero-nominal-inertia"),
+    pytest.param("plant: {K_m: 0.0}", "plant.K_m", "positive", id="zero-plant-stiffness"),
+    pytest.param("nominal: {K_m: -3}", "nominal.K_m", "positive",
+                 id="negative-nominal-stiffness"),
+    pytest.param("controller: {horizon: 0}", "controller.horizon", "at least 1",
+                 id="horizon-zero"),
+    pytest.param("ts: 0", "ts", "positive", id="ts-zero"),
+    pytest.param("ts: -1e-3", "ts", "positive", id="ts-negative"),
+    pytest.param("ts: .nan", "ts", "finite", id="ts-nan"),
+    pytest.param("limits: {lower: 0.5, upper: 0.5}", "limits", "below", id="limits-equal"),
+    pytest.param("limits: {lower: 0.6, upper: -0.5}", "limits", "below", id="limits-crossed"),
+    pytest.param("limits: {torque_min: 5, torque_max: -5}", "limits", "below",
+                 id="torque-bounds-crossed"),
+    pytest.param("controllers: [sdc_mpc, nope]", "controllers", "unknown controller",
+                 id="unknown-controller"),
+    pytest.param("discretization: rk4", "discretization", "not one of", id="unknown-enum"),
+    pytest.param("reference: {kind: square}", "reference.kind", "not one of",
+                 id="unknown-nested-enum"),
+    pytest.param("controller: {gamma1: 1.5}", "controller.gamma1", "(0, 1]",
+                 id="cbf-rate-out-of-range"),
+    pytest.param("controller: {pole: 100}", "controller.pole", "negative",
+                 id="unstable-observer-pole"),
+]
+
+
+@pytest.mark.parametrize(("body", "key", "reason"), BAD)
+def test_bad_value_is_one_line_naming_file_and_key(
+    tmp_path: Path, body: str, key: str, reason: str
+) -> None:
+    path = write(tmp_path, f"name: t\n{body}\n")
+    err = config_error(path)
+    message = str(err)
+    assert "\n" not in message
+    assert message.startswith(f"{path}: {key}")
+    assert err.source == str(path)
+    assert err.key.startswith(key)
+    assert reason in message
+    assert isinstance(err, ValueError) and isinstance(err, SdcError)
+
+
+def test_dotted_key_of_the_limits_field(tmp_path: Path) -> None:
+    err = config_error(write(tmp_path, "name: t\nlimits: {lower: 0.5, upper: 0.4}\n"))
+    assert err.key in ("limits.lower", "limits.upper", "limits")
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        pytest.param("name: t\nplant: {J_m: [1, 2\n", id="unclosed-bracket"),
+        pytest.param("name: t\n  foo: 1\n bar: 2\n", id="bad-indentation"),
+        pytest.param("name: t\nplant: {J_m: 1\n", id="unclosed-brace"),
+        pytest.param("name: 'unterminated\n", id="unterminated-string"),
+    ],
+)
+def test_malformed_yaml(tmp_path: Path, text: str) -> None:
+    path = write(tmp_path, text)
+    err = config_error(path)
+    message = str(err)
+    assert "\n" not in message
+    assert message.startswith(f"{path}: ")
+    assert "malformed YAML" in message
+    assert "line" in message  # where in the file
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    path = tmp_path / "does_not_exist.yaml"
+    err = config_error(path)
+    assert str(err) == f"{path}: file not found"
+
+
+@pytest.mark.parametrize(
+    ("text", "reason"),
+    [
+        pytest.param("- 1\n- 2\n", "expected a mapping", id="top-level-list"),
+        pytest.param("just a string\n", "expected a mapping", id="top-level-scalar"),
+        pytest.param("", "required key is missing", id="empty-file"),
+        pytest.param("duration: 1.0\n", "required key is missing", id="no-name"),
+    ],
+)
+def test_wrong_document_shape(tmp_path: Path, text: str, reason: str) -> None:
+    path = write(tmp_path, text)
+    message = str(config_error(path))
+    assert "\n" not in message and message.startswith(str(path)) and reason in message
+
+
+def test_valid_file_with_overrides_loads(tmp_path: Path) -> None:
+    path = write(
+        tmp_path,
+        "name: ok\nts: 5e-4\ndiscretization: euler\ncontrollers: [sdc_mpc, lqr_cbf]\n"
+        "plant: {J_m: 6.0e-4, N_m: 6}\ncontroller: {horizon: 12, gamma1: 0.3}\n",
+    )
+    s = load_scenario(path)
+    assert s.name == "ok"
+    assert s.ts == 5e-4  # "5e-4" is a string to YAML 1.1; accepted as a number
+    assert s.discretization is Discretization.EULER
+    assert s.controllers == ("sdc_mpc", "lqr_cbf")
+    assert s.plant.J_m == 6.0e-4 and s.plant.N_m == 6.0 and isinstance(s.plant.N_m, float)
+    assert s.controller.horizon == 12 and s.controller.gamma1 == 0.3
+    assert s.controller.gamma2 == 0.5  # untouched defaults stay
+
+
+def shipped_scenarios() -> list[Path]:
+    return sorted((REPO / "config" / "scenarios").glob("*.yaml"))
+
+
+def test_there_are_shipped_scenarios() -> None:
+    assert len(shipped_scenarios()) >= 4
+
+
+@pytest.mark.parametrize("path", shipped_scenarios(), ids=lambda p: p.name)
+def test_shipped_scenario_loads_and_builds(path: Path) -> None:
+    s = load_scenario(path)
+    assert s.name
+    # Everything the runner builds from it can be built: plant, encoders, each controller.
+    plant_of(s)
+    encoders_of(s, s.seed)
+    for name in s.controllers:
+        controller_of(s, name)
+
+
+# --- validation gaps: accepted at load, rejected later by a plain ValueError ------------------
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        pytest.param("plant: {substeps: 0}", id="plant.substeps-zero"),
+        pytest.param("plant: {coulomb_motor: -1}", id="plant.coulomb_motor-negative"),
+        pytest.param("plant: {friction_smoothing: 0}", id="plant.friction_smoothing-zero"),
+        pytest.param("seed: -5", id="seed-negative"),
+    ],
+)
+@pytest.mark.xfail(strict=True, raises=ValueError, reason=(
+    "scenario.py: PlantSpec.__post_init__ checks only J_m, I_m, K_m, N_m and Scenario does not "
+    "check seed >= 0, so these load and fail later in runner.plant_of / encoders_of "
+    "(firmware_sim PlantParams, numpy default_rng) with a plain ValueError, not a ConfigError "
+    "naming file and key."))
+def test_values_the_runner_rejects_are_rejected_at_load(tmp_path: Path, body: str) -> None:
+    path = write(tmp_path, f"name: t\n{body}\n")
+    try:
+        s = load_scenario(path)
+    except ConfigError:
+        return
+    plant_of(s)
+    encoders_of(s, s.seed)
+    raise AssertionError("accepted, and the runner accepted it too")
+
+
+@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
+    "config.py _convert: for a float field an int is passed to float(value), which raises "
+    "OverflowError for integers beyond ~1.8e308 (YAML reads `duration: 999...9` as an int)."))
+def test_huge_integer_for_a_number_is_a_config_error(tmp_path: Path) -> None:
+    path = write(tmp_path, "name: t\nduration: " + "9" * 400 + "\n")
+    err = config_error(path)
+    assert "duration" in str(err)
+
+
+# --- hypothesis: build() never raises anything but ConfigError ---------------------------------
+
+# Integers are bounded: beyond +-1.8e308 float() overflows (the xfail just above).
+scalars = (
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(2**62), max_value=2**62)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=8)
+    | st.sampled_from(["1e-3", "nan", "-inf", "zoh", "euler", "sdc_mpc", "hold", "link", ""])
+)
+json_like = st.recursive(
+    scalars,
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner,
+                                                                max_size=4),
+    max_leaves=12,
+)
+
+
+def schema_dicts(cls: type, depth: int = 0) -> st.SearchStrategy[dict[str, Any]]:
+    """Mappings whose keys are mostly the dataclass's own fields, so validation is reached."""
+    hints = typing.get_type_hints(cls)
+    values: dict[str, st.SearchStrategy[Any]] = {}
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp) and depth < 2:
+            values[f.name] = schema_dicts(tp, depth + 1) | json_like
+        elif tp in (float, int):
+            values[f.name] = (st.floats(-1e3, 1e3) | st.integers(-10, 10) | json_like)
+        else:
+            values[f.name] = json_like
+    return st.fixed_dictionaries(
+        {}, optional={**values, "bogus": json_like}
+    )
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=schema_dicts(Scenario) | json_like)
+def test_build_raises_only_config_error(data: Any) -> None:
+    try:
+        s = build(Scenario, data, "h.yaml")
+    except ConfigError as err:
+        assert "\n" not in str(err) and str(err).startswith("h.yaml")
+        return
+    assert isinstance(s, Scenario)
