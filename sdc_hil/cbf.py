@@ -69,10 +69,17 @@ class CbfRows:
         return self.Gu.shape[0]
 
     def base(self, y_min: float, y_max: float, margin: np.ndarray) -> np.ndarray:
-        """Constant part of the right-hand side for the limits and margin profile m_0..m_N."""
+        """Constant part of the right-hand side for the limits and margin profile m_0..m_N.
+
+        Affine in the margin: base(m) = base(0) + margin_map() @ m.
+        """
         g = self.Psi.sum(axis=1)  # g1 g2 on psi_2 rows, g1 on the psi_1 row
         pm = self.Psi @ margin
         return np.concatenate([g * y_max - pm, -g * y_min - pm])
+
+    def margin_map(self) -> np.ndarray:
+        """(rows, N+1): how the margin profile enters base, -Psi on both barriers' rows."""
+        return -np.vstack([self.Psi, self.Psi])
 
 
 def horizon_rows(pred: Prediction, g1: float, g2: float) -> CbfRows:
@@ -92,21 +99,28 @@ class AdaptiveMargin:
     """Margin profile m_k = min(scale |Od_k| e_hat, cap) driven by the observer (see module doc)."""
 
     def __init__(self, rows: CbfRows, eigenvalue: float, scale: float, cap: float) -> None:
-        self._gain = rows.margin_gain * scale
-        self._ratio = eigenvalue / (1.0 - eigenvalue)
+        # scale |Od_k| lam / (1 - lam), applied to |d_hat(t) - d_hat(t-1)|: one product a step.
+        self._gain = rows.margin_gain * (scale * eigenvalue / (1.0 - eigenvalue))
         self._cap = cap
-        self._last: np.ndarray | None = None
+        n_d = rows.margin_gain.shape[1]
+        self._last = np.zeros(n_d)
+        self._step = np.zeros(n_d)  # |d_hat(t) - d_hat(t-1)|
+        self._fresh = True
 
     def reset(self) -> None:
-        self._last = None
+        self._fresh = True
 
-    def __call__(self, d_hat: np.ndarray) -> np.ndarray:
-        if self._last is None:
-            err = np.zeros_like(d_hat)
-        else:
-            err = self._ratio * np.abs(d_hat - self._last)
-        self._last = d_hat.copy()
-        return np.minimum(self._gain @ err, self._cap)
+    def __call__(self, d_hat: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The profile m_0..m_N for this step's estimate, written into `out` when given."""
+        if self._fresh:  # no previous estimate: no increment, so a zero margin
+            self._last[:] = d_hat
+            self._fresh = False
+        step = self._step
+        np.subtract(d_hat, self._last, out=step)
+        np.abs(step, out=step)
+        self._last[:] = d_hat
+        m = np.dot(self._gain, step, out=out)
+        return np.minimum(m, self._cap, out=m)
 
 
 def fixed_margin(rows: CbfRows, d_max: np.ndarray) -> np.ndarray:
@@ -127,7 +141,8 @@ def one_step_bounds(
     """Input interval from psi_2(0) >= 0 for a filter that holds u over two samples.
 
     This is (28)-(31) generalized: with u(t+1) = u(t) the u(t+1) term is kept (CB != 0 under
-    ZOH); under Euler CB = 0 and the bound is exactly beta_CBF of (30). Returns (lo, hi).
+    ZOH); under Euler CB = 0 and the bound is exactly beta_CBF of (30). Under ZOH u(t) also
+    enters h(t+1), so psi_1(0) >= 0 is imposed too (as the horizon rows do). Returns (lo, hi).
     """
     c1 = 2 - g1 - g2
     c0 = (1 - g1) * (1 - g2)
@@ -140,4 +155,8 @@ def one_step_bounds(
     g = g1 * g2
     hi = (g * y_max - free) / a
     lo = (g * y_min - free) / a
+    cb = float(C @ B)
+    if cb > 1e-12:  # psi_1(0) = h(1) - (1 - g1) h(0) >= 0, h(1) = h_free(1) - CB u
+        hi = min(hi, (g1 * y_max - y1 + (1 - g1) * y0) / cb)
+        lo = max(lo, (g1 * y_min - y1 + (1 - g1) * y0) / cb)
     return lo, hi

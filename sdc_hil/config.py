@@ -53,7 +53,7 @@ def build(cls: type[T], data: Any, source: str, key: str = "") -> T:
     unknown = [k for k in data if k not in fields]
     if unknown:
         raise ConfigError(
-            source, _join(key, str(unknown[0])),
+            source, _join(key, repr(unknown[0]) if not _plain(unknown[0]) else str(unknown[0])),
             f"unknown key (allowed: {', '.join(sorted(fields))})",
         )
     values: dict[str, Any] = {}
@@ -67,9 +67,12 @@ def build(cls: type[T], data: Any, source: str, key: str = "") -> T:
         return cls(**values)
     except ValueError as exc:
         # Validators start their message with the field name where one field is at fault.
-        first = str(exc).split(" ", 1)[0].rstrip(":")
+        message = str(exc)
+        first = message.split(" ", 1)[0].rstrip(":")
         where = _join(key, first) if first in fields else key or "(top)"
-        raise ConfigError(source, where, str(exc)) from None
+        if message.startswith(f"{first}: "):
+            message = message[len(first) + 2 :]
+        raise ConfigError(source, where, message) from None
 
 
 def _convert(tp: Any, value: Any, source: str, key: str) -> Any:
@@ -113,18 +116,26 @@ def _convert(tp: Any, value: Any, source: str, key: str) -> Any:
             # PyYAML (YAML 1.1) reads 1e-3 without a dot as a string; accept it as a number.
             try:
                 value = float(value)
-            except ValueError:
+            except (ValueError, OverflowError):
                 raise ConfigError(source, key, f"expected a number, got {_kind(value)}") from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(source, key, f"expected a number, got {_kind(value)}")
-        if value != value or value in (float("inf"), float("-inf")):
+        try:
+            number = float(value)
+        except OverflowError:
+            raise ConfigError(source, key, "number too large") from None
+        if number != number or number in (float("inf"), float("-inf")):
             raise ConfigError(source, key, "expected a finite number")
-        return float(value)
+        return number
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(source, key, f"expected a string, got {_kind(value)}")
         return value
     raise TypeError(f"config field {key} has an unsupported type {tp!r}")  # a bug, not input
+
+
+def _plain(name: object) -> bool:
+    return isinstance(name, str) and name.isprintable() and name.strip() == name and name != ""
 
 
 def _join(key: str, name: str) -> str:

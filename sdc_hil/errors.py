@@ -22,3 +22,7 @@ class FrameError(SdcError, ValueError):
 
 class FeedbackTimeout(SdcError, TimeoutError):
     """No valid feedback arrived within the allowed number of cycles."""
+
+
+class BusError(SdcError, ConnectionError):
+    """The CAN bus could not be opened or used."""

@@ -77,7 +77,8 @@ def test_one_step_bounds_are_beta_cbf_under_euler(N: float, gammas: tuple[float,
 
 
 def test_one_step_bound_makes_psi2_zero_on_the_boundary() -> None:
-    """Under ZOH (CB != 0) with u(t+1) = u(t): u = hi puts psi2(0) of the upper barrier at 0."""
+    """Under ZOH (CB != 0) with u(t+1) = u(t): at u = hi (lo) the tighter of psi1(0) and psi2(0)
+    of the upper (lower) barrier is 0 and the other is not negative."""
     m = model(Discretization.ZOH)
     g1, g2 = 0.4, 0.6
     rng = np.random.default_rng(3)
@@ -88,8 +89,10 @@ def test_one_step_bound_makes_psi2_zero_on_the_boundary() -> None:
             x1 = m.A @ x + m.B * u
             x2 = m.A @ x1 + m.B * u
             h = [h_of_y(float(m.C @ z)) for z in (x, x1, x2)]
+            psi1 = h[1] - (1 - g1) * h[0]
             psi2 = h[2] - (2 - g1 - g2) * h[1] + (1 - g1) * (1 - g2) * h[0]
-            assert abs(psi2) < 1e-12
+            assert abs(min(psi1, psi2)) < 1e-12
+            assert min(psi1, psi2) > -1e-12
 
 
 def test_filter_clips_the_lqr_torque_into_the_cbf_interval() -> None:
@@ -170,10 +173,5 @@ def test_lqr_cbf_keeps_the_nominal_euler_model_inside_the_limits() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "lqr.py/cbf.one_step_bounds under ZOH: CB != 0, so u(t) enters h(t+1), but the filter only "
-    "imposes psi2(0) >= 0 computed with u(t+1) = u(t) and never psi1(0) >= 0. Riding the bound, "
-    "psi1 turns negative and y exceeds the limit by 0.3-1.3 mrad on the exact nominal model with "
-    "no disturbance and no relaxed step (MpcController adds the psi1(0) row for this case)."))
 def test_lqr_cbf_keeps_the_nominal_zoh_model_inside_the_limits() -> None:
     assert worst_violation(Discretization.ZOH) <= 1e-6

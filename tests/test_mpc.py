@@ -8,13 +8,13 @@ so any violation is the controller's, not the plant's.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
 import quadprog
 from numpy.testing import assert_allclose
 
+from sdc_hil.controller import Controller
 from sdc_hil.controllers import make_controller
 from sdc_hil.experiments.runner import run
 from sdc_hil.experiments.scenario import (
@@ -347,7 +347,7 @@ def safe_initial_states(m: DiscreteModel, lim: Limits, g1: float, count: int,
     return out
 
 
-def nominal_closed_loop(c, m: DiscreteModel, x0: np.ndarray, reference: float,
+def nominal_closed_loop(c: Controller, m: DiscreteModel, x0: np.ndarray, reference: float,
                         steps: int) -> np.ndarray:
     """Outputs y(1..steps) of the exact nominal model in closed loop (torque saturated)."""
     c.reset()
@@ -556,5 +556,5 @@ def test_gear_ratio_respects_the_limit_in_joint_units(method: Discretization) ->
     # The limit is on theta / N_m, not on theta: it does reach 0.5 rad at the joint.
     assert joint.max() > 0.49 and joint.min() < -0.49
     # Without the CBF the same run overshoots, so the bound above is the CBF's doing.
-    free = run(replace(s, controllers=("mpc",)), "mpc", seed=0)
+    free = run(s, "mpc", seed=0)
     assert (free.x[:, 0] / 6.0).max() > 0.52

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import typing
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sdc_hil.config import build
+from sdc_hil.controllers import FACTORIES
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.experiments.runner import controller_of, encoders_of, plant_of
 from sdc_hil.experiments.scenario import Scenario, load_scenario
@@ -186,11 +188,6 @@ def test_shipped_scenario_loads_and_builds(path: Path) -> None:
         pytest.param("seed: -5", id="seed-negative"),
     ],
 )
-@pytest.mark.xfail(strict=True, raises=ValueError, reason=(
-    "scenario.py: PlantSpec.__post_init__ checks only J_m, I_m, K_m, N_m and Scenario does not "
-    "check seed >= 0, so these load and fail later in runner.plant_of / encoders_of "
-    "(firmware_sim PlantParams, numpy default_rng) with a plain ValueError, not a ConfigError "
-    "naming file and key."))
 def test_values_the_runner_rejects_are_rejected_at_load(tmp_path: Path, body: str) -> None:
     path = write(tmp_path, f"name: t\n{body}\n")
     try:
@@ -202,57 +199,79 @@ def test_values_the_runner_rejects_are_rejected_at_load(tmp_path: Path, body: st
     raise AssertionError("accepted, and the runner accepted it too")
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
-    "config.py _convert: for a float field an int is passed to float(value), which raises "
-    "OverflowError for integers beyond ~1.8e308 (YAML reads `duration: 999...9` as an int)."))
 def test_huge_integer_for_a_number_is_a_config_error(tmp_path: Path) -> None:
     path = write(tmp_path, "name: t\nduration: " + "9" * 400 + "\n")
     err = config_error(path)
     assert "duration" in str(err)
 
 
+def test_unknown_key_with_a_line_break_stays_one_line(tmp_path: Path) -> None:
+    err = config_error(write(tmp_path, 'name: t\n"a\\nb": 1\n'))
+    assert len(str(err).splitlines()) == 1
+
+
 # --- hypothesis: build() never raises anything but ConfigError ---------------------------------
 
-# Integers are bounded: beyond +-1.8e308 float() overflows (the xfail just above).
+# Printable keys and text (a key with a line break has its own test above).
+printable = st.text(st.characters(blacklist_categories=("Cc", "Cs", "Zl", "Zp")), max_size=8)
+# Integers bounded to keep examples readable (huge ones have their own test above).
 scalars = (
     st.none()
     | st.booleans()
     | st.integers(min_value=-(2**62), max_value=2**62)
     | st.floats(allow_nan=True, allow_infinity=True)
-    | st.text(max_size=8)
+    | printable
     | st.sampled_from(["1e-3", "nan", "-inf", "zoh", "euler", "sdc_mpc", "hold", "link", ""])
 )
 json_like = st.recursive(
     scalars,
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner,
-                                                                max_size=4),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(printable, inner, max_size=4),
     max_leaves=12,
 )
 
 
-def schema_dicts(cls: type, depth: int = 0) -> st.SearchStrategy[dict[str, Any]]:
-    """Mappings whose keys are mostly the dataclass's own fields, so validation is reached."""
+def mostly(good: st.SearchStrategy[Any], junk: st.SearchStrategy[Any] = json_like,
+           odds: int = 12) -> st.SearchStrategy[Any]:
+    """`good`, but `junk` one time in `odds`: every present field is checked, and the first
+    bad one stops the build, so junk must be rare for the deeper validators to be reached."""
+    return st.integers(0, odds - 1).flatmap(lambda i: junk if i == 0 else good)
+
+
+def typed_values(tp: Any, depth: int) -> st.SearchStrategy[Any]:
+    """Mostly well-typed values of the field type (plausible and edge numbers), sometimes junk."""
+    if dataclasses.is_dataclass(tp):
+        return mostly(schema_dicts(tp, depth + 1)) if depth < 2 else json_like
+    if isinstance(tp, type) and issubclass(tp, Enum):
+        return mostly(st.sampled_from([m.value for m in tp]))
+    if tp in (float, int):
+        plausible = st.sampled_from([1, 2, 10, 1e-3, 0.05, 0.5, 3.0, 38.5, 0, -1, 1e-320])
+        return mostly(plausible | st.floats(-1e3, 1e3) | st.integers(-10, 10))
+    if typing.get_origin(tp) is tuple:
+        return mostly(st.lists(typed_values(typing.get_args(tp)[0], depth), max_size=5))
+    if tp is str:
+        return mostly(st.sampled_from(list(FACTORIES)) | printable)
+    return json_like
+
+
+def schema_dicts(cls: Any, depth: int = 0) -> st.SearchStrategy[dict[str, Any]]:
+    """Mappings keyed by the dataclass's own fields (so validation is reached), or junk keys."""
     hints = typing.get_type_hints(cls)
-    values: dict[str, st.SearchStrategy[Any]] = {}
-    for f in dataclasses.fields(cls):
-        tp = hints[f.name]
-        if dataclasses.is_dataclass(tp) and depth < 2:
-            values[f.name] = schema_dicts(tp, depth + 1) | json_like
-        elif tp in (float, int):
-            values[f.name] = (st.floats(-1e3, 1e3) | st.integers(-10, 10) | json_like)
-        else:
-            values[f.name] = json_like
-    return st.fixed_dictionaries(
-        {}, optional={**values, "bogus": json_like}
-    )
+    fields = dataclasses.fields(cls)
+    required = {f.name: typed_values(hints[f.name], depth) for f in fields
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    optional = {f.name: typed_values(hints[f.name], depth) for f in fields
+                if f.name not in required}
+    well_keyed = st.fixed_dictionaries(required, optional=optional)
+    with_junk = st.tuples(well_keyed, printable, json_like).map(lambda t: {**t[0], t[1]: t[2]})
+    return mostly(well_keyed, with_junk)
 
 
-@settings(max_examples=300, deadline=None)
-@given(data=schema_dicts(Scenario) | json_like)
+@settings(max_examples=400, deadline=None)
+@given(data=mostly(schema_dicts(Scenario)))
 def test_build_raises_only_config_error(data: Any) -> None:
     try:
         s = build(Scenario, data, "h.yaml")
     except ConfigError as err:
-        assert "\n" not in str(err) and str(err).startswith("h.yaml")
+        assert len(str(err).splitlines()) == 1 and str(err).startswith("h.yaml")
         return
     assert isinstance(s, Scenario)

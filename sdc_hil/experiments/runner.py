@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.plant import EncoderParams, Encoders, Plant, PlantParams
+from firmware_sim.plant import EncoderParams, Encoders, Plant
 
 from ..controller import Controller
 from ..controllers import make_controller
@@ -38,14 +38,7 @@ class Trace:
 
 
 def plant_of(s: Scenario) -> Plant:
-    p = s.plant
-    params = PlantParams(
-        J_m=p.J_m, I_m=p.I_m, K_m=p.K_m, N_m=p.N_m,
-        coulomb_motor=p.coulomb_motor, viscous_motor=p.viscous_motor,
-        coulomb_link=p.coulomb_link, viscous_link=p.viscous_link,
-        friction_smoothing=p.friction_smoothing, substeps=p.substeps,
-    )
-    return Plant(params, s.ts, x0=p.initial_state)
+    return Plant(s.plant.params(), s.ts, x0=s.plant.initial_state)
 
 
 def encoders_of(s: Scenario, seed: int) -> Encoders:

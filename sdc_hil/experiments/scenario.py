@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from firmware_sim.plant import PlantParams
+
 from ..config import build, load_yaml
 from ..controllers import FACTORIES
 from ..model import Discretization, JointParams
@@ -41,6 +43,15 @@ class PlantSpec:
         for name in ("J_m", "I_m", "K_m", "N_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        self.params()  # the plant's own checks (friction, substeps), reported with the file
+
+    def params(self) -> PlantParams:
+        return PlantParams(
+            J_m=self.J_m, I_m=self.I_m, K_m=self.K_m, N_m=self.N_m,
+            coulomb_motor=self.coulomb_motor, viscous_motor=self.viscous_motor,
+            coulomb_link=self.coulomb_link, viscous_link=self.viscous_link,
+            friction_smoothing=self.friction_smoothing, substeps=self.substeps,
+        )
 
 
 @dataclass(frozen=True)
@@ -197,6 +208,8 @@ class Scenario:
             raise ValueError(f"duration must exceed ts, got {self.duration}")
         if self.trials < 1:
             raise ValueError(f"trials must be at least 1, got {self.trials}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be non-negative, got {self.seed}")
         for name in self.controllers:
             if name not in FACTORIES:
                 raise ValueError(

@@ -1,0 +1,95 @@
+"""Loop-time accounting against the sampling budget, per cycle, cyclictest style.
+
+Four figures per cycle, in microseconds: wake-up lateness (wake - deadline), feedback latency
+(SYNC sent -> feedback complete), compute (the controller step), cycle total (deadline -> the
+torque command sent). Summaries give min / mean / p50 / p99 / p99.9 / max, a histogram with
+1 us buckets up to `histogram_us` plus an overflow count (as cyclictest prints), and deadline
+misses: cycles whose total exceeded the period, plus periods skipped by an overrun.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+SERIES = ("wake_lateness", "feedback_latency", "compute", "cycle_total")
+
+
+@dataclass
+class JitterLog:
+    """Preallocated per-cycle figures (no allocation on the control path)."""
+
+    capacity: int
+    period_us: float
+    histogram_us: int = 1000
+
+    def __post_init__(self) -> None:
+        self.data = {name: np.full(self.capacity, np.nan) for name in SERIES}
+        self.n = 0
+        self.skipped_periods = 0  # timer expirations beyond one per wait: cycles not run
+        self.feedback_misses = 0
+
+    def record(self, wake: float, feedback: float, compute: float, total: float) -> None:
+        """One cycle, microseconds (nan where a figure does not exist, e.g. no feedback)."""
+        i = self.n
+        if i >= self.capacity:  # a longer run than planned: keep the newest, ring-wise
+            i %= self.capacity
+        d = self.data
+        d["wake_lateness"][i] = wake
+        d["feedback_latency"][i] = feedback
+        d["compute"][i] = compute
+        d["cycle_total"][i] = total
+        self.n += 1
+
+    def _values(self, name: str) -> np.ndarray:
+        v = self.data[name][: min(self.n, self.capacity)]
+        return v[np.isfinite(v)]
+
+    def summary(self) -> dict[str, object]:
+        out: dict[str, object] = {
+            "cycles": self.n,
+            "period_us": self.period_us,
+            "skipped_periods": self.skipped_periods,
+            "feedback_misses": self.feedback_misses,
+        }
+        total = self._values("cycle_total")
+        late = int(np.count_nonzero(total > self.period_us))
+        out["deadline_misses"] = late + self.skipped_periods
+        cycles = max(self.n + self.skipped_periods, 1)
+        out["deadline_miss_ratio"] = (late + self.skipped_periods) / cycles
+        for name in SERIES:
+            v = self._values(name)
+            if v.size == 0:
+                out[name] = None
+                continue
+            hist, _ = np.histogram(np.clip(v, 0, None), bins=self.histogram_us,
+                                   range=(0, self.histogram_us))
+            out[name] = {
+                "min": float(v.min()), "mean": float(v.mean()),
+                "p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+                "p99.9": float(np.percentile(v, 99.9)), "max": float(v.max()),
+                "histogram_us": {str(i): int(c) for i, c in enumerate(hist) if c},
+                "overflow": int(np.count_nonzero(v >= self.histogram_us)),
+            }
+        return out
+
+
+def format_summary(s: dict[str, object]) -> str:
+    """A few lines for the log and the terminal."""
+    lines = [
+        f"cycles {s['cycles']}, period {s['period_us']:.0f} us, deadline misses "
+        f"{s['deadline_misses']} ({100 * float(s['deadline_miss_ratio']):.3f} %), skipped "  # type: ignore[arg-type]
+        f"periods {s['skipped_periods']}, feedback misses {s['feedback_misses']}"
+    ]
+    lines.append(f"{'us':<18}{'min':>9}{'mean':>9}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>9}"
+                 f"{'>hist':>7}")
+    for name in SERIES:
+        v = s[name]
+        if not isinstance(v, dict):
+            lines.append(f"{name:<18}{'-':>9}")
+            continue
+        lines.append(f"{name:<18}" + "".join(f"{v[k]:>9.1f}" for k in
+                                             ("min", "mean", "p50", "p99", "p99.9", "max"))
+                     + f"{v['overflow']:>7}")
+    return "\n".join(lines)

@@ -1,0 +1,127 @@
+"""The controller's end of the bus: send SYNC and torque commands, collect one cycle's feedback.
+
+Receiving goes through python-can's own machinery, `can.Notifier(bus, [reader], loop=...)`
+with an `AsyncBufferedReader` (add_reader() on socketcan, a thread on `virtual`). Every frame
+is validated by the codec; a rejected frame is counted by reason and never reaches the
+controller.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+
+from .errors import BusError, FrameError
+from .protocol import (
+    ControlWord,
+    Emergency,
+    FeedbackPos,
+    FeedbackVel,
+    FrameIds,
+    Heartbeat,
+    Reject,
+    RejectCounters,
+    RejectedFrameError,
+    StatusBits,
+    decode_message,
+    encode_sync,
+    encode_torque_command,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Feedback:
+    """One cycle's measurement: [theta, theta_dot, q, q_dot] and the drive's status."""
+
+    x: np.ndarray
+    status: StatusBits
+    fault_code: int
+    received_ns: int
+
+
+def open_bus(interface: str, channel: str, **kwargs: Any) -> can.BusABC:
+    """can.Bus from configuration; a bus that will not open is a clear error, not a traceback."""
+    try:
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise BusError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
+
+
+class ControllerLink:
+    def __init__(self, bus: can.BusABC, ids: FrameIds, loop: asyncio.AbstractEventLoop) -> None:
+        self.bus = bus
+        self.ids = ids
+        self.reader = can.AsyncBufferedReader()
+        self.notifier = can.Notifier(bus, [self.reader], loop=loop)
+        self.rejects = RejectCounters()
+        self.emergencies: list[Emergency] = []
+        self.last_heartbeat: Heartbeat | None = None
+        self.send_errors = 0
+
+    def _send(self, arbitration_id: int, data: bytes) -> bool:
+        try:
+            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data,
+                                      is_extended_id=False), timeout=0)
+            return True
+        except can.CanError as exc:  # a full tx queue or a bus-off: count it, the loop goes on
+            self.send_errors += 1
+            log.debug("send %#x failed: %s", arbitration_id, exc)
+            return False
+
+    def send_sync(self, counter: int) -> bool:
+        return self._send(self.ids.sync, encode_sync(counter))
+
+    def send_torque(self, torque: float, control: ControlWord, counter: int) -> bool:
+        return self._send(self.ids.torque_cmd,
+                          encode_torque_command(torque, control, counter, clip=True))
+
+    async def feedback(self, counter: int, timeout_s: float) -> Feedback | None:
+        """The FEEDBACK_POS + FEEDBACK_VEL pair answering SYNC `counter`; None at the deadline."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        pos: FeedbackPos | None = None
+        while True:
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                return None
+            try:
+                msg = await asyncio.wait_for(self.reader.get_message(), remaining)
+            except TimeoutError:
+                return None
+            try:
+                frame = decode_message(msg, self.ids)
+            except FrameError as exc:
+                self.rejects.record(exc)
+                continue
+            if isinstance(frame, FeedbackPos):
+                pos = frame
+            elif isinstance(frame, FeedbackVel):
+                if frame.sync_counter != counter:
+                    self.rejects.record(RejectedFrameError(
+                        Reject.SEQUENCE, f"feedback for SYNC {frame.sync_counter}, want {counter}"))
+                    continue
+                if pos is None:  # its position frame was lost: an incomplete sample
+                    self.rejects.record(RejectedFrameError(
+                        Reject.SEQUENCE, f"velocity without position for SYNC {counter}"))
+                    return None
+                x = np.array([pos.motor_position, frame.motor_velocity,
+                              pos.link_position, frame.link_velocity])
+                return Feedback(x, frame.status, int(frame.fault_code), time.monotonic_ns())
+            elif isinstance(frame, Emergency):
+                self.emergencies.append(frame)
+                log.warning("drive emergency: %s (code %#06x)", frame.fault_code.name,
+                            frame.error_code)
+            elif isinstance(frame, Heartbeat):
+                self.last_heartbeat = frame
+            # SYNC, commands and load frames of other senders are not for us: ignored.
+
+    def close(self) -> None:
+        self.notifier.stop()

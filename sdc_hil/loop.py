@@ -1,0 +1,207 @@
+"""The fixed-rate control loop: SYNC -> this cycle's feedback -> controller step -> torque.
+
+Paced by a timerfd with absolute deadlines (timer.py); an overrun skips the lost periods
+instead of queueing them, and they are counted. Feedback is awaited until a deadline inside the
+period. A cycle without valid feedback steps the controller on its own one-step prediction
+(so the observer stays consistent) and keeps commanding the drive; K such cycles in a row,
+a drive fault, or an error in the step put the loop into safe stop: zero torque, drive
+disabled, the cause reported. The loop itself never dies of a bad step or frame.
+
+Unpaced ("lockstep") the loop runs the next cycle as soon as the last one is done, for a drive
+emulator that advances its plant by exactly one period per SYNC: deterministic, for CI.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .controller import Controller
+from .jitter import JitterLog, format_summary
+from .link import ControllerLink, Feedback
+from .protocol import COUNTER_FIRST, ControlWord, StatusBits, next_counter
+from .timer import PeriodicTimer
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    period_s: float = 1e-3
+    paced: bool = True  # False: lockstep, next cycle as soon as the previous one is done
+    feedback_budget: float = 0.6  # wait for feedback until this fraction of the period
+    watchdog_cycles: int = 10  # K: cycles without valid feedback before the safe stop
+    lockstep_timeout_s: float = 1.0  # unpaced: how long one feedback may take
+    summary_every_s: float = 5.0  # periodic jitter summary in the log (0: only at the end)
+
+    def __post_init__(self) -> None:
+        if not self.period_s > 0:
+            raise ValueError(f"period_s must be positive, got {self.period_s}")
+        if not 0 < self.feedback_budget < 1:
+            raise ValueError(f"feedback_budget must lie in (0, 1), got {self.feedback_budget}")
+        if self.watchdog_cycles < 1:
+            raise ValueError(f"watchdog_cycles must be at least 1, got {self.watchdog_cycles}")
+
+
+@dataclass
+class LoopRecord:
+    """Per-cycle record for metrics and plots (preallocated)."""
+
+    t: np.ndarray
+    x: np.ndarray  # the measurement the controller used (predicted on a miss)
+    u: np.ndarray
+    reference: np.ndarray
+    valid: np.ndarray  # feedback arrived in time
+
+    @classmethod
+    def empty(cls, n: int) -> LoopRecord:
+        return cls(np.full(n, np.nan), np.full((n, 4), np.nan), np.zeros(n), np.full(n, np.nan),
+                   np.zeros(n, dtype=bool))
+
+
+@dataclass
+class LoopResult:
+    cycles: int
+    fault: str | None
+    fault_cycle: int | None
+    jitter: dict[str, object]
+    rejects: dict[str, int]
+    emergencies: int
+    record: LoopRecord = field(repr=False)
+
+
+class ControlLoop:
+    def __init__(
+        self,
+        link: ControllerLink,
+        controller: Controller,
+        reference: Callable[[float], float],
+        settings: LoopSettings,
+        cycles: int,
+    ) -> None:
+        self.link, self.controller, self.reference = link, controller, reference
+        self.settings = settings
+        self.cycles = cycles
+        period_us = settings.period_s * 1e6
+        self.jitter = JitterLog(capacity=cycles, period_us=period_us,
+                                histogram_us=max(1000, int(2 * period_us)))
+        self.record = LoopRecord.empty(cycles)
+        self.fault: str | None = None
+        self.fault_cycle: int | None = None
+        self._misses_in_row = 0
+        self._x_last: np.ndarray | None = None
+        self._u_last = 0.0
+
+    # -- the cycle --------------------------------------------------------------------------
+    async def run(self, stop: asyncio.Event | None = None) -> LoopResult:
+        s = self.settings
+        period_ns = int(round(s.period_s * 1e9))
+        timer = PeriodicTimer(period_ns) if s.paced else None
+        counter = COUNTER_FIRST
+        expirations = 0  # timer expirations consumed: the index of the present period + 1
+        next_summary = time.monotonic() + s.summary_every_s if s.summary_every_s > 0 else math.inf
+        i = 0
+        try:
+            if timer is not None:
+                timer.start()
+            while i < self.cycles and not (stop is not None and stop.is_set()):
+                if timer is not None:
+                    n = await timer.wait()
+                    self.jitter.skipped_periods += n - 1
+                    expirations += n
+                    deadline = timer.deadline(expirations - 1)
+                    wake = time.monotonic_ns()
+                    feedback_deadline = deadline + int(s.feedback_budget * period_ns)
+                else:
+                    expirations += 1
+                    wake = deadline = time.monotonic_ns()
+                    feedback_deadline = wake + int(s.lockstep_timeout_s * 1e9)
+                t = (expirations - 1) * s.period_s
+                await self._cycle(i, t, counter, deadline, wake, feedback_deadline)
+                counter = next_counter(counter)
+                i += 1
+                if time.monotonic() >= next_summary:
+                    log.info("loop timing:\n%s", format_summary(self.jitter.summary()))
+                    next_summary += s.summary_every_s
+        finally:
+            if timer is not None:
+                timer.close()
+            self._disable(counter)
+        summary = self.jitter.summary()
+        log.info("loop timing at exit:\n%s", format_summary(summary))
+        return LoopResult(i, self.fault, self.fault_cycle, summary,
+                          {r.value: n for r, n in self.link.rejects.items()},
+                          len(self.link.emergencies), self.record)
+
+    async def _cycle(self, i: int, t: float, counter: int, deadline: int, wake: int,
+                     feedback_deadline: int) -> None:
+        link = self.link
+        link.send_sync(counter)
+        sent = time.monotonic_ns()
+        timeout = max(feedback_deadline - sent, 0) / 1e9
+        fb = await link.feedback(counter, timeout)
+        latency = (fb.received_ns - sent) / 1e3 if fb is not None else math.nan
+        ref = float(self.reference(t))
+        rec = self.record
+        rec.t[i], rec.reference[i], rec.valid[i] = t, ref, fb is not None
+
+        x = self._measurement(i, fb) if self.fault is None else None
+        if x is None:  # safe stop: keep the drive disabled every cycle
+            link.send_torque(0.0, ControlWord.DISABLE, counter)
+            rec.u[i] = 0.0
+            self.jitter.record((wake - deadline) / 1e3, latency, math.nan,
+                               (time.monotonic_ns() - deadline) / 1e3)
+            return
+        c0 = time.monotonic_ns()
+        try:
+            u = self.controller.step(x, ref)
+        except Exception as exc:  # noqa: BLE001 - a bug in a step must stop the joint, not the loop
+            log.exception("controller step failed")
+            self._safe_stop(i, f"controller error: {exc}")
+            link.send_torque(0.0, ControlWord.DISABLE, counter)
+            return
+        c1 = time.monotonic_ns()
+        link.send_torque(u, ControlWord.ENABLE, counter)
+        done = time.monotonic_ns()
+        rec.x[i], rec.u[i] = x, u
+        self._x_last, self._u_last = x, u
+        self.jitter.record((wake - deadline) / 1e3, latency, (c1 - c0) / 1e3,
+                           (done - deadline) / 1e3)
+
+    def _measurement(self, i: int, fb: Feedback | None) -> np.ndarray | None:
+        """The measured state, the model's prediction on a miss, or None: safe stop now."""
+        if fb is not None:
+            if fb.status & StatusBits.FAULT:
+                self._safe_stop(i, f"drive fault (code {fb.fault_code})")
+                return None
+            self._misses_in_row = 0
+            return fb.x
+        self.jitter.feedback_misses += 1
+        self._misses_in_row += 1
+        if self._misses_in_row >= self.settings.watchdog_cycles:
+            self._safe_stop(i, f"no valid feedback for {self._misses_in_row} cycles")
+            return None
+        return self._predict()
+
+    def _predict(self) -> np.ndarray:
+        x = self._x_last if self._x_last is not None else np.zeros(4)
+        m = getattr(self.controller, "model", None)
+        if m is None:
+            return x
+        d_hat = self.controller.info.d_hat
+        return m.A @ x + m.B * self._u_last + m.Bd @ d_hat
+
+    def _safe_stop(self, i: int, cause: str) -> None:
+        if self.fault is None:
+            self.fault, self.fault_cycle = cause, i
+            log.error("safe stop at cycle %d: %s", i, cause)
+
+    def _disable(self, counter: int) -> None:
+        """Leave the drive disabled with zero torque whatever ended the loop."""
+        self.link.send_torque(0.0, ControlWord.DISABLE, counter)
