@@ -60,7 +60,9 @@ class ControllerLink:
         self.bus = bus
         self.ids = ids
         self.reader = can.AsyncBufferedReader()
-        self.notifier = can.Notifier(bus, [self.reader], loop=loop)
+        # A short receive timeout: stop() joins the receive thread of thread-based buses
+        # (virtual) and blocks the event loop for up to that long.
+        self.notifier = can.Notifier(bus, [self.reader], timeout=0.05, loop=loop)
         self.rejects = RejectCounters()
         self.emergencies: list[Emergency] = []
         self.last_heartbeat: Heartbeat | None = None

@@ -7,6 +7,9 @@ period. A cycle without valid feedback steps the controller on its own one-step 
 a drive fault, or an error in the step put the loop into safe stop: zero torque, drive
 disabled, the cause reported. The loop itself never dies of a bad step or frame.
 
+Before the first cycle the loop sends SYNCs until the drive answers one (the drive stays
+disabled meanwhile); no answer within startup_timeout_s is a fault before anything moved.
+
 Unpaced ("lockstep") the loop runs the next cycle as soon as the last one is done, for a drive
 emulator that advances its plant by exactly one period per SYNC: deterministic, for CI.
 """
@@ -39,6 +42,7 @@ class LoopSettings:
     watchdog_cycles: int = 10  # K: cycles without valid feedback before the safe stop
     lockstep_timeout_s: float = 1.0  # unpaced: how long one feedback may take
     summary_every_s: float = 5.0  # periodic jitter summary in the log (0: only at the end)
+    startup_timeout_s: float = 5.0  # the drive must answer a SYNC within this before we start
 
     def __post_init__(self) -> None:
         if not self.period_s > 0:
@@ -58,11 +62,12 @@ class LoopRecord:
     u: np.ndarray
     reference: np.ndarray
     valid: np.ndarray  # feedback arrived in time
+    compute_us: np.ndarray  # the controller step
 
     @classmethod
     def empty(cls, n: int) -> LoopRecord:
         return cls(np.full(n, np.nan), np.full((n, 4), np.nan), np.zeros(n), np.full(n, np.nan),
-                   np.zeros(n, dtype=bool))
+                   np.zeros(n, dtype=bool), np.full(n, np.nan))
 
 
 @dataclass
@@ -95,6 +100,7 @@ class ControlLoop:
         self.fault: str | None = None
         self.fault_cycle: int | None = None
         self._misses_in_row = 0
+        self._pending: Feedback | None = None  # a sample already in hand for the next cycle
         self._x_last: np.ndarray | None = None
         self._u_last = 0.0
 
@@ -108,9 +114,16 @@ class ControlLoop:
         next_summary = time.monotonic() + s.summary_every_s if s.summary_every_s > 0 else math.inf
         i = 0
         try:
-            if timer is not None:
+            counter, first = await self._await_drive(counter)
+            answered = first is not None
+            if timer is None:
+                # Lockstep: the answer to the probe is cycle 0's sample (the emulator advances
+                # its plant on every SYNC after the first, so a fresh SYNC would skip a step).
+                self._pending = first
+            else:
+                counter = next_counter(counter)
                 timer.start()
-            while i < self.cycles and not (stop is not None and stop.is_set()):
+            while answered and i < self.cycles and not (stop is not None and stop.is_set()):
                 if timer is not None:
                     n = await timer.wait()
                     self.jitter.skipped_periods += n - 1
@@ -139,14 +152,37 @@ class ControlLoop:
                           {r.value: n for r, n in self.link.rejects.items()},
                           len(self.link.emergencies), self.record)
 
+    async def _await_drive(self, counter: int) -> tuple[int, Feedback | None]:
+        """SYNC until the drive answers (the emulator warms up, a rig drive boots).
+
+        Returns the counter of the answered SYNC and its feedback, or None after the timeout.
+        """
+        s = self.settings
+        deadline = time.monotonic() + s.startup_timeout_s
+        wait = max(s.period_s, 0.01)
+        while time.monotonic() < deadline:
+            self.link.send_sync(counter)
+            fb = await self.link.feedback(counter, wait)
+            if fb is not None:
+                self.link.rejects.clear()  # stale answers to the probes are not link faults
+                return counter, fb
+            counter = next_counter(counter)
+        self._safe_stop(0, f"no feedback from the drive within {s.startup_timeout_s:g} s of "
+                           "starting: is the drive (or firmware_sim) running on this bus?")
+        return counter, None
+
     async def _cycle(self, i: int, t: float, counter: int, deadline: int, wake: int,
                      feedback_deadline: int) -> None:
         link = self.link
-        link.send_sync(counter)
-        sent = time.monotonic_ns()
-        timeout = max(feedback_deadline - sent, 0) / 1e9
-        fb = await link.feedback(counter, timeout)
-        latency = (fb.received_ns - sent) / 1e3 if fb is not None else math.nan
+        if self._pending is not None:
+            fb, self._pending = self._pending, None
+            latency = math.nan
+        else:
+            link.send_sync(counter)
+            sent = time.monotonic_ns()
+            timeout = max(feedback_deadline - sent, 0) / 1e9
+            fb = await link.feedback(counter, timeout)
+            latency = (fb.received_ns - sent) / 1e3 if fb is not None else math.nan
         ref = float(self.reference(t))
         rec = self.record
         rec.t[i], rec.reference[i], rec.valid[i] = t, ref, fb is not None
@@ -169,7 +205,7 @@ class ControlLoop:
         c1 = time.monotonic_ns()
         link.send_torque(u, ControlWord.ENABLE, counter)
         done = time.monotonic_ns()
-        rec.x[i], rec.u[i] = x, u
+        rec.x[i], rec.u[i], rec.compute_us[i] = x, u, (c1 - c0) / 1e3
         self._x_last, self._u_last = x, u
         self.jitter.record((wake - deadline) / 1e3, latency, (c1 - c0) / 1e3,
                            (done - deadline) / 1e3)

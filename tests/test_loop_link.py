@@ -114,16 +114,18 @@ async def run_loop(controller: Controller, responder_kwargs: dict, cycles: int,
 
 
 def test_timer_counts_expirations_after_an_overrun() -> None:
-    async def main() -> tuple[int, int]:
+    async def main() -> tuple[int, int, int]:
         with PeriodicTimer(1_000_000) as timer:
-            timer.start()
+            start = timer.start()
             first = await timer.wait()
             time.sleep(0.0105)  # block the event loop for ten periods
-            return first, await timer.wait()
+            after = await timer.wait()
+            passed = (time.monotonic_ns() - start) // timer.period_ns + 1  # deadlines so far
+            return first, after, passed
 
-    first, after = asyncio.run(main())
-    assert first == 1
-    assert 9 <= after <= 12
+    first, after, passed = asyncio.run(main())
+    assert after >= 10  # every period slept through is counted, none is queued
+    assert passed - 1 <= first + after <= passed  # the count is the clock's, not a guess
 
 
 def test_lockstep_loop_runs_every_cycle_and_disables_at_the_end() -> None:

@@ -1,0 +1,38 @@
+# The emulated rig (python -m firmware_sim --rig config/rig.yaml). Every key is optional;
+# the values below are the defaults of firmware_sim.rig.RigConfig except where noted.
+ts: 1.0e-3          # s, nominal sample time: one plant step per SYNC in lockstep
+seed: 1             # encoder noise; fault injection uses a stream derived from it
+node_id: 1          # CANopen node id, 1..127 (identifiers 0x180+n, 0x200+n, ...)
+
+plant:              # the true rig, firmware_sim.plant.PlantParams
+  J_m: 0.54e-3      # kg m^2
+  I_m: 1.0e-3       # kg m^2
+  K_m: 38.5         # N m/rad
+  N_m: 1.0
+  coulomb_motor: 0.01
+  viscous_motor: 1.0e-3
+  coulomb_link: 0.0
+  viscous_link: 1.0e-3
+  friction_smoothing: 1.0e-2
+  substeps: 10
+  initial_state: [0.0, 0.0, 0.0, 0.0]   # theta, theta_dot, q, q_dot
+
+encoders:           # firmware_sim.plant.EncoderParams (here: as the built-in scenarios)
+  motor_counts_per_rev: 131072
+  link_counts_per_rev: 131072
+  noise_counts: 0.5
+  velocity_filter_hz: 0.0
+  velocity_source: tracking
+  velocity_noise: 0.02
+
+load:               # load motor; a LOAD_CMD frame overrides it
+  kind: none        # none | step
+  time: 1.6         # s
+  magnitude: 0.0    # N m
+  duration: 0.0     # s, 0 = to the end
+  channel: link     # link | motor
+
+drive:
+  torque_limit: 12.0   # N m: commands beyond it are clipped, TORQUE_LIMITED set
+  watchdog_s: 0.05     # s without a valid TORQUE_CMD while enabled -> WATCHDOG_TIMEOUT fault
+  heartbeat_s: 0.1     # s between heartbeats, 0 = none

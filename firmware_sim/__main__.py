@@ -1,0 +1,140 @@
+"""``python -m firmware_sim``: run the emulated rig on a CAN bus until SIGTERM/SIGINT.
+
+Prints one line ``READY`` on stdout (flushed) once the bus is open and the notifier runs, since
+a frame sent to the rig before that is lost; everything else goes to stderr. Exit codes:
+0 after a clean stop (trace written), 2 for bad arguments or a bad rig file, 1 when the bus
+cannot be opened, fails while running, or the trace cannot be written. Operator mistakes give
+one line on stderr, never a traceback.
+
+``--interface virtual`` connects only buses inside this one process (python-can's virtual bus),
+so it is useful for a smoke run; a controller in another process needs socketcan (vcan0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import NoReturn
+
+import can
+
+from sdc_hil.errors import ConfigError
+
+from .emulator import Clock, Emulator
+from .faults import FaultInjection
+from .rig import RigConfig
+
+PROG = "firmware_sim"
+log = logging.getLogger(PROG)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        # argparse prints the usage too; the contract is one line.
+        self.exit(2, f"{PROG}: error: {message}\n")
+
+
+def _fraction(text: str) -> float:
+    value = _non_negative(text)
+    if value > 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value >= 0.0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be finite and >= 0, got {text}")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = _non_negative(text)
+    if value == 0.0:
+        raise argparse.ArgumentTypeError("must be > 0")
+    return value
+
+
+def parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=f"python -m {PROG}", description="Emulated flexible-joint rig on CAN.")
+    p.add_argument("--rig", required=True, type=Path, help="rig file (YAML), see config/rig.yaml")
+    p.add_argument("--interface", choices=("virtual", "socketcan"), default="socketcan")
+    p.add_argument("--channel", default="vcan0")
+    p.add_argument("--clock", choices=[c.value for c in Clock], default=Clock.LOCKSTEP.value)
+    p.add_argument("--drop", type=_fraction, default=0.0, help="fraction of feedback frames lost")
+    p.add_argument("--latency-ms", type=_non_negative, default=0.0, help="feedback delay, ms")
+    p.add_argument("--malformed", type=_fraction, default=0.0, help="fraction of junk cycles")
+    p.add_argument("--silent-after", type=_non_negative, default=None, metavar="S",
+                   help="send nothing at all after S seconds")  # fmt: skip
+    p.add_argument("--duration", type=_positive, default=None, metavar="S",
+                   help="stop after S seconds (default: until SIGTERM/SIGINT)")  # fmt: skip
+    p.add_argument("--trace", type=Path, default=None, metavar="OUT.npz",
+                   help="write the true-plant trace here on exit")  # fmt: skip
+    p.add_argument("--verbose", "-v", action="store_true", help="debug logging")
+    return p
+
+
+def _fail(message: str, code: int) -> int:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        rig = RigConfig.from_file(args.rig)
+    except ConfigError as exc:
+        return _fail(str(exc), 2)
+    faults = FaultInjection(
+        drop=args.drop, latency_ms=args.latency_ms, malformed=args.malformed,
+        silent_after=args.silent_after,
+    )  # fmt: skip
+    if args.trace is not None and not args.trace.parent.is_dir():
+        return _fail(f"--trace: directory {args.trace.parent} does not exist", 2)
+    logging.basicConfig(
+        stream=sys.stderr,
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format=f"{PROG}: %(levelname)s %(message)s",
+    )
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel)
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
+        return _fail(f"cannot open {args.interface} bus {args.channel!r}: {exc}", 1)
+    emulator = Emulator(rig, bus, clock=Clock(args.clock), faults=faults)
+    return asyncio.run(_serve(emulator, args.duration, args.trace))
+
+
+async def _serve(emulator: Emulator, duration: float | None, trace: Path | None) -> int:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    code = 0
+    try:
+        stats = await emulator.run(stop, duration=duration, on_ready=_ready)
+        log.info("stopped: %s", stats)
+    except (can.CanError, OSError) as exc:
+        log.error("bus failed: %s", exc)
+        code = 1
+    if trace is not None:
+        try:
+            emulator.save_trace(trace)
+        except OSError as exc:
+            return _fail(f"cannot write trace {trace}: {exc.strerror or exc}", 1)
+        log.info("trace: %d SYNCs -> %s", len(emulator.trace()), trace)
+    return code
+
+
+def _ready() -> None:
+    print("READY", flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

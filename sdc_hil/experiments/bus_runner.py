@@ -1,0 +1,175 @@
+"""A scenario's closed loop over a CAN bus: the control loop against the drive emulator.
+
+In process, over python-can's `virtual` interface (both ends in one event loop), or with the
+emulator as its own process over SocketCAN (vcan0). The true plant states come from the
+emulator's trace, one per SYNC, so the metrics are those of the no-bus runner: in lockstep the
+two agree up to the frames' quantization (tests/test_bus_runner.py states the tolerance).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+
+from firmware_sim.emulator import Clock, Emulator
+from firmware_sim.faults import FaultInjection
+from firmware_sim.trace import RigTrace
+
+from ..errors import BusError
+from ..link import ControllerLink, open_bus
+from ..loop import ControlLoop, LoopResult, LoopSettings
+from .rigs import rig_of, write_rig
+from .runner import Trace, controller_of
+from .scenario import Scenario
+
+
+@dataclass(frozen=True)
+class BusRun:
+    loop: LoopResult
+    rig: RigTrace
+    trace: Trace  # in the no-bus runner's form, for metrics and plots
+    emulator_stats: str
+
+
+def _trace(name: str, seed: int, loop: LoopResult, rig: RigTrace, failures: int,
+           slack_steps: int) -> Trace:
+    n = min(loop.cycles, len(rig))
+    rec = loop.record
+    return Trace(
+        controller=name, seed=seed, t=rec.t[:n], reference=rec.reference[:n], x=rig.x[:n],
+        u=rig.u[:n], d_hat=np.zeros((n, 2)), slack=np.zeros(n), margin=np.zeros(n),
+        step_time=np.nan_to_num(rec.compute_us[:n]) * 1e-6, solver_failures=failures,
+        slack_steps=slack_steps,
+    )
+
+
+async def _run_in_process(s: Scenario, name: str, seed: int, clock: Clock,
+                          settings: LoopSettings, faults: FaultInjection | None,
+                          cycles: int) -> BusRun:
+    channel = f"sdc-hil-{uuid.uuid4().hex}"
+    rig = rig_of(s, seed)
+    emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel), clock=clock,
+                        faults=faults)
+    ctrl = controller_of(s, name)
+    ctrl_bus = can.Bus(interface="virtual", channel=channel)
+    stop = asyncio.Event()
+    emu_task = asyncio.create_task(emulator.run(stop))
+    await emulator.ready.wait()
+    link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
+    try:
+        result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings,
+                                   cycles).run()
+        await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
+    finally:
+        link.close()
+        ctrl_bus.shutdown()
+        stop.set()
+        stats = await emu_task
+    rig_trace = emulator.trace()
+    c = ctrl.counters
+    return BusRun(result, rig_trace, _trace(name, seed, result, rig_trace, c.solver_failures,
+                                            c.slack_steps), str(stats))
+
+
+def run_on_bus(s: Scenario, name: str, seed: int, *, clock: Clock = Clock.LOCKSTEP,
+               settings: LoopSettings | None = None, faults: FaultInjection | None = None,
+               cycles: int | None = None) -> BusRun:
+    """In process over the virtual bus; lockstep unpaced, realtime paced at Ts."""
+    if settings is None:
+        settings = LoopSettings(period_s=s.ts, paced=clock is Clock.REALTIME)
+    return asyncio.run(_run_in_process(s, name, seed, Clock(clock), settings, faults,
+                                       cycles or s.steps))
+
+
+# --- the emulator as its own process over SocketCAN ------------------------------------------
+
+
+class EmulatorProcess:
+    """`python -m firmware_sim` on a SocketCAN channel; started and ended by PID."""
+
+    def __init__(self, rig_file: Path, channel: str, clock: Clock, trace: Path,
+                 extra: list[str] | None = None) -> None:
+        cmd = [sys.executable, "-u", "-m", "firmware_sim", "--rig", str(rig_file),
+               "--interface", "socketcan", "--channel", channel, "--clock", clock.value,
+               "--trace", str(trace), *(extra or [])]
+        self.trace_path = trace
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                     stderr=None, text=True)
+
+    def wait_ready(self, timeout_s: float) -> None:
+        """Block until the emulator prints READY: a frame sent before its bus is open is lost."""
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if line.strip() == "READY":
+                return
+            if not line and self.proc.poll() is not None:
+                raise BusError(f"the drive emulator exited with code {self.proc.returncode} "
+                               "before it was ready")
+        self.kill()
+        raise BusError(f"the drive emulator was not ready within {timeout_s:.0f} s")
+
+    def stop(self, timeout_s: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        return self.proc.returncode
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, clock: Clock,
+                               settings: LoopSettings, cycles: int, ready_timeout_s: float,
+                               extra: list[str] | None) -> BusRun:
+    with tempfile.TemporaryDirectory(prefix="sdc-hil-") as tmp:
+        rig_file = write_rig(rig_of(s, seed), Path(tmp) / "rig.yaml")
+        emu = EmulatorProcess(rig_file, channel, clock, Path(tmp) / "trace.npz", extra)
+        ctrl_bus = None
+        try:
+            emu.wait_ready(ready_timeout_s)
+            ctrl_bus = open_bus("socketcan", channel)
+            link = ControllerLink(ctrl_bus, rig_of(s, seed).ids, asyncio.get_running_loop())
+            ctrl = controller_of(s, name)
+            try:
+                result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)),
+                                           settings, cycles).run()
+            finally:
+                link.close()
+        finally:
+            if ctrl_bus is not None:
+                ctrl_bus.shutdown()
+            code = emu.stop()
+        if not os.path.exists(emu.trace_path):
+            raise BusError(f"the drive emulator left no trace (exit code {code})")
+        rig_trace = RigTrace.from_file(emu.trace_path)
+    c = ctrl.counters
+    return BusRun(result, rig_trace, _trace(name, seed, result, rig_trace, c.solver_failures,
+                                            c.slack_steps), f"emulator exit code {code}")
+
+
+def run_against_process(s: Scenario, name: str, seed: int, *, channel: str = "vcan0",
+                        clock: Clock = Clock.REALTIME, settings: LoopSettings | None = None,
+                        cycles: int | None = None, ready_timeout_s: float = 60.0,
+                        extra: list[str] | None = None) -> BusRun:
+    if settings is None:
+        settings = LoopSettings(period_s=s.ts, paced=clock is Clock.REALTIME)
+    return asyncio.run(_run_against_process(s, name, seed, channel, Clock(clock), settings,
+                                            cycles or s.steps, ready_timeout_s, extra))

@@ -1,0 +1,139 @@
+"""Acceptance of the CAN link, in process over python-can's virtual bus.
+
+The code on the bus is the code that was measured: lockstep bus runs reproduce the no-bus
+runner's metrics; faults (silent emulator, dead controller, dropped and malformed frames) end
+in the documented safe states. The same closed loop across processes over a kernel vcan0 is in
+tests/socketcan/.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from firmware_sim.emulator import Emulator
+from firmware_sim.faults import FaultInjection
+from sdc_hil.experiments.bus_runner import run_on_bus
+from sdc_hil.experiments.metrics import compute
+from sdc_hil.experiments.reproduce import load_named
+from sdc_hil.experiments.rigs import rig_of
+from sdc_hil.experiments.runner import controller_of, run
+from sdc_hil.link import ControllerLink
+from sdc_hil.loop import ControlLoop, LoopSettings
+from sdc_hil.protocol import FaultCode
+
+pytestmark = pytest.mark.timeout(240)
+
+# Lockstep over the bus differs from the no-bus run only by the frames' quantization (torque
+# 1 mN m, velocity 0.01 rad/s, position one count): tracking metrics agree to 2 % (measured
+# 0.2-0.5 %), peak speeds to 10 % (measured 1-4 %: a single sample), times to one sample.
+REL_TRACKING = 0.02
+REL_PEAK_SPEED = 0.10
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["table1_limit_0.50", "table2_group1"])
+def test_lockstep_bus_run_reproduces_the_no_bus_metrics(name: str) -> None:
+    s = dataclasses.replace(load_named(name, trials=None), trials=1)
+    bus = compute(s, run_on_bus(s, "sdc_mpc", s.seed).trace)
+    ref = compute(s, run(s, "sdc_mpc", s.seed))
+    for key in ("rmse", "mae", "iae", "mad"):
+        if ref[key] is not None:
+            assert bus[key] == pytest.approx(ref[key], rel=REL_TRACKING), key
+    for key in ("mvf", "msf"):
+        if ref[key] is not None:
+            assert bus[key] == pytest.approx(ref[key], rel=REL_PEAK_SPEED), key
+    if ref["settling_time"] is not None:
+        assert bus["settling_time"] == pytest.approx(ref["settling_time"], abs=2 * s.ts)
+    assert bus["max_violation"] <= 1e-3 and bus["solver_failures"] == 0
+    assert bus["steady_state_error"] == pytest.approx(ref["steady_state_error"], abs=1e-4)
+
+
+def test_silent_emulator_gives_safe_stop_within_k_plus_one_cycles() -> None:
+    # Lockstep, each feedback awaited up to 5 ms: the watchdog logic is under test, not the
+    # rate a loaded CI machine holds with both ends in one process (that is `bench --loop`).
+    s = load_named("table2_group1", trials=None)
+    k = 10
+    settings = LoopSettings(period_s=s.ts, paced=False, lockstep_timeout_s=0.005,
+                            watchdog_cycles=k)
+    b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings,
+                   faults=FaultInjection(silent_after=0.3), cycles=1500)
+    loop = b.loop
+    assert loop.fault is not None and "no valid feedback" in loop.fault
+    last_valid = int(np.nonzero(loop.record.valid)[0][-1])
+    assert loop.fault_cycle is not None
+    assert loop.fault_cycle - last_valid <= k + 1
+    assert last_valid > 50  # it ran normally before the emulator fell silent
+    assert loop.cycles == 1500  # the loop ran on in safe stop, it did not die
+    assert np.all(loop.record.u[loop.fault_cycle:] == 0.0)
+
+
+def test_dead_controller_trips_the_drive_watchdog_and_latches() -> None:
+    """The controller's task dies mid-motion; the drive zeroes the torque within its watchdog."""
+    s = load_named("table2_group1", trials=None)
+    rig = rig_of(s, s.seed)
+
+    async def main() -> tuple[Emulator, float, float]:
+        channel = f"t-{uuid.uuid4().hex}"
+        emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel))  # lockstep
+        stop = asyncio.Event()
+        emu_task = asyncio.create_task(emulator.run(stop))
+        await emulator.ready.wait()
+        ctrl_bus = can.Bus(interface="virtual", channel=channel)
+        link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
+        loop = ControlLoop(link, controller_of(s, "sdc_mpc"), lambda t: float(s.reference(t)),
+                           LoopSettings(period_s=s.ts, paced=False), cycles=100_000)
+        task = asyncio.create_task(loop.run())
+        while emulator.plant.time < 0.5:  # the reference is moving the joint by then
+            await asyncio.sleep(0.01)
+        assert loop.fault is None and emulator.drive.applied_torque != 0.0
+        task.cancel()  # like SIGKILL for the drive: no more commands, not even a DISABLE
+        link.notifier.stop()
+        ctrl_bus.shutdown()
+        died = asyncio.get_running_loop().time()
+        while emulator.drive.fault_code is FaultCode.NONE:
+            await asyncio.sleep(0.001)
+        tripped = asyncio.get_running_loop().time()
+        await asyncio.sleep(0.2)
+        stop.set()
+        await emu_task
+        return emulator, died, tripped
+
+    emulator, died, tripped = asyncio.run(main())
+    watchdog = rig.drive.watchdog_s
+    assert emulator.drive.fault_code is FaultCode.WATCHDOG_TIMEOUT  # still latched 0.2 s later
+    assert emulator.drive.applied_torque == 0.0
+    assert tripped - died <= watchdog + 0.02  # one emulator tick of margin
+
+
+@pytest.mark.slow
+def test_dropped_feedback_is_counted_and_sdc_mpc_still_holds_the_limit() -> None:
+    s = dataclasses.replace(load_named("table1_limit_0.50", trials=None), trials=1)
+    settings = LoopSettings(period_s=s.ts, paced=False, lockstep_timeout_s=0.005)
+    b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings, faults=FaultInjection(drop=0.05))
+    loop = b.loop
+    assert loop.fault is None and loop.cycles == s.steps
+    misses = loop.jitter["feedback_misses"]
+    assert isinstance(misses, int)
+    # Each of the two frames is lost with p = 0.05: a cycle misses with p ~ 0.0975.
+    assert 0.07 * s.steps < misses < 0.13 * s.steps
+    m = compute(s, b.trace)
+    assert m["max_violation"] <= 1e-3
+    assert m["rmse"] < 0.02  # still tracking (MPC without CBF: 0.021 with no drops at all)
+
+
+def test_malformed_and_unknown_frames_are_counted_and_ignored() -> None:
+    s = load_named("table2_group1", trials=None)
+    settings = LoopSettings(period_s=s.ts, paced=False)
+    b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings,
+                   faults=FaultInjection(malformed=0.2), cycles=500)
+    loop = b.loop
+    assert loop.fault is None and loop.cycles == 500
+    assert sum(loop.rejects.values()) >= 2 * 0.1 * 500  # two junk frames per junk cycle
+    assert not np.isnan(loop.record.x[: loop.cycles]).any()  # none reached the controller
+    assert loop.jitter["feedback_misses"] == 0
