@@ -56,6 +56,7 @@ class PeriodicTimer:
             raise OSError(err, f"timerfd_create: {os.strerror(err)}")
         self.fd = fd
         self.start_ns = 0
+        self._banked = 0
         self._waiter: asyncio.Future[int] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -79,13 +80,16 @@ class PeriodicTimer:
             return 0
 
     def _on_readable(self) -> None:
-        n = self._read()
-        if n and self._waiter is not None and not self._waiter.done():
+        # The reader stays registered between waits: expirations read while nobody waits are
+        # kept for the next wait, or that cycle would start a period late.
+        self._banked += self._read()
+        if self._banked and self._waiter is not None and not self._waiter.done():
+            n, self._banked = self._banked, 0
             self._waiter.set_result(n)
 
     async def wait(self) -> int:
         """Expirations since the previous wait (1 on time; more after an overrun)."""
-        n = self._read()
+        n, self._banked = self._banked + self._read(), 0
         if n:
             return n
         loop = asyncio.get_running_loop()

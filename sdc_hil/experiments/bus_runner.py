@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from dataclasses import dataclass
@@ -80,6 +81,77 @@ async def _run_in_process(s: Scenario, name: str, seed: int, clock: Clock,
     c = ctrl.counters
     return BusRun(result, rig_trace, _trace(name, seed, result, rig_trace, c.solver_failures,
                                             c.slack_steps), str(stats))
+
+
+class EmulatorThread:
+    """The emulator on its own event loop in a thread: in one process, but its work does not
+    delay the control loop's event loop (python-can's virtual bus is thread-safe)."""
+
+    def __init__(self, emulator: Emulator) -> None:
+        self.emulator = emulator
+        self._ready = threading.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self.stats: object = None
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._main, name="firmware_sim", daemon=True)
+
+    def _main(self) -> None:
+        async def serve() -> None:
+            self._loop = asyncio.get_running_loop()
+            self._stop = asyncio.Event()
+            self.stats = await self.emulator.run(self._stop, on_ready=self._ready.set)
+
+        try:
+            asyncio.run(serve())
+        except BaseException as exc:  # noqa: BLE001 - reported to the caller by stop()
+            self.error = exc
+            self._ready.set()
+
+    def start(self, timeout_s: float = 10.0) -> None:
+        self._thread.start()
+        if not self._ready.wait(timeout_s) or self.error is not None:
+            raise BusError(f"the in-process drive emulator did not start: {self.error}")
+
+    def stop(self) -> None:
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(10.0)
+
+
+def run_realtime_in_process(s: Scenario, name: str, seed: int, *, settings: LoopSettings,
+                            cycles: int, faults: FaultInjection | None = None) -> BusRun:
+    """Real time over the virtual bus, the emulator in its own thread (demo, bench --loop)."""
+    channel = f"sdc-hil-{uuid.uuid4().hex}"
+    rig = rig_of(s, seed)
+    emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel), clock=Clock.REALTIME,
+                        faults=faults)
+    thread = EmulatorThread(emulator)
+    thread.start()
+    ctrl = controller_of(s, name)
+
+    async def control() -> LoopResult:
+        ctrl_bus = can.Bus(interface="virtual", channel=channel)
+        link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
+        try:
+            result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings,
+                                       cycles).run()
+            await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
+            return result
+        finally:
+            link.close()
+            ctrl_bus.shutdown()
+
+    try:
+        result = asyncio.run(control())
+    finally:
+        thread.stop()
+    if thread.error is not None:
+        raise BusError(f"the in-process drive emulator failed: {thread.error}")
+    rig_trace = emulator.trace()
+    c = ctrl.counters
+    return BusRun(result, rig_trace, _trace(name, seed, result, rig_trace, c.solver_failures,
+                                            c.slack_steps), str(thread.stats))
 
 
 def run_on_bus(s: Scenario, name: str, seed: int, *, clock: Clock = Clock.LOCKSTEP,
