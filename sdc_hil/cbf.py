@@ -102,23 +102,20 @@ class AdaptiveMargin:
         # scale |Od_k| lam / (1 - lam), applied to |d_hat(t) - d_hat(t-1)|: one product a step.
         self._gain = rows.margin_gain * (scale * eigenvalue / (1.0 - eigenvalue))
         self._cap = cap
-        n_d = rows.margin_gain.shape[1]
-        self._last = np.zeros(n_d)
-        self._step = np.zeros(n_d)  # |d_hat(t) - d_hat(t-1)|
-        self._fresh = True
+        self._step = np.zeros(2)  # |d_hat(t) - d_hat(t-1)| of the two channels (d1, d2)
+        self._last: tuple[float, float] | None = None
 
     def reset(self) -> None:
-        self._fresh = True
+        self._last = None
 
     def __call__(self, d_hat: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The profile m_0..m_N for this step's estimate, written into `out` when given."""
-        if self._fresh:  # no previous estimate: no increment, so a zero margin
-            self._last[:] = d_hat
-            self._fresh = False
+        # The two channels as Python floats: a third of the cost of three ufuncs on (2,).
+        d1, d2 = d_hat.tolist()
+        l1, l2 = self._last if self._last is not None else (d1, d2)  # none yet: zero margin
+        self._last = (d1, d2)
         step = self._step
-        np.subtract(d_hat, self._last, out=step)
-        np.abs(step, out=step)
-        self._last[:] = d_hat
+        step[0], step[1] = abs(d1 - l1), abs(d2 - l2)
         m = np.dot(self._gain, step, out=out)
         return np.minimum(m, self._cap, out=m)
 

@@ -25,7 +25,7 @@ class StepInfo:
     h_lower: float = math.nan
     solve_time: float = 0.0
     step_time: float = 0.0
-    d_hat: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    d_hat: np.ndarray = field(default_factory=lambda: np.zeros(2))  # may be a live buffer: copy it
 
 
 @dataclass(slots=True)
@@ -47,6 +47,9 @@ class Controller:
         self.info = StepInfo()
         self.counters = Counters()
         self._last_u = 0.0
+        # step() copies each measurement here and hands this array to _compute; a subclass may
+        # replace it by a view into its own work vector to save a copy.
+        self._x = np.zeros(4)
 
     def reset(self) -> None:
         self.info = StepInfo()
@@ -59,20 +62,29 @@ class Controller:
         info = self.info
         info.fallback = False
         info.slack = 0.0
-        self.counters.steps += 1
-        x = np.asarray(measurement, dtype=float)
-        if x.shape != (4,) or not np.isfinite(x).all() or not math.isfinite(reference):
+        counters = self.counters
+        counters.steps += 1
+        x = self._x
+        try:
+            # len() rejects scalars and keeps a length-1 sequence from broadcasting; the copy
+            # rejects any other shape and anything not numeric.
+            good = len(measurement) == 4
+            if good:
+                x[...] = measurement
+        except (TypeError, ValueError):
+            good = False
+        # Per element on a list of 4 floats: a fraction of the cost of np.isfinite(x).all().
+        if good and all(map(math.isfinite, x.tolist())) and math.isfinite(reference):
+            u = self._compute(x, float(reference), info)
+            counters.solver_failures += info.fallback
+        else:
             # A bad sample must not reach the solver (PIQP keeps stale data silently).
-            self.counters.bad_measurements += 1
+            counters.bad_measurements += 1
             info.status = "bad_measurement"
             info.fallback = True
             u = self._last_u
-        else:
-            u = self._compute(x, float(reference), info)
-        if info.fallback:
-            self.counters.solver_failures += info.status != "bad_measurement"
         if info.slack > SLACK_ACTIVE:
-            self.counters.slack_steps += 1
+            counters.slack_steps += 1
         if not math.isfinite(u):
             u = 0.0
         self._last_u = u
@@ -80,4 +92,5 @@ class Controller:
         return u
 
     def _compute(self, x: np.ndarray, reference: float, info: StepInfo) -> float:
+        """The torque for a finite measurement x (the array self._x) and a finite reference."""
         raise NotImplementedError

@@ -120,14 +120,12 @@ class MpcController(Controller):
         self.model, self.settings, self.limits, self.features = model, settings, limits, features
         self.qp = build_qp(model, settings, features.cbf)
         N = settings.horizon
-        n_d = model.Bd.shape[1]
         self._n_u = N
         self._soft = self.qp.cbf is not None and features.soft
         self._nv = N + (1 if self._soft else 0)
         self.observer = DisturbanceObserver(model, settings.pole) if features.dob else None
-        self._zero_d = np.zeros(n_d)
         self._margin_fn: AdaptiveMargin | None = None
-        self._margin_fixed = np.zeros(N + 1)
+        margin_fixed = np.zeros(N + 1)
         if self.qp.cbf is not None:
             if features.margin is Margin.ADAPTIVE and self.observer is not None:
                 self._margin_fn = AdaptiveMargin(
@@ -136,23 +134,66 @@ class MpcController(Controller):
                 )
             elif features.margin is Margin.FIXED:
                 d_max = np.array([settings.robust_d1_max, settings.robust_d2_max])
-                self._margin_fixed = np.minimum(
-                    fixed_margin(self.qp.cbf, d_max), settings.margin_cap
-                )
+                margin_fixed = np.minimum(fixed_margin(self.qp.cbf, d_max), settings.margin_cap)
+        self._margin_const = float(margin_fixed[-1])  # info.margin unless adaptive
+        self._setup_vectors(margin_fixed)
         self._setup_solver()
         self.reset()
 
-    # -- QP set-up: once -------------------------------------------------------------------
+    # -- QP and per-step vectors: set up once -----------------------------------------------
+    def _setup_vectors(self, margin_fixed: np.ndarray) -> None:
+        """Lay out the work vector w and the matrix M with [c; h_u; y] = M w[:-1].
+
+        w = [m_0..m_N; 1; y_r; x0; d_hat; u]. c and h_u are affine in (x0, d_hat, y_r) and, in
+        h_u, in the adaptive margin profile m (the cap makes m itself nonlinear in d_hat, so it
+        is computed first and enters as variables). The 1 carries the constant terms: the slack
+        cost, the limits and a fixed margin. y = C x0 feeds the diagnostics. The last n + n_d + 1
+        entries [x0; d_hat; u] are what the observer advances from; u is not in M's columns.
+        """
+        qp, N, nv, n = self.qp, self._n_u, self._nv, self.model.n
+        n_d = self.model.Bd.shape[1]
+        n_m = N + 1 if self._margin_fn is not None else 0
+        i_one, i_x, i_d = n_m, n_m + 2, n_m + 2 + n
+        cbf = qp.cbf
+        n_h = cbf.rows if cbf is not None else 0
+        M = np.zeros((nv + n_h + (1 if cbf is not None else 0), i_d + n_d))
+        M[:N, i_one + 1] = qp.c_r
+        M[:N, i_x:i_d] = qp.c_x
+        M[:N, i_d:] = qp.c_d
+        if self._soft:
+            M[N, i_one] = self.settings.slack_linear
+        if cbf is not None:
+            rows = slice(nv, nv + n_h)
+            if n_m:
+                M[rows, :n_m] = cbf.margin_map()
+            M[rows, i_one] = cbf.base(self.limits.y_min, self.limits.y_max, margin_fixed)
+            M[rows, i_x:i_d] = cbf.Hx
+            M[rows, i_d:] = cbf.Hd
+            M[-1, i_x:i_d] = self.model.C
+        self._M = M
+        self._w = np.zeros(M.shape[1] + 1)
+        self._w[i_one] = 1.0
+        self._w_in = self._w[:-1]
+        self._i_ref = i_one + 1
+        self._m = self._w[:n_m]
+        self._x = self._w[i_x:i_d]  # step() copies the measurement straight into w
+        self._d = self._w[i_d:-1]
+        self._xdu = self._w[i_x:]
+        self._out = np.zeros(M.shape[0])
+        # Views: after each step they hold the vectors PIQP was given.
+        self._c = self._out[:nv]
+        self._h_u = self._out[nv : nv + n_h]
+
     def _setup_solver(self) -> None:
         N, nv = self._n_u, self._nv
         P = np.zeros((nv, nv))
         P[:N, :N] = self.qp.P
-        self._c = np.zeros(nv)
+        c = np.zeros(nv)
         self._x_l = np.full(nv, float(self.limits.u_min))
         self._x_u = np.full(nv, float(self.limits.u_max))
         if self._soft:
             P[N, N] = 2.0 * self.settings.slack_quadratic
-            self._c[N] = self.settings.slack_linear
+            c[N] = self.settings.slack_linear
             # Never updated, so an infinite bound (dropped by PIQP at setup) is safe here.
             self._x_l[N], self._x_u[N] = 0.0, np.inf
         solver = piqp.DenseSolver()
@@ -168,12 +209,11 @@ class MpcController(Controller):
             G[:, :N] = cbf.Gu
             if self._soft:
                 G[:, N] = -1.0
-            self._h_u = np.zeros(cbf.rows)
             self._G = G
             # One-sided rows: h_l is left out. A huge finite h_l (1e29, even 1e10) makes PIQP
             # report PRIMAL_INFEASIBLE or stall on feasible problems (measured, PIQP 0.7.0).
-            kwargs = {"G": np.asfortranarray(G), "h_u": self._h_u}
-        solver.setup(P=np.asfortranarray(P), c=self._c, x_l=self._x_l, x_u=self._x_u, **kwargs)
+            kwargs = {"G": np.asfortranarray(G), "h_u": np.zeros(cbf.rows)}
+        solver.setup(P=np.asfortranarray(P), c=c, x_l=self._x_l, x_u=self._x_u, **kwargs)
         self._solver = solver
 
     def reset(self) -> None:
@@ -185,42 +225,47 @@ class MpcController(Controller):
 
     # -- one control step ----------------------------------------------------------------
     def _compute(self, x: np.ndarray, reference: float, info: StepInfo) -> float:
-        qp, lim = self.qp, self.limits
-        if self.observer is not None:
-            d_hat = self.observer.estimate(x)
-        else:
-            d_hat = self._zero_d
-        N = self._n_u
-        if qp.cbf is not None:
+        # x is self._x, already in place in w. Scalar clamps are written as conditionals: the
+        # builtins min(max()) cost several times more on the per-step path.
+        lim, w, d_hat = self.limits, self._w, self._d
+        cbf = self.qp.cbf
+        if cbf is not None:
             # Aim at the reference projected onto the safe set: the CBF then guards the approach
             # instead of being pushed against by a target beyond the limit (README, "Targets").
-            reference = min(max(reference, lim.y_min), lim.y_max)
-        self._c[:N] = qp.c_x @ x + qp.c_d @ d_hat + qp.c_r * reference
-        update: dict[str, np.ndarray] = {"c": self._c}
-        cbf = qp.cbf
-        if cbf is not None:
-            margin = self._margin_fn(d_hat) if self._margin_fn is not None else self._margin_fixed
-            self._h_u[:] = cbf.base(lim.y_min, lim.y_max, margin) + cbf.Hx @ x + cbf.Hd @ d_hat
-            update["h_u"] = self._h_u
-            info.margin = float(margin[-1])
-            y = float(self.model.C @ x)
-            info.h_upper = lim.y_max - y
-            info.h_lower = y - lim.y_min
+            y_min, y_max = lim.y_min, lim.y_max
+            reference = y_min if reference < y_min else y_max if reference > y_max else reference
+        w[self._i_ref] = reference
+        if self.observer is not None:
+            self.observer.estimate(x, out=d_hat)  # d_hat stays 0 without the observer
+        if self._margin_fn is not None:
+            self._margin_fn(d_hat, out=self._m)
+        out = self._out
+        np.dot(self._M, self._w_in, out=out)  # [c; h_u; y]
         t0 = time.perf_counter()
-        self._solver.update(**update)
+        if cbf is not None:
+            self._solver.update(c=self._c, h_u=self._h_u)
+        else:
+            self._solver.update(c=self._c)
         status = self._solver.solve()
         info.solve_time = time.perf_counter() - t0
-        info.status = status.name if hasattr(status, "name") else str(status)
+        if cbf is not None:
+            info.margin = self._m.item(-1) if self._margin_fn is not None else self._margin_const
+            y = out.item(-1)
+            info.h_upper = lim.y_max - y
+            info.h_lower = y - lim.y_min
         if status == piqp.PIQP_SOLVED:
+            info.status = "PIQP_SOLVED"
             v = self._solver.result.x
-            u = float(v[0])
-            info.slack = float(v[N]) if self._soft else 0.0
+            u = v.item(0)
+            info.slack = v.item(self._n_u) if self._soft else 0.0
         else:
+            info.status = status.name
             u = self._fallback(x, reference, d_hat)
             info.fallback = True
         if self.observer is not None:
-            u_applied = min(max(u, lim.u_min), lim.u_max)
-            self.observer.advance(x, d_hat, u_applied)
+            u_min, u_max = lim.u_min, lim.u_max
+            w[-1] = u_min if u < u_min else u_max if u > u_max else u  # the torque applied
+            self.observer.advance_stacked(self._xdu)
         info.d_hat = d_hat
         return u
 

@@ -25,15 +25,16 @@ def observer_gain(m: DiscreteModel, pole: float) -> np.ndarray:
 
 
 class DisturbanceObserver:
-    """Discrete DOB on the full measured state; one `update` per sample."""
+    """Discrete DOB on the full measured state; one `estimate` and one `advance` per sample."""
 
     def __init__(self, m: DiscreteModel, pole: float) -> None:
         self.L = observer_gain(m, pole)
         self.eigenvalue = float(np.exp(pole * m.ts))
         n_d = m.Bd.shape[1]
-        self._E = np.eye(n_d) - self.L @ m.Bd  # (I - L Bd)
-        self._LA = self.L @ m.A
-        self._LB = self.L @ m.B
+        E = np.eye(n_d) - self.L @ m.Bd  # (I - L Bd)
+        # z(t+1) = E d_hat(t) - L A x(t) - L B u(t) = W [x(t); d_hat(t); u(t)]: one product.
+        self._W = np.hstack([-self.L @ m.A, E, -(self.L @ m.B)[:, None]])
+        self._stacked = np.zeros(self._W.shape[1])
         self.z = np.zeros(n_d)
         self._primed = False
 
@@ -41,13 +42,23 @@ class DisturbanceObserver:
         self.z[:] = 0.0
         self._primed = False
 
-    def estimate(self, x: np.ndarray) -> np.ndarray:
-        """d_hat(t) = z(t) + L x(t). The first call starts from d_hat = 0."""
+    def estimate(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """d_hat(t) = z(t) + L x(t), into `out` when given. The first call starts from d_hat = 0."""
+        d_hat = np.dot(self.L, x, out=out)
         if not self._primed:
-            self.z = -self.L @ x
+            np.negative(d_hat, out=self.z)  # z(0) = -L x(0)
             self._primed = True
-        return self.z + self.L @ x
+        d_hat += self.z
+        return d_hat
 
     def advance(self, x: np.ndarray, d_hat: np.ndarray, u: float) -> None:
         """z(t+1) from x(t), d_hat(t) = z(t) + L x(t) and the input u(t) actually applied."""
-        self.z = self._E @ d_hat - self._LA @ x - self._LB * u
+        s, n = self._stacked, x.shape[0]
+        s[:n] = x
+        s[n:-1] = d_hat
+        s[-1] = u
+        self.advance_stacked(s)
+
+    def advance_stacked(self, xdu: np.ndarray) -> None:
+        """`advance` from [x(t); d_hat(t); u(t)] already stacked in one vector (no copies)."""
+        np.dot(self._W, xdu, out=self.z)
