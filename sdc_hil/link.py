@@ -23,6 +23,7 @@ from .protocol import (
     Emergency,
     FeedbackPos,
     FeedbackVel,
+    Frame,
     FrameIds,
     Heartbeat,
     Reject,
@@ -87,43 +88,47 @@ class ControllerLink:
 
     async def feedback(self, counter: int, timeout_s: float) -> Feedback | None:
         """The FEEDBACK_POS + FEEDBACK_VEL pair answering SYNC `counter`; None at the deadline."""
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout_s
         pos: FeedbackPos | None = None
-        while True:
-            remaining = deadline - loop.time()
-            if remaining <= 0:
-                return None
-            try:
-                msg = await asyncio.wait_for(self.reader.get_message(), remaining)
-            except TimeoutError:
-                return None
-            try:
-                frame = decode_message(msg, self.ids)
-            except FrameError as exc:
-                self.rejects.record(exc)
-                continue
-            if isinstance(frame, FeedbackPos):
-                pos = frame
-            elif isinstance(frame, FeedbackVel):
-                if frame.sync_counter != counter:
-                    self.rejects.record(RejectedFrameError(
-                        Reject.SEQUENCE, f"feedback for SYNC {frame.sync_counter}, want {counter}"))
-                    continue
-                if pos is None:  # its position frame was lost: an incomplete sample
-                    self.rejects.record(RejectedFrameError(
-                        Reject.SEQUENCE, f"velocity without position for SYNC {counter}"))
-                    return None
-                x = np.array([pos.motor_position, frame.motor_velocity,
-                              pos.link_position, frame.link_velocity])
-                return Feedback(x, frame.status, int(frame.fault_code), time.monotonic_ns())
-            elif isinstance(frame, Emergency):
-                self.emergencies.append(frame)
-                log.warning("drive emergency: %s (code %#06x)", frame.fault_code.name,
-                            frame.error_code)
-            elif isinstance(frame, Heartbeat):
-                self.last_heartbeat = frame
-            # SYNC, commands and load frames of other senders are not for us: ignored.
+        try:
+            # One deadline for the whole wait: a wait_for per frame would cost a task each.
+            async with asyncio.timeout(timeout_s):
+                while True:
+                    msg = await self.reader.get_message()
+                    frame = self._decode(msg)
+                    if isinstance(frame, FeedbackPos):
+                        pos = frame
+                    elif isinstance(frame, FeedbackVel):
+                        if frame.sync_counter != counter:
+                            self.rejects.record(RejectedFrameError(
+                                Reject.SEQUENCE,
+                                f"feedback for SYNC {frame.sync_counter}, want {counter}"))
+                            continue
+                        if pos is None:  # its position frame was lost: an incomplete sample
+                            self.rejects.record(RejectedFrameError(
+                                Reject.SEQUENCE, f"velocity without position for SYNC {counter}"))
+                            return None
+                        x = np.array([pos.motor_position, frame.motor_velocity,
+                                      pos.link_position, frame.link_velocity])
+                        return Feedback(x, frame.status, int(frame.fault_code),
+                                        time.monotonic_ns())
+        except TimeoutError:
+            return None
+
+    def _decode(self, msg: can.Message) -> Frame | None:
+        """The frame, or None for a rejected one; emergencies and heartbeats are kept here."""
+        try:
+            frame = decode_message(msg, self.ids)
+        except FrameError as exc:
+            self.rejects.record(exc)
+            return None
+        if isinstance(frame, Emergency):
+            self.emergencies.append(frame)
+            log.warning("drive emergency: %s (code %#06x)", frame.fault_code.name,
+                        frame.error_code)
+        elif isinstance(frame, Heartbeat):
+            self.last_heartbeat = frame
+        # SYNC, commands and load frames of other senders are not for us: ignored by the caller.
+        return frame
 
     def close(self) -> None:
         self.notifier.stop()

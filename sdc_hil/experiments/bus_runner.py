@@ -119,12 +119,14 @@ class EmulatorThread:
         self._thread.join(10.0)
 
 
-def run_realtime_in_process(s: Scenario, name: str, seed: int, *, settings: LoopSettings,
-                            cycles: int, faults: FaultInjection | None = None) -> BusRun:
-    """Real time over the virtual bus, the emulator in its own thread (demo, bench --loop)."""
+def run_paced_in_process(s: Scenario, name: str, seed: int, *, settings: LoopSettings,
+                         cycles: int, clock: Clock = Clock.REALTIME,
+                         faults: FaultInjection | None = None) -> BusRun:
+    """The loop paced in real time over the virtual bus, the emulator in its own thread
+    (demo, bench --loop); its plant follows the wall clock or steps once per SYNC."""
     channel = f"sdc-hil-{uuid.uuid4().hex}"
     rig = rig_of(s, seed)
-    emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel), clock=Clock.REALTIME,
+    emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel), clock=clock,
                         faults=faults)
     thread = EmulatorThread(emulator)
     thread.start()

@@ -11,12 +11,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.plant import EncoderParams, Encoders, Plant
+from firmware_sim.plant import EncoderParams, Encoders, Plant, PlantParams
 
 from ..controller import Controller
-from ..controllers import make_controller
-from ..model import discretize
-from .scenario import Channel, Scenario
+from ..errors import ConfigError
+from .scenario import Channel, Scenario, scenario_controller
 
 
 @dataclass(frozen=True)
@@ -38,7 +37,17 @@ class Trace:
 
 
 def plant_of(s: Scenario) -> Plant:
-    return Plant(s.plant.params(), s.ts, x0=s.plant.initial_state)
+    p = s.plant
+    params = PlantParams(
+        J_m=p.J_m, I_m=p.I_m, K_m=p.K_m, N_m=p.N_m,
+        coulomb_motor=p.coulomb_motor, viscous_motor=p.viscous_motor,
+        coulomb_link=p.coulomb_link, viscous_link=p.viscous_link,
+        friction_smoothing=p.friction_smoothing, substeps=p.substeps,
+    )
+    try:
+        return Plant(params, s.ts, x0=p.initial_state)
+    except ValueError as exc:  # e.g. friction too stiff for this ts and substeps
+        raise ConfigError(s.name, "plant", str(exc)) from None
 
 
 def encoders_of(s: Scenario, seed: int) -> Encoders:
@@ -52,8 +61,7 @@ def encoders_of(s: Scenario, seed: int) -> Encoders:
 
 
 def controller_of(s: Scenario, name: str) -> Controller:
-    model = discretize(s.nominal.params(), s.ts, s.discretization)
-    return make_controller(name, model, s.controller, s.limits.limits())
+    return scenario_controller(s, name)
 
 
 def run(s: Scenario, name: str, seed: int) -> Trace:

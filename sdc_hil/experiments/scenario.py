@@ -15,11 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.plant import PlantParams
-
 from ..config import build, load_yaml
-from ..controllers import FACTORIES
-from ..model import Discretization, JointParams
+from ..controller import Controller
+from ..controllers import FACTORIES, make_controller
+from ..model import Discretization, JointParams, discretize
 from ..settings import ControllerSettings, Limits
 
 
@@ -43,15 +42,13 @@ class PlantSpec:
         for name in ("J_m", "I_m", "K_m", "N_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        self.params()  # the plant's own checks (friction, substeps), reported with the file
-
-    def params(self) -> PlantParams:
-        return PlantParams(
-            J_m=self.J_m, I_m=self.I_m, K_m=self.K_m, N_m=self.N_m,
-            coulomb_motor=self.coulomb_motor, viscous_motor=self.viscous_motor,
-            coulomb_link=self.coulomb_link, viscous_link=self.viscous_link,
-            friction_smoothing=self.friction_smoothing, substeps=self.substeps,
-        )
+        for name in ("coulomb_motor", "viscous_motor", "coulomb_link", "viscous_link"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
+        if not self.friction_smoothing > 0:
+            raise ValueError(f"friction_smoothing must be positive, got {self.friction_smoothing}")
+        if self.substeps < 1:
+            raise ValueError(f"substeps must be at least 1, got {self.substeps}")
 
 
 @dataclass(frozen=True)
@@ -222,6 +219,12 @@ class Scenario:
 
     def with_overrides(self, **changes: Any) -> Scenario:
         return replace(self, **changes)
+
+
+def scenario_controller(s: Scenario, name: str) -> Controller:
+    """The named controller on the scenario's nominal model, limits and settings."""
+    model = discretize(s.nominal.params(), s.ts, s.discretization)
+    return make_controller(name, model, s.controller, s.limits.limits())
 
 
 def load_scenario(path: str | Path) -> Scenario:

@@ -1,0 +1,59 @@
+"""`sdc-hil bench --loop`: the 1 kHz loop in real time against the emulator, timing only.
+
+Both ends in this process over python-can's virtual bus, the emulator in its own thread (the
+host kernel here has no vcan). Reports wake-up lateness, feedback latency, compute and cycle
+time, deadline misses, and the bus load this frame set puts on a 1 Mbit/s bus.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+from typing import TextIO
+
+from ..fileio import write_json_atomic
+from ..jitter import format_summary
+from ..loop import LoopSettings
+from ..protocol import bus_load, cycle_bits
+from .bus_runner import run_paced_in_process
+from .reproduce import load_named
+
+TARGET_MISS_RATIO = 1e-3  # deadline misses <= 0.1 % (issue 3)
+
+
+def run_loop_bench(seconds: float = 10.0, json_path: Path | None = None,
+                   out: TextIO | None = None) -> dict[str, object]:
+    out = out or sys.stdout
+    s = load_named("table2_group1", trials=None)
+    rate = 1.0 / s.ts
+    settings = LoopSettings(period_s=s.ts, paced=True, watchdog_cycles=10**9,
+                            summary_every_s=0)  # timing run: never stop on misses
+    load = os.getloadavg()[0]
+    t0 = time.monotonic()
+    run = run_paced_in_process(s, "sdc_mpc", s.seed, settings=settings,
+                                  cycles=int(round(seconds * rate)))
+    wall = time.monotonic() - t0
+    j = run.loop.jitter
+    ratio = float(j["deadline_miss_ratio"])  # type: ignore[arg-type]
+    report: dict[str, object] = {
+        "rate_hz": rate, "seconds": seconds, "wall_s": wall, "load_average_before": load,
+        "jitter": j, "rejects": run.loop.rejects,
+        "bus_load_1mbit": bus_load(rate), "bits_per_cycle": cycle_bits(),
+        "target_miss_ratio": TARGET_MISS_RATIO, "target_met": ratio <= TARGET_MISS_RATIO,
+    }
+    out.write(f"sdc-hil bench --loop: sdc_mpc at {rate:.0f} Hz for {seconds:g} s, emulator in "
+              f"real time in this process (virtual bus, own thread); 1-min load {load:.2f}\n")
+    out.write(format_summary(j) + "\n")
+    out.write(f"bus load: {cycle_bits()} bits per cycle (SYNC, 2 feedback, torque, load "
+              f"command; worst-case stuffing) = {100 * bus_load(rate):.1f} % of 1 Mbit/s\n")
+    verdict = "PASS" if ratio <= TARGET_MISS_RATIO else "MISS"
+    out.write(f"{verdict}  deadline misses <= {100 * TARGET_MISS_RATIO:g} % "
+              f"(measured {100 * ratio:.3f} %)\n")
+    out.write("What limits it here: the feedback round trip through python-can's virtual bus "
+              "(a receive thread per bus, GIL hand-offs both ways) takes a few hundred us of "
+              "the 1000 us period; see the feedback_latency row.\n")
+    if json_path is not None:
+        write_json_atomic(json_path, report)
+    return report
