@@ -8,6 +8,7 @@ time, deadline misses, and the bus load this frame set puts on a 1 Mbit/s bus.
 from __future__ import annotations
 
 import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -31,14 +32,18 @@ def run_loop_bench(seconds: float = 10.0, json_path: Path | None = None,
     settings = LoopSettings(period_s=s.ts, paced=True, watchdog_cycles=10**9,
                             summary_every_s=0)  # timing run: never stop on misses
     load = os.getloadavg()[0]
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.monotonic()
     run = run_paced_in_process(s, "sdc_mpc", s.seed, settings=settings,
                                   cycles=int(round(seconds * rate)))
     wall = time.monotonic() - t0
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (cpu1.ru_utime - cpu0.ru_utime + cpu1.ru_stime - cpu0.ru_stime) / wall
     j = run.loop.jitter
     ratio = float(j["deadline_miss_ratio"])  # type: ignore[arg-type]
     report: dict[str, object] = {
         "rate_hz": rate, "seconds": seconds, "wall_s": wall, "load_average_before": load,
+        "cpu_cores_used": cpu,
         "jitter": j, "rejects": run.loop.rejects,
         "bus_load_1mbit": bus_load(rate), "bits_per_cycle": cycle_bits(),
         "target_miss_ratio": TARGET_MISS_RATIO, "target_met": ratio <= TARGET_MISS_RATIO,
@@ -51,9 +56,12 @@ def run_loop_bench(seconds: float = 10.0, json_path: Path | None = None,
     verdict = "PASS" if ratio <= TARGET_MISS_RATIO else "MISS"
     out.write(f"{verdict}  deadline misses <= {100 * TARGET_MISS_RATIO:g} % "
               f"(measured {100 * ratio:.3f} %)\n")
-    out.write("What limits it here: the feedback round trip through python-can's virtual bus "
-              "(a receive thread per bus, GIL hand-offs both ways) takes a few hundred us of "
-              "the 1000 us period; see the feedback_latency row.\n")
+    out.write(f"this process used {cpu:.2f} cores of CPU on average\n")
+    out.write("What limits it here: both ends, and python-can's receive thread for each virtual "
+              "bus, share one interpreter lock, so the whole loop gets at most one core; the "
+              "feedback round trip through the virtual bus alone takes ~0.4 ms of the 1 ms "
+              "period (feedback_latency row). With the emulator in its own process on vcan0 "
+              "the controller has its core to itself.\n")
     if json_path is not None:
         write_json_atomic(json_path, report)
     return report
