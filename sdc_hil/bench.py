@@ -19,11 +19,9 @@ one run, as ratios.
 from __future__ import annotations
 
 import gc
-import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -37,6 +35,7 @@ import piqp
 from .errors import ConfigError
 from .experiments.runner import controller_of, encoders_of, plant_of
 from .experiments.scenario import Channel, Scenario, load_scenario
+from .fileio import write_json_atomic
 from .mpc import MpcController
 
 SCENARIO_FILE = "table1_limit_0.50.yaml"
@@ -473,19 +472,7 @@ def _strict(value: Any) -> Any:
 
 
 def _write_json(path: str | Path, data: dict[str, Any]) -> None:
-    """Atomic: a temporary file beside the target, then os.replace."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(_strict(data), f, indent=2, allow_nan=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_json_atomic(path, _strict(data))
 
 
 # -- the bench ---------------------------------------------------------------------------------
