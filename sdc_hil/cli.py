@@ -101,23 +101,51 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(s, args.controller, seconds, sys.stdout,
                     Path(args.plot) if args.plot else None,
                     Path(args.json) if args.json else None, force_virtual=args.virtual,
-                    clock=Clock(args.clock))
+                    clock=Clock(args.clock), capture=args.capture)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .fileio import write_json_atomic
+    from .protocol import FrameIds
+    from .replay import Timing, as_json, replay_capture, replay_metrics, report
+
+    s = _scenario(args.scenario)
+    r = replay_capture(args.capture, s, args.controller, ids=FrameIds(args.node),
+                       timing=Timing(args.timing), stop_ramp_s=args.stop_ramp_s)
+    metrics = replay_metrics(s, r)
+    sys.stdout.write(report(s, r, metrics))
+    if args.json:
+        write_json_atomic(args.json, as_json(s, r, metrics))
+        print(f"wrote {args.json}")
+    return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .daemon import BusSpec, at_period, run_daemon
+    from .daemon import BusSpec, ServiceOptions, at_period, run_daemon
     from .loop import LoopSettings
+    from .realtime import RealtimeSettings
 
     s = _scenario(args.scenario)
     if args.period_ms is not None:
         s = at_period(s, args.period_ms / 1e3)
+    # In one process the virtual bus round trip alone takes ~0.45 ms at 1 kHz (as in `demo`):
+    # with the emulator in here, wait for feedback until 0.8 of the period.
+    budget = 0.8 if args.emulate else LoopSettings.feedback_budget
     settings = LoopSettings(period_s=s.ts, paced=not args.lockstep,
-                            watchdog_cycles=args.watchdog_cycles,
-                            lockstep_timeout_s=args.feedback_timeout_ms / 1e3)
+                            watchdog_cycles=args.watchdog_cycles, feedback_budget=budget,
+                            lockstep_timeout_s=args.feedback_timeout_ms / 1e3,
+                            stop_ramp_s=args.stop_ramp_s,
+                            startup_timeout_s=args.startup_timeout_s)
     seconds = args.seconds if args.seconds is not None else s.duration
     bus = BusSpec(args.interface, args.channel, args.node)
+    options = ServiceOptions(
+        realtime=RealtimeSettings(fifo_priority=args.sched_fifo, cpus=args.cpu or (),
+                                  mlockall=args.mlockall, freeze_gc=args.freeze_gc),
+        emulate=args.emulate, emulate_trace=Path(args.emulate_trace) if args.emulate_trace
+        else None, emulate_watchdog_s=args.emulate_watchdog_ms / 1e3
+        if args.emulate_watchdog_ms is not None else None, stall_after_s=args.stall_after)
     return run_daemon(s, args.controller, bus, settings, seconds, sys.stdout,
-                      Path(args.json) if args.json else None)
+                      Path(args.json) if args.json else None, options)
 
 
 def _positive_float(text: str) -> float:
@@ -137,6 +165,37 @@ def _controller(text: str) -> str:
     return names[0]
 
 
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a non-negative number, got {text}")
+    return value
+
+
+def _fifo_priority(text: str) -> int:
+    import os
+
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    value = _positive_int(text)
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(f"SCHED_FIFO priority must lie in {lo}..{hi}, "
+                                         f"got {value}")
+    return value
+
+
+def _cpus(text: str) -> tuple[int, ...]:
+    try:
+        cpus = tuple(sorted({int(c) for c in text.split(",") if c.strip()}))
+    except ValueError:
+        cpus = ()
+    if not cpus or cpus[0] < 0:
+        raise argparse.ArgumentTypeError(f"expected CPU numbers like 1 or 2,3, got {text!r}")
+    return cpus
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -145,6 +204,16 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
     return value
+
+
+def _capture_path(text: str) -> Path:
+    """An .asc or .blf path (python-can picks its log writer from the suffix)."""
+    from .capture import CaptureError, check_capture_path
+
+    try:
+        return check_capture_path(text)
+    except CaptureError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -190,7 +259,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="in-process virtual bus even where vcan0 exists")
     d.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                    help="the emulator's plant: one period per SYNC (default) or the wall clock")
+    d.add_argument("--capture", type=_capture_path, default=None, metavar="OUT.blf|OUT.asc",
+                   help="write every CAN frame of the controller's bus (python-can's BLF or "
+                   "ASC writer, by the suffix); `sdc-hil replay` re-runs the controller on it")
     d.set_defaults(func=cmd_demo)
+
+    y = sub.add_parser("replay", help="re-run the controller offline on a CAN capture and "
+                       "report the metrics of `experiment` on the measured angles")
+    y.add_argument("capture", type=Path, metavar="CAPTURE",
+                   help="an .asc or .blf capture (demo/run --capture, or any CAN logger's)")
+    y.add_argument("--scenario", default="table2_group1",
+                   help="file or built-in name: the live run's (default table2_group1)")
+    y.add_argument("--controller", type=_controller, default="sdc_mpc")
+    y.add_argument("--node", type=_positive_int, default=1, help="CANopen node id of the drive")
+    y.add_argument("--timing", choices=("auto", "cycles", "capture"), default="auto",
+                   help="cycle times: i*Ts (cycles), the period index from the SYNC "
+                   "timestamps (capture), or lockstep runs by cycles and paced by capture "
+                   "(auto, the default)")
+    y.add_argument("--stop-ramp-s", type=float, default=0.2, metavar="S",
+                   help="the live run's stop ramp (`run --stop-ramp-s`, default 0.2)")
+    y.add_argument("--json", metavar="OUT", help="write the metrics and agreement as JSON")
+    y.set_defaults(func=cmd_replay)
 
     u = sub.add_parser("run", help="the controller daemon against the drive on the bus")
     u.add_argument("--scenario", required=True, help="file or built-in name: controller "
@@ -209,7 +298,36 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --lockstep: how long one feedback may take")
     u.add_argument("--watchdog-cycles", type=_positive_int, default=10,
                    help="cycles without valid feedback before the safe stop (K)")
+    u.add_argument("--startup-timeout-s", type=_positive_float, default=5.0, metavar="S",
+                   help="the drive must answer within S s of starting (default 5)")
+    u.add_argument("--stop-ramp-s", type=_non_negative_float, default=0.2, metavar="S",
+                   help="on SIGTERM/SIGINT: torque to zero over S s, then disable (default "
+                   "0.2; a second signal disables at once)")
     u.add_argument("--json", metavar="OUT", help="write the run's figures as JSON")
+    u.add_argument("--verbose", "-v", action="store_true", help="debug logging")
+    rt = u.add_argument_group("real time (each applied when permitted, else a warning)")
+    rt.add_argument("--sched-fifo", type=_fifo_priority, default=None, metavar="PRIO",
+                    help="SCHED_FIFO at this priority (1..99)")
+    rt.add_argument("--cpu", type=_cpus, default=None, metavar="N[,M]",
+                    help="pin the loop to these CPUs")
+    rt.add_argument("--mlockall", action="store_true",
+                    help="lock all current and future memory (no page faults in the loop)")
+    rt.add_argument("--freeze-gc", action="store_true",
+                    help="gc.freeze() after setup, no garbage collection during the loop (a "
+                    "full collection took ~55 ms on the development VM: longer than the "
+                    "emulated drive's 50 ms command watchdog)")
+    em = u.add_argument_group("without a drive")
+    em.add_argument("--emulate", action="store_true",
+                    help="run firmware_sim's drive emulator in this process on a virtual bus "
+                    "(replaces --interface/--channel)")
+    em.add_argument("--emulate-trace", metavar="OUT.npz",
+                    help="with --emulate: write the emulated rig's true trace at exit")
+    em.add_argument("--emulate-watchdog-ms", type=_positive_float, default=None, metavar="MS",
+                    help="with --emulate: the emulated drive's command watchdog (default: the "
+                    "rig's, 50 ms; sharing this process, it trips on a loaded machine)")
+    # Testing only: the controller step hangs after S s, so the loop stops pinging the
+    # watchdog (tests/test_service.py). Not for operators, hence hidden.
+    u.add_argument("--stall-after", type=_positive_float, default=None, help=argparse.SUPPRESS)
     u.set_defaults(func=cmd_run)
     return p
 
@@ -217,6 +335,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command == "run":
+        from .logs import setup_logging
+
+        setup_logging(verbose=args.verbose)
     try:
         return int(args.func(args))
     except SdcError as exc:

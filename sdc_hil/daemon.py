@@ -1,9 +1,21 @@
 """`sdc-hil run`: the controller daemon against whatever drive answers on the bus.
 
 It opens the bus from configuration, waits for the drive to answer, runs the fixed-rate loop
-with the scenario's controller and reference, and on SIGTERM / SIGINT stops the loop (which
-leaves the drive disabled with zero torque). Exit code 0 after a clean run, 3 when the run
-ended in a safe stop (the cause is printed), 1 when the bus failed, 2 for operator mistakes.
+with the scenario's controller and reference, and stops on SIGTERM / SIGINT: the torque ramps
+to zero over the loop's stop_ramp_s, the drive is disabled, logs are flushed, exit 0; a second
+signal disables the drive at once. Exit code 0 after a clean run, 3 when the run ended in a
+safe stop (the cause is printed), 2 when the bus failed or for operator mistakes.
+
+Under systemd (`Type=notify`, tools/sdc-hil.service) it tells the service manager how it is
+doing (notify.py): STATUS= lines (starting / running / safe stop: cause / stopping), READY=1
+once the drive has answered with valid feedback, WATCHDOG=1 from inside the control loop at
+half of WATCHDOG_USEC, so a hung loop stops pinging and gets restarted, and STOPPING=1.
+Real-time knobs (realtime.py) are applied before the loop and reported in STATUS and the summary.
+
+`--emulate` runs firmware_sim's drive emulator in this process, on its own thread and a
+python-can virtual bus, in place of a drive: for operators without hardware and for testing
+the service end to end (a virtual bus does not cross processes, and not every machine has
+vcan). It is the one path from the daemon into firmware_sim, imported only then.
 """
 
 from __future__ import annotations
@@ -11,21 +23,33 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
-from dataclasses import dataclass, replace
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
+import can
 import numpy as np
 
+from .controller import Controller
+from .errors import SdcError
 from .experiments.scenario import Scenario, scenario_controller
 from .fileio import write_json_atomic
 from .jitter import format_summary
 from .link import ControllerLink, open_bus
-from .loop import ControlLoop, LoopResult, LoopSettings
+from .loop import ControlLoop, LoopEvents, LoopResult, LoopSettings
+from .notify import SystemdNotify, WatchdogPinger, watchdog_interval
 from .protocol import FrameIds
+from .realtime import RealtimeReport, RealtimeSettings, apply, gc_frozen
+
+if TYPE_CHECKING:
+    from .experiments.bus_runner import EmulatorThread
 
 log = logging.getLogger(__name__)
 EXIT_SAFE_STOP = 3
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
 @dataclass(frozen=True)
@@ -33,6 +57,15 @@ class BusSpec:
     interface: str = "socketcan"
     channel: str = "vcan0"
     node_id: int = 1
+
+
+@dataclass(frozen=True)
+class ServiceOptions:
+    realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
+    emulate: bool = False  # firmware_sim in this process stands in for the drive
+    emulate_trace: Path | None = None  # with emulate: the emulated rig's trace (.npz) at exit
+    emulate_watchdog_s: float | None = None  # with emulate: the drive's command watchdog
+    stall_after_s: float | None = None  # testing: the controller step hangs after this long
 
 
 def at_period(s: Scenario, period_s: float) -> Scenario:
@@ -45,7 +78,7 @@ def measured_tracking(s: Scenario, result: LoopResult) -> dict[str, float | None
     """Tracking as the daemon sees it (measured angles, not the true plant)."""
     rec = result.record
     n = result.cycles
-    valid = rec.valid[:n]
+    valid = rec.valid[:n] & np.isfinite(rec.x[:n, 0])  # not the cycles in safe stop
     if not valid.any():
         return {"rmse": None, "mae": None, "max_violation": None}
     y = rec.x[:n, 0][valid] / s.nominal.N_m
@@ -58,29 +91,201 @@ def measured_tracking(s: Scenario, result: LoopResult) -> dict[str, float | None
     }
 
 
+class ServiceEvents(LoopEvents):
+    """The loop's events as systemd notifications; STOPPING=1 is sent once, by `stopping`."""
+
+    def __init__(self, notify: SystemdNotify, watchdog_s: float | None) -> None:
+        self.notify = notify
+        self.pinger = WatchdogPinger(notify, watchdog_s)
+        self.running = "running"
+        self.stopping_sent = False
+
+    def started(self) -> None:
+        log.info("%s", self.running)
+        self.notify.ready(self.running)
+
+    def cycle(self, now_ns: int) -> None:
+        self.pinger.tick(now_ns)
+
+    def safe_stop(self, cause: str) -> None:
+        self.notify.status(f"safe stop: {cause}")
+
+    def stopping(self, text: str) -> None:
+        if self.stopping_sent:
+            self.notify.status(text)
+        else:
+            self.notify.stopping(text)
+            self.stopping_sent = True
+
+
+class _Stalling(Controller):
+    """Testing aid (hidden `--stall-after S`): after S s of steps the step never returns, as a
+    hung solver would; the loop, and with it the watchdog pings, hang in that step."""
+
+    def __init__(self, inner: Controller, after_s: float) -> None:
+        super().__init__(inner.name)
+        self.inner, self.after_s = inner, after_s
+        self.info, self.counters = inner.info, inner.counters
+        self.model = getattr(inner, "model", None)  # the loop predicts with it on a miss
+        self._t0: float | None = None
+
+    def step(self, measurement: np.ndarray, reference: float) -> float:
+        now = time.monotonic()
+        if self._t0 is None:
+            self._t0 = now
+        elif now - self._t0 >= self.after_s:
+            log.warning("--stall-after: the controller step hangs now")
+            while True:
+                time.sleep(3600)
+        return self.inner.step(measurement, reference)
+
+
+@dataclass
+class ServeResult:
+    loop: LoopResult
+    realtime: RealtimeReport
+    watchdog_pings: int
+    emulated_drive: dict[str, object] | None = None
+
+
+def _start_emulator(s: Scenario, node_id: int, channel: str,
+                    watchdog_s: float | None) -> EmulatorThread:
+    from firmware_sim.emulator import Clock, Emulator
+
+    from .experiments.bus_runner import EmulatorThread
+    from .experiments.rigs import rig_of
+
+    rig = rig_of(s, s.seed, node_id=node_id)
+    if watchdog_s is not None:
+        rig = replace(rig, drive=replace(rig.drive, watchdog_s=watchdog_s))
+    thread = EmulatorThread(Emulator(rig, can.Bus(interface="virtual", channel=channel),
+                                     clock=Clock.LOCKSTEP))
+    thread.start()
+    log.info("emulated drive (firmware_sim, plant in lockstep with SYNC) on virtual:%s", channel)
+    return thread
+
+
 async def _serve(s: Scenario, controller: str, bus: BusSpec, settings: LoopSettings,
-                 cycles: int) -> LoopResult:
+                 cycles: int, options: ServiceOptions, events: ServiceEvents) -> ServeResult:
     loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop.set)
-    can_bus = open_bus(bus.interface, bus.channel)
-    link = ControllerLink(can_bus, FrameIds(bus.node_id), loop)
+    stop, abort = asyncio.Event(), asyncio.Event()
+
+    def on_signal(sig: signal.Signals) -> None:
+        if not stop.is_set():
+            log.info("%s: stopping, torque to zero over %g s, then the drive is disabled (send "
+                     "it again to stop at once)", sig.name, settings.stop_ramp_s)
+            events.stopping(f"stopping: {sig.name}, torque to zero over "
+                            f"{settings.stop_ramp_s:g} s")
+            stop.set()
+        else:
+            log.warning("%s again: stopping at once", sig.name)
+            events.stopping(f"stopping at once: {sig.name} again")
+            abort.set()
+
+    for sig in STOP_SIGNALS:
+        loop.add_signal_handler(sig, on_signal, sig)
+    emulator = None
+    can_bus = link = None
     try:
-        ctrl = scenario_controller(s, controller)
-        return await ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings,
-                                 cycles).run(stop)
+        events.notify.status("starting: opening the bus")
+        if options.emulate:  # before the real-time knobs: the drive's thread does not inherit
+            emulator = _start_emulator(s, bus.node_id, bus.channel, options.emulate_watchdog_s)
+        rt = apply(options.realtime)  # before the bus: its receive thread inherits them
+        can_bus = open_bus(bus.interface, bus.channel)
+        link = ControllerLink(can_bus, FrameIds(bus.node_id), loop)
+        ctrl: Controller = scenario_controller(s, controller)
+        if options.stall_after_s is not None:
+            ctrl = _Stalling(ctrl, options.stall_after_s)
+        events.running = (f"running: {controller} at {1 / settings.period_s:g} Hz on "
+                          f"{bus.interface}:{bus.channel}; real time: {rt.summary()}")
+        events.notify.status(f"starting: waiting for the drive on {bus.interface}:"
+                             f"{bus.channel} (node {bus.node_id})")
+        with gc_frozen(options.realtime.freeze_gc):
+            result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings,
+                                       cycles, events).run(stop, abort)
+        drive: dict[str, object] | None = None
+        if emulator is not None:
+            await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
+            emulator.stop()
+            d = emulator.emulator.drive
+            drive = {"state": d.state.value, "applied_torque": d.applied_torque,
+                     "fault": d.fault_code.name}
+            if options.emulate_trace is not None:
+                emulator.emulator.save_trace(options.emulate_trace)
+            emulator = None
+        return ServeResult(result, rt, events.pinger.pings, drive)
     finally:
-        link.close()
-        can_bus.shutdown()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.remove_signal_handler(sig)
+        if link is not None:
+            link.close()
+        if can_bus is not None:
+            can_bus.shutdown()
+        if emulator is not None:
+            emulator.stop()
+        for sig in STOP_SIGNALS:
+            loop.remove_signal_handler(sig)  # (which resets it to the default action)
+            signal.signal(sig, _after_the_loop)
+
+
+def _after_the_loop(signum: int, frame: object) -> None:
+    """A stop signal while the summary and files are written: the drive is disabled already,
+    and being killed now (SIGTERM's default action) would only lose them."""
+    log.info("%s: the loop has ended and the drive is disabled; finishing the summary",
+             signal.Signals(signum).name)
+
+
+def _stop_torques(result: LoopResult) -> list[float]:
+    """The commands from the last one before the stop request to the end (the ramp)."""
+    if result.stop_cycle is None:
+        return []
+    start = max(result.stop_cycle - 1, 0)
+    return [float(u) + 0.0 for u in result.record.u[start:result.cycles]]  # no -0.0
+
+
+def _how_it_ended(result: LoopResult) -> str:
+    if result.fault is not None:
+        return f"safe stop at cycle {result.fault_cycle}: {result.fault}"
+    if result.stopped == "ramp":
+        return f"ramped to zero on request from cycle {result.stop_cycle}"
+    if result.stopped == "at once":
+        return (f"disabled at once on request at cycle {result.cycles} (stop requested at "
+                f"cycle {result.stop_cycle})")
+    return "run complete"
 
 
 def run_daemon(s: Scenario, controller: str, bus: BusSpec, settings: LoopSettings,
-               seconds: float, out: TextIO, json_path: Path | None = None) -> int:
+               seconds: float, out: TextIO, json_path: Path | None = None,
+               options: ServiceOptions | None = None) -> int:
+    options = options or ServiceOptions()
+    if options.emulate:
+        bus = replace(bus, interface="virtual", channel=f"sdc-hil-emulated-{uuid.uuid4().hex}")
     cycles = max(1, int(round(seconds / settings.period_s)))
-    result = asyncio.run(_serve(s, controller, bus, settings, cycles))
+    notify = SystemdNotify()
+    watchdog_s = watchdog_interval()
+    if notify.enabled:
+        log.info("systemd notify socket %s%s", notify.address,
+                 f"; watchdog {watchdog_s:g} s, pinged every {watchdog_s / 2:g} s from the loop"
+                 if watchdog_s else "")
+    events = ServiceEvents(notify, watchdog_s)
+    previous = {sig: signal.getsignal(sig) for sig in STOP_SIGNALS}
+    try:
+        served = asyncio.run(_serve(s, controller, bus, settings, cycles, options, events))
+        return _report(s, controller, bus, settings, served, events, out, json_path)
+    except SdcError as exc:
+        notify.status(f"failed: {exc}")
+        raise
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        notify.close()
+
+
+def _report(s: Scenario, controller: str, bus: BusSpec, settings: LoopSettings,
+            served: ServeResult, events: ServiceEvents, out: TextIO,
+            json_path: Path | None) -> int:
+    """The run summary on `out`, the JSON, the final STATUS; the exit code."""
+    result = served.loop
+    ended = _how_it_ended(result)
+    events.stopping(f"stopped: {ended}; drive disabled")
     tracking = measured_tracking(s, result)
     out.write(f"{result.cycles} cycles of {controller} on {bus.interface}:{bus.channel}"
               f" ({'paced' if settings.paced else 'lockstep'}, period "
@@ -90,13 +295,28 @@ def run_daemon(s: Scenario, controller: str, bus: BusSpec, settings: LoopSetting
               f"{result.emergencies}\n")
     out.write("measured tracking: " + ", ".join(
         f"{k} {v:.4g}" if v is not None else f"{k} -" for k, v in tracking.items()) + "\n")
+    out.write(f"real time: {served.realtime.summary()}\n")
+    if events.pinger.every_ns is not None:
+        out.write(f"systemd watchdog: {served.watchdog_pings} pings\n")
+    if served.emulated_drive is not None:
+        d = served.emulated_drive
+        out.write(f"emulated drive at exit: {d['state']}, torque {d['applied_torque']:g} N m\n")
     if result.fault is not None:
         out.write(f"SAFE STOP at cycle {result.fault_cycle}: {result.fault}\n")
+    else:
+        out.write(f"stopped: {ended}\n")
     if json_path is not None:
         write_json_atomic(json_path, {
             "controller": controller, "scenario": s.name, "cycles": result.cycles,
             "fault": result.fault, "fault_cycle": result.fault_cycle, "jitter": result.jitter,
             "rejects": result.rejects, "emergencies": result.emergencies,
-            "measured_tracking": tracking,
+            "measured_tracking": tracking, "stopped": result.stopped,
+            "stop_cycle": result.stop_cycle, "stop_torques": _stop_torques(result),
+            "stop_ramp_s": settings.stop_ramp_s, "realtime": served.realtime.as_dict(),
+            "watchdog_pings": served.watchdog_pings, "emulated_drive": served.emulated_drive,
         })
+    out.flush()
+    for handler in logging.getLogger().handlers:
+        handler.flush()
+    sys.stderr.flush()
     return EXIT_SAFE_STOP if result.fault is not None else 0

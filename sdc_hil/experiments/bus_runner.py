@@ -4,6 +4,9 @@ In process, over python-can's `virtual` interface (both ends in one event loop),
 emulator as its own process over SocketCAN (vcan0). The true plant states come from the
 emulator's trace, one per SYNC, so the metrics are those of the no-bus runner: in lockstep the
 two agree up to the frames' quantization (tests/test_bus_runner.py states the tolerance).
+
+Each run function takes ``capture``: an .asc or .blf path for every frame the controller's
+link saw and sent (sdc_hil/capture.py), closed however the run ends.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import tempfile
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import can
@@ -33,6 +36,8 @@ from ..loop import ControlLoop, LoopResult, LoopSettings
 from .rigs import rig_of, write_rig
 from .runner import Trace, controller_of
 from .scenario import Scenario
+
+LOCKSTEP_WATCHDOG_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -57,9 +62,14 @@ def _trace(name: str, seed: int, loop: LoopResult, rig: RigTrace, failures: int,
 
 async def _run_in_process(s: Scenario, name: str, seed: int, clock: Clock,
                           settings: LoopSettings, faults: FaultInjection | None,
-                          cycles: int) -> BusRun:
+                          cycles: int, capture: Path | None) -> BusRun:
     channel = f"sdc-hil-{uuid.uuid4().hex}"
     rig = rig_of(s, seed)
+    if clock is Clock.LOCKSTEP:
+        # Lockstep is for deterministic runs (CI): the drive's 50 ms wall-clock watchdog would
+        # trip on a scheduler stall of a loaded machine. The watchdog is tested with its
+        # default in tests/test_bus_runner.py and tests/test_drive.py.
+        rig = replace(rig, drive=replace(rig.drive, watchdog_s=LOCKSTEP_WATCHDOG_S))
     emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel), clock=clock,
                         faults=faults)
     ctrl = controller_of(s, name)
@@ -67,7 +77,13 @@ async def _run_in_process(s: Scenario, name: str, seed: int, clock: Clock,
     stop = asyncio.Event()
     emu_task = asyncio.create_task(emulator.run(stop))
     await emulator.ready.wait()
-    link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
+    try:
+        link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop(), capture=capture)
+    except BaseException:  # e.g. a capture path that cannot be written: end the emulator too
+        ctrl_bus.shutdown()
+        stop.set()
+        await emu_task
+        raise
     try:
         result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings,
                                    cycles).run()
@@ -121,7 +137,8 @@ class EmulatorThread:
 
 def run_paced_in_process(s: Scenario, name: str, seed: int, *, settings: LoopSettings,
                          cycles: int, clock: Clock = Clock.REALTIME,
-                         faults: FaultInjection | None = None) -> BusRun:
+                         faults: FaultInjection | None = None,
+                         capture: Path | None = None) -> BusRun:
     """The loop paced in real time over the virtual bus, the emulator in its own thread
     (demo, bench --loop); its plant follows the wall clock or steps once per SYNC."""
     channel = f"sdc-hil-{uuid.uuid4().hex}"
@@ -134,7 +151,12 @@ def run_paced_in_process(s: Scenario, name: str, seed: int, *, settings: LoopSet
 
     async def control() -> LoopResult:
         ctrl_bus = can.Bus(interface="virtual", channel=channel)
-        link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
+        try:
+            link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop(),
+                                  capture=capture)
+        except BaseException:
+            ctrl_bus.shutdown()
+            raise
         try:
             result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings,
                                        cycles).run()
@@ -158,12 +180,12 @@ def run_paced_in_process(s: Scenario, name: str, seed: int, *, settings: LoopSet
 
 def run_on_bus(s: Scenario, name: str, seed: int, *, clock: Clock = Clock.LOCKSTEP,
                settings: LoopSettings | None = None, faults: FaultInjection | None = None,
-               cycles: int | None = None) -> BusRun:
+               cycles: int | None = None, capture: Path | None = None) -> BusRun:
     """In process over the virtual bus; lockstep unpaced, realtime paced at Ts."""
     if settings is None:
         settings = LoopSettings(period_s=s.ts, paced=clock is Clock.REALTIME)
     return asyncio.run(_run_in_process(s, name, seed, Clock(clock), settings, faults,
-                                       cycles or s.steps))
+                                       cycles or s.steps, capture))
 
 
 # --- the emulator as its own process over SocketCAN ------------------------------------------
@@ -212,7 +234,7 @@ class EmulatorProcess:
 
 async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, clock: Clock,
                                settings: LoopSettings, cycles: int, ready_timeout_s: float,
-                               extra: list[str] | None) -> BusRun:
+                               extra: list[str] | None, capture: Path | None) -> BusRun:
     with tempfile.TemporaryDirectory(prefix="sdc-hil-") as tmp:
         rig_file = write_rig(rig_of(s, seed), Path(tmp) / "rig.yaml")
         emu = EmulatorProcess(rig_file, channel, clock, Path(tmp) / "trace.npz", extra)
@@ -220,8 +242,9 @@ async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, 
         try:
             emu.wait_ready(ready_timeout_s)
             ctrl_bus = open_bus("socketcan", channel)
-            link = ControllerLink(ctrl_bus, rig_of(s, seed).ids, asyncio.get_running_loop())
-            ctrl = controller_of(s, name)
+            ctrl = controller_of(s, name)  # before the link: nothing to close if this fails
+            link = ControllerLink(ctrl_bus, rig_of(s, seed).ids, asyncio.get_running_loop(),
+                                  capture=capture)
             try:
                 result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)),
                                            settings, cycles).run()
@@ -242,8 +265,9 @@ async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, 
 def run_against_process(s: Scenario, name: str, seed: int, *, channel: str = "vcan0",
                         clock: Clock = Clock.REALTIME, settings: LoopSettings | None = None,
                         cycles: int | None = None, ready_timeout_s: float = 60.0,
-                        extra: list[str] | None = None) -> BusRun:
+                        extra: list[str] | None = None, capture: Path | None = None) -> BusRun:
     if settings is None:
         settings = LoopSettings(period_s=s.ts, paced=clock is Clock.REALTIME)
     return asyncio.run(_run_against_process(s, name, seed, channel, Clock(clock), settings,
-                                            cycles or s.steps, ready_timeout_s, extra))
+                                            cycles or s.steps, ready_timeout_s, extra,
+                                            capture))

@@ -9,6 +9,9 @@ exactly one period per SYNC with the torque held over that period (as a drive ap
 commands synchronously at SYNC); with --clock realtime the plant follows the wall clock and a
 torque takes effect when it arrives, part-way into the period. The MPC does not model that
 input delay yet, and the tracking shows it (README, "Real time").
+
+With --capture every CAN frame the controller sees and sends goes to an ASC or BLF file
+(python-can's writers), which `sdc-hil replay` re-runs the controller on.
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ def vcan_available(channel: str = "vcan0") -> bool:
 
 def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
              plot: Path | None, json_path: Path | None, force_virtual: bool = False,
-             clock: Clock = Clock.LOCKSTEP) -> int:
+             clock: Clock = Clock.LOCKSTEP, capture: Path | None = None) -> int:
     # Feedback until 0.8 of the period: in one process the virtual bus round trip alone takes
     # ~0.45 ms (measured, README "Real time"); the step after it fits in the rest.
     settings = LoopSettings(period_s=s.ts, paced=True, watchdog_cycles=DEMO_WATCHDOG_CYCLES,
@@ -50,12 +53,12 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
     if vcan_available() and not force_virtual:
         out.write("drive emulator: its own process on SocketCAN vcan0\n")
         run: BusRun = run_against_process(s, controller, s.seed, settings=settings,
-                                          cycles=cycles, clock=clock)
+                                          cycles=cycles, clock=clock, capture=capture)
     else:
         out.write("drive emulator: no vcan0 on this machine, so the emulator runs in this "
                   "process on python-can's virtual bus (its own thread)\n")
         run = run_paced_in_process(s, controller, s.seed, settings=settings, cycles=cycles,
-                                   clock=clock)
+                                   clock=clock, capture=capture)
     m = compute(s, run.trace)
     out.write(f"{s.name}: {s.description}\n")
     out.write(f"{SHORT.get(controller, controller)} paced in real time at {1 / s.ts:.0f} Hz for "
@@ -78,4 +81,7 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
                                       "metrics": m, "jitter": run.loop.jitter,
                                       "rejects": run.loop.rejects, "fault": run.loop.fault})
         out.write(f"wrote {json_path}\n")
+    if capture is not None:
+        out.write(f"wrote {capture} (replay: sdc-hil replay {capture} --scenario {s.name} "
+                  f"--controller {controller})\n")
     return 3 if run.loop.fault is not None else 0

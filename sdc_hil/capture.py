@@ -1,0 +1,109 @@
+"""Every CAN frame of the controller's bus, received and sent, in a file any CAN tool opens.
+
+The file is written by python-can's own log writers, picked by `can.Logger` from the suffix:
+Vector ASC (``.asc``, text) or BLF (``.blf``, binary, compressed). `can.LogReader` reads it back
+(sdc_hil/replay.py does), and so do CANalyzer, BUSMASTER, asammdf and the rest.
+
+Off the control path: the event loop only puts each message on a queue; one writer thread hands
+them to the python-can writer, whose file I/O (and BLF's zlib compression of every 128 KiB
+container) would otherwise stall a cycle now and then. python-can has writers but no queued
+writer, so this thread is the one piece written here (the pattern of logging's QueueListener).
+Received and sent frames enter the same queue from the event loop, so the file holds them in
+the order the loop saw and did them, which is the order a replay needs.
+
+:meth:`CaptureWriter.stop` drains the queue and lets the writer finish its file (BLF writes its
+last container and the header with the frame count only then), so every exit path of the link
+must reach it: ControllerLink.close() does, and the daemon's SIGTERM path ends in close().
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import queue
+import threading
+from pathlib import Path
+
+import can
+
+from .errors import SdcError
+
+log = logging.getLogger(__name__)
+
+#: Suffixes of the python-can writers we accept: both record each frame's direction.
+CAPTURE_SUFFIXES = (".asc", ".blf")
+
+
+class CaptureError(SdcError, ValueError):
+    """A capture file cannot be written or read (wrong suffix, truncated, not a capture)."""
+
+
+def check_capture_path(path: str | Path) -> Path:
+    """The path, if python-can writes ASC or BLF for its suffix; CaptureError if not."""
+    path = Path(path)
+    if path.suffix.lower() not in CAPTURE_SUFFIXES:
+        raise CaptureError(f"{path}: a capture must be .asc or .blf (python-can picks the "
+                           f"format from the suffix), got {path.suffix or 'no suffix'!r}")
+    return path
+
+
+class CaptureWriter(can.Listener):
+    """A can.Listener (for the Notifier: received frames) that also takes our sent frames."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = check_capture_path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._writer = can.Logger(self.path)
+        except (OSError, ValueError) as exc:
+            raise CaptureError(f"cannot write the capture {self.path}: {exc}") from exc
+        self.frames = 0  # written to the file
+        self.error: BaseException | None = None
+        self._queue: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
+        self._stopped = False
+        self._thread = threading.Thread(target=self._drain, name="can-capture", daemon=True)
+        self._thread.start()
+
+    # -- the event loop's side: a put, nothing else --------------------------------------------
+    def on_message_received(self, msg: can.Message) -> None:
+        if not self._stopped:
+            self._queue.put(msg)
+
+    def on_message_sent(self, msg: can.Message) -> None:
+        """A frame we sent (msg.is_rx False, its timestamp the send time)."""
+        if not self._stopped:
+            self._queue.put(msg)
+
+    # -- the writer thread ---------------------------------------------------------------------
+    def _drain(self) -> None:
+        while (msg := self._queue.get()) is not None:
+            if self.error is not None:
+                continue  # keep draining so the loop's puts never pile up
+            try:
+                # One bus, one channel (the writer's 1). The bus's channel is a name, and the
+                # writers take its trailing digits for a number: "sdc-hil-<uuid hex>" can end
+                # in more digits than BLF's 16-bit channel holds. A copy: the loop shares msg.
+                msg = copy.copy(msg)
+                msg.channel = None
+                self._writer.on_message_received(msg)
+                self.frames += 1
+            except Exception as exc:  # noqa: BLE001 - a full disk must not reach the loop
+                # Stop writing: the file stays a complete prefix of the run, not one with holes.
+                self.error = exc
+                log.error("CAN capture %s stopped after %d frames: %s", self.path,
+                          self.frames, exc)
+
+    def stop(self) -> None:
+        """Write what is queued and close the file; idempotent (the Notifier calls it too)."""
+        if self._stopped:
+            return
+        self._stopped = True
+        self._queue.put(None)
+        self._thread.join()
+        try:
+            self._writer.stop()
+        except Exception as exc:  # noqa: BLE001 - reported, the caller is closing down
+            self.error = self.error or exc
+            log.error("CAN capture %s not closed cleanly: %s", self.path, exc)
+        else:
+            log.info("CAN capture: %d frames in %s", self.frames, self.path)
