@@ -114,7 +114,10 @@ def test_dead_controller_trips_the_drive_watchdog_and_latches() -> None:
 @pytest.mark.slow
 def test_dropped_feedback_is_counted_and_sdc_mpc_still_holds_the_limit() -> None:
     s = dataclasses.replace(load_named("table1_limit_0.50", trials=None), trials=1)
-    settings = LoopSettings(period_s=s.ts, paced=False, lockstep_timeout_s=0.005)
+    # K = 50: the host watchdog is tested above; here a 50 ms scheduler stall of a loaded CI
+    # machine (10 cycles x 5 ms) must not end the run that the drop statistics are about.
+    settings = LoopSettings(period_s=s.ts, paced=False, lockstep_timeout_s=0.005,
+                            watchdog_cycles=50)
     b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings, faults=FaultInjection(drop=0.05))
     loop = b.loop
     assert loop.fault is None and loop.cycles == s.steps
