@@ -40,6 +40,16 @@ from .timer import PeriodicTimer
 log = logging.getLogger(__name__)
 
 
+def predict(controller: Controller, x_last: np.ndarray | None, u_last: float) -> np.ndarray:
+    """The stand-in for a missed sample: one step of the controller's own model from the last
+    state and torque (replay.py uses the same rule)."""
+    x = x_last if x_last is not None else np.zeros(4)
+    m = getattr(controller, "model", None)
+    if m is None:
+        return x
+    return m.A @ x + m.B * u_last + m.Bd @ controller.info.d_hat
+
+
 @dataclass(frozen=True)
 class LoopSettings:
     period_s: float = 1e-3
@@ -329,15 +339,7 @@ class ControlLoop:
         if self._misses_in_row >= self.settings.watchdog_cycles:
             self._safe_stop(i, f"no valid feedback for {self._misses_in_row} cycles")
             return None
-        return self._predict()
-
-    def _predict(self) -> np.ndarray:
-        x = self._x_last if self._x_last is not None else np.zeros(4)
-        m = getattr(self.controller, "model", None)
-        if m is None:
-            return x
-        d_hat = self.controller.info.d_hat
-        return m.A @ x + m.B * self._u_last + m.Bd @ d_hat
+        return predict(self.controller, self._x_last, self._u_last)
 
     def _safe_stop(self, i: int, cause: str) -> None:
         if self.fault is None:

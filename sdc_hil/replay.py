@@ -47,9 +47,9 @@ import numpy as np
 from can.io.blf import BLFParseError
 
 from .capture import CaptureError, check_capture_path
-from .controller import Controller
 from .errors import FrameError
 from .experiments.scenario import Scenario, scenario_controller
+from .loop import predict
 from .protocol import (
     TORQUE,
     ControlWord,
@@ -313,19 +313,6 @@ def cycle_times(run: CapturedRun, ts: float, timing: Timing = Timing.AUTO) -> np
 
 
 # --- the replay ------------------------------------------------------------------------------
-
-
-def predict(controller: Controller, x_last: np.ndarray | None, u_last: float) -> np.ndarray:
-    """The live loop's stand-in for a missed sample: one step of the controller's model.
-
-    The rule of ControlLoop._predict (loop.py), repeated here until it is a shared function.
-    """
-    x = x_last if x_last is not None else np.zeros(4)
-    m = getattr(controller, "model", None)
-    if m is None:
-        return x
-    d_hat = controller.info.d_hat
-    return m.A @ x + m.B * u_last + m.Bd @ d_hat
 
 
 @dataclass(frozen=True)
