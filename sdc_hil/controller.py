@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+
+from .settings import Limits
 
 
 @dataclass(slots=True)
@@ -41,6 +43,7 @@ SLACK_ACTIVE = 1e-7  # rad: a slack above this means the soft CBF was relaxed at
 
 class Controller:
     name: str
+    limits: Limits | None = None  # None: a controller that does not know the angle limits
 
     def __init__(self, name: str) -> None:
         self.name = name
@@ -55,6 +58,11 @@ class Controller:
         self.info = StepInfo()
         self.counters = Counters()
         self._last_u = 0.0
+
+    def set_angle_limits(self, lower: float, upper: float) -> None:
+        """New joint-angle bounds (the operator's soft limits) from the next step on."""
+        if self.limits is not None:
+            self.limits = replace(self.limits, y_min=lower, y_max=upper)
 
     def step(self, measurement: np.ndarray, reference: float) -> float:
         """Torque command for the measured state [theta, theta_dot, q, q_dot] and reference."""

@@ -29,6 +29,7 @@ class JitterLog:
         self.n = 0
         self.skipped_periods = 0  # timer expirations beyond one per wait: cycles not run
         self.feedback_misses = 0
+        self.late_cycles = 0  # counted as they come: exact when the ring has wrapped
 
     def record(self, wake: float, feedback: float, compute: float, total: float) -> None:
         """One cycle, microseconds (nan where a figure does not exist, e.g. no feedback)."""
@@ -40,7 +41,13 @@ class JitterLog:
         d["feedback_latency"][i] = feedback
         d["compute"][i] = compute
         d["cycle_total"][i] = total
+        if total > self.period_us:
+            self.late_cycles += 1
         self.n += 1
+
+    @property
+    def deadline_misses(self) -> int:
+        return self.late_cycles + self.skipped_periods
 
     def _values(self, name: str) -> np.ndarray:
         v = self.data[name][: min(self.n, self.capacity)]
@@ -53,8 +60,7 @@ class JitterLog:
             "skipped_periods": self.skipped_periods,
             "feedback_misses": self.feedback_misses,
         }
-        total = self._values("cycle_total")
-        late = int(np.count_nonzero(total > self.period_us))
+        late = self.late_cycles
         out["deadline_misses"] = late + self.skipped_periods
         cycles = max(self.n + self.skipped_periods, 1)
         out["deadline_miss_ratio"] = (late + self.skipped_periods) / cycles

@@ -28,6 +28,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -35,6 +36,8 @@ from .controller import Controller
 from .jitter import JitterLog, format_summary
 from .link import ControllerLink, Feedback
 from .protocol import COUNTER_FIRST, ControlWord, StatusBits, next_counter
+from .references import Hold, Scripted
+from .supervisor import Mode, SoftLimits, Supervisor
 from .timer import PeriodicTimer
 
 log = logging.getLogger(__name__)
@@ -59,7 +62,8 @@ class LoopSettings:
     lockstep_timeout_s: float = 1.0  # unpaced: how long one feedback may take
     summary_every_s: float = 5.0  # periodic jitter summary in the log (0: only at the end)
     startup_timeout_s: float = 5.0  # the drive must answer a SYNC within this before we start
-    stop_ramp_s: float = 0.2  # asked to stop: torque from the last command to 0 over this
+    stop_ramp_s: float = 0.2  # asked to stop (or disable): torque from the last command to 0
+    record_s: float = 60.0  # an open-ended run keeps the last this many seconds per cycle
 
     def __post_init__(self) -> None:
         if not self.period_s > 0:
@@ -70,6 +74,8 @@ class LoopSettings:
             raise ValueError(f"watchdog_cycles must be at least 1, got {self.watchdog_cycles}")
         if not 0 <= self.stop_ramp_s < math.inf:
             raise ValueError(f"stop_ramp_s must be finite and >= 0, got {self.stop_ramp_s}")
+        if not 0 < self.record_s < math.inf:
+            raise ValueError(f"record_s must be finite and positive, got {self.record_s}")
 
     @property
     def ramp_cycles(self) -> int:
@@ -78,7 +84,8 @@ class LoopSettings:
 
 @dataclass
 class LoopRecord:
-    """Per-cycle record for metrics and plots (preallocated)."""
+    """Per-cycle record for metrics and plots, preallocated. Cycle i is row i % capacity: a run
+    longer than the capacity keeps its newest cycles (`chronological` puts them in order)."""
 
     t: np.ndarray
     x: np.ndarray  # the measurement the controller used (predicted on a miss)
@@ -86,11 +93,27 @@ class LoopRecord:
     reference: np.ndarray
     valid: np.ndarray  # feedback arrived in time
     compute_us: np.ndarray  # the controller step
+    mode: np.ndarray  # supervisor.Mode
 
     @classmethod
     def empty(cls, n: int) -> LoopRecord:
         return cls(np.full(n, np.nan), np.full((n, 4), np.nan), np.zeros(n), np.full(n, np.nan),
-                   np.zeros(n, dtype=bool), np.full(n, np.nan))
+                   np.zeros(n, dtype=bool), np.full(n, np.nan), np.zeros(n, dtype=np.int8))
+
+    @property
+    def capacity(self) -> int:
+        return len(self.t)
+
+    def chronological(self, cycles: int) -> tuple[int, LoopRecord]:
+        """(first cycle kept, the kept cycles in order) after `cycles` cycles."""
+        n = self.capacity
+        if cycles <= n:
+            return 0, LoopRecord(*(a[:cycles] for a in self._arrays()))
+        order = np.roll(np.arange(n), -(cycles % n))
+        return cycles - n, LoopRecord(*(a[order] for a in self._arrays()))
+
+    def _arrays(self) -> tuple[np.ndarray, ...]:
+        return self.t, self.x, self.u, self.reference, self.valid, self.compute_us, self.mode
 
 
 @dataclass
@@ -132,9 +155,23 @@ class _Ramp:
     def left(self) -> int:
         return self.n - self.k
 
+    @property
+    def last(self) -> float:
+        return self.u0 * (1.0 - self.k / self.n)
+
     def next(self) -> float:
         self.k += 1
-        return self.u0 * (1.0 - self.k / self.n)
+        return self.last
+
+
+class CycleRecorder(Protocol):
+    """Where each cycle goes besides the loop's own record (telemetry.Recorder): cheap, never
+    blocking, never raising."""
+
+    def append(self, t: float, x: np.ndarray, reference: float, lower: float, upper: float,
+               u: float, d_hat: np.ndarray, h_upper: float, h_lower: float, slack: float,
+               margin: float, wake_us: float, feedback_us: float, compute_us: float,
+               total_us: float, valid: bool, mode: int) -> None: ...
 
 
 class ControlLoop:
@@ -144,29 +181,56 @@ class ControlLoop:
         controller: Controller,
         reference: Callable[[float], float],
         settings: LoopSettings,
-        cycles: int,
+        cycles: int | None,
         events: LoopEvents | None = None,
+        supervisor: Supervisor | None = None,
+        recorder: CycleRecorder | None = None,
+        zero: np.ndarray | None = None,
     ) -> None:
-        self.link, self.controller, self.reference = link, controller, reference
+        """`cycles` None runs until asked to stop. Without a supervisor the loop is enabled from
+        the start and follows `reference`; with one, the supervisor says what to do (and its
+        reference replaces `reference`). `zero` is subtracted from every measurement (the
+        encoder zero offsets of a calibration)."""
+        self.link, self.controller = link, controller
         self.settings = settings
         self.cycles = cycles
         self.events = events or LoopEvents()
+        lim = controller.limits
+        bounds = (lim.y_min, lim.y_max) if lim is not None else (-math.inf, math.inf)
+        self.supervisor = supervisor or Supervisor(SoftLimits(*bounds),
+                                                   Scripted(reference, "reference"))
+        self.recorder = recorder
+        self.zero = zero
         period_us = settings.period_s * 1e6
-        capacity = cycles + settings.ramp_cycles  # a stop may come in the last cycle
+        capacity = (cycles + settings.ramp_cycles if cycles is not None  # a stop may come last
+                    else int(math.ceil(settings.record_s / settings.period_s)))
         self.jitter = JitterLog(capacity=capacity, period_us=period_us,
                                 histogram_us=max(1000, int(2 * period_us)))
         self.record = LoopRecord.empty(capacity)
         self.fault: str | None = None
         self.fault_cycle: int | None = None
+        self.faults = 0  # safe stops so far (an operator's reset clears `fault`, not this)
+        self.cycle = 0  # cycles run so far
+        self.last_feedback: Feedback | None = None
         self._misses_in_row = 0
         self._pending: Feedback | None = None  # a sample already in hand for the next cycle
         self._x_last: np.ndarray | None = None
         self._u_last = 0.0
-        self._ramp: _Ramp | None = None
+        self._ramp: _Ramp | None = None  # the stop ramp: the loop ends after it
+        self._disable_ramp: _Ramp | None = None  # the operator's disable: DISABLED after it
         self._stop: asyncio.Event | None = None
         self._abort: asyncio.Event | None = None
         self.stopped: str | None = None
         self.stop_cycle: int | None = None
+
+    @property
+    def x_last(self) -> np.ndarray | None:
+        """The last measurement (or prediction) the loop had."""
+        return self._x_last
+
+    @property
+    def u_last(self) -> float:
+        return self._u_last
 
     # -- the cycle --------------------------------------------------------------------------
     async def run(self, stop: asyncio.Event | None = None,
@@ -209,6 +273,7 @@ class ControlLoop:
                 self.events.cycle(time.monotonic_ns())
                 counter = next_counter(counter)
                 i += 1
+                self.cycle = i
                 if time.monotonic() >= next_summary:
                     log.info("loop timing:\n%s", format_summary(self.jitter.summary()))
                     next_summary += s.summary_every_s
@@ -245,16 +310,18 @@ class ControlLoop:
             return False
         if self._stop is not None and self._stop.is_set():
             self.stop_cycle = i
-            if self.fault is not None or self.settings.ramp_cycles == 0:
+            enabled = self.fault is None and self.supervisor.mode is not Mode.DISABLED
+            if not enabled or self.settings.ramp_cycles == 0:
                 self.stopped = "at once"
-                log.info("stop requested at cycle %d: %s", i, "in safe stop, the drive is "
-                         "disabled already" if self.fault is not None else "no ramp configured")
+                log.info("stop requested at cycle %d: %s", i, "no ramp configured" if enabled
+                         else "the drive is disabled already")
                 return False
-            self._ramp = _Ramp(self._u_last, self.settings.ramp_cycles)
+            u0 = self._u_last if self._disable_ramp is None else self._disable_ramp.last
+            self._ramp, self._disable_ramp = _Ramp(u0, self.settings.ramp_cycles), None
             log.info("stop requested at cycle %d: torque %.3f N m to zero over %d cycles", i,
-                     self._u_last, self._ramp.n)
+                     u0, self._ramp.n)
             return True
-        return i < self.cycles
+        return self.cycles is None or i < self.cycles
 
     async def _await_drive(self, counter: int) -> tuple[int, Feedback | None]:
         """SYNC until the drive answers (the emulator warms up, a rig drive boots).
@@ -285,6 +352,7 @@ class ControlLoop:
     async def _cycle(self, i: int, t: float, counter: int, deadline: int, wake: int,
                      feedback_deadline: int) -> None:
         link = self.link
+        fb: Feedback | None
         if self._pending is not None:
             fb, self._pending = self._pending, None
             latency = math.nan
@@ -294,37 +362,90 @@ class ControlLoop:
             timeout = max(feedback_deadline - sent, 0) / 1e9
             fb = await link.feedback(counter, timeout)
             latency = (fb.received_ns - sent) / 1e3 if fb is not None else math.nan
-        ref = float(self.reference(t))
-        rec = self.record
-        rec.t[i], rec.reference[i], rec.valid[i] = t, ref, fb is not None
-
+        if fb is not None:
+            self.last_feedback = fb
+        sup = self.supervisor
+        if sup.take("limits_changed"):
+            self.controller.set_angle_limits(sup.limits.lower, sup.limits.upper)
+        ref = float(sup.reference(t))
         # An abort that came while this cycle waited for feedback: no torque any more.
         x = self._measurement(i, fb) if self.fault is None and not self._aborted() else None
-        if x is None:  # safe stop: keep the drive disabled every cycle
-            link.send_torque(0.0, ControlWord.DISABLE, counter)
-            rec.u[i] = 0.0
-            self.jitter.record((wake - deadline) / 1e3, latency, math.nan,
-                               (time.monotonic_ns() - deadline) / 1e3)
-            return
         c0 = time.monotonic_ns()
-        if self._ramp is not None:
-            u = self._ramp.next()  # stopping: the controller is done, the torque falls to zero
-        else:
-            # A bug in a step must stop the joint, not the loop.
-            try:
-                u = self.controller.step(x, ref)
-            except Exception as exc:  # noqa: BLE001
-                log.exception("controller step failed")
-                self._safe_stop(i, f"controller error: {exc}")
-                link.send_torque(0.0, ControlWord.DISABLE, counter)
-                return
+        word, u = self._command(i, x, ref)
         c1 = time.monotonic_ns()
-        link.send_torque(u, ControlWord.ENABLE, counter)
+        link.send_torque(u, word, counter)
         done = time.monotonic_ns()
-        rec.x[i], rec.u[i], rec.compute_us[i] = x, u, (c1 - c0) / 1e3
-        self._x_last, self._u_last = x, u
-        self.jitter.record((wake - deadline) / 1e3, latency, (c1 - c0) / 1e3,
-                           (done - deadline) / 1e3)
+        stepped = word is ControlWord.ENABLE and self._ramp is None and self._disable_ramp is None
+        compute = (c1 - c0) / 1e3 if stepped else math.nan
+        j = i % self.record.capacity
+        rec = self.record
+        rec.t[j], rec.reference[j], rec.valid[j] = t, ref, fb is not None
+        rec.u[j], rec.compute_us[j], rec.mode[j] = u, compute, sup.mode
+        rec.x[j] = x if x is not None else math.nan
+        if x is not None:
+            self._x_last = x
+        self._u_last = u
+        wake_us, total_us = (wake - deadline) / 1e3, (done - deadline) / 1e3
+        self.jitter.record(wake_us, latency, compute, total_us)
+        if self.recorder is not None:
+            info = self.controller.info
+            self.recorder.append(
+                t, rec.x[j], ref, sup.limits.lower, sup.limits.upper, u, info.d_hat,
+                info.h_upper, info.h_lower, info.slack, info.margin, wake_us, latency, compute,
+                total_us, fb is not None, int(sup.mode))
+
+    def _command(self, i: int, x: np.ndarray | None, ref: float) -> tuple[ControlWord, float]:
+        """The control word and torque of this cycle; carries out the supervisor's requests."""
+        sup = self.supervisor
+        if x is None:  # safe stop: the drive disabled every cycle until an operator's reset
+            sup.enable_requested = sup.disable_requested = sup.quick_stop_requested = False
+            if sup.take("reset_requested") and self.fault is not None and not self._aborted():
+                log.info("fault reset by the operator at cycle %d (was: %s)", i, self.fault)
+                self.fault = self.fault_cycle = None
+                self._misses_in_row = 0
+                sup.mode = Mode.DISABLED
+                return ControlWord.FAULT_RESET, 0.0
+            return ControlWord.DISABLE, 0.0
+        if sup.take("quick_stop_requested"):
+            self._safe_stop(i, "quick stop by the operator")
+            return ControlWord.QUICK_STOP, 0.0
+        if self._ramp is not None:  # stopping: the controller is done, the torque falls to zero
+            return ControlWord.ENABLE, self._ramp.next()
+        if self._disable_ramp is not None:
+            u = self._disable_ramp.next()
+            if self._disable_ramp.left == 0:
+                self._disable_ramp = None
+                sup.mode = Mode.DISABLED
+                log.info("disabled by the operator at cycle %d", i)
+                return ControlWord.DISABLE, 0.0
+            return ControlWord.ENABLE, u
+        if sup.mode is Mode.DISABLED:
+            if not sup.take("enable_requested"):
+                return ControlWord.DISABLE, 0.0
+            self._enable(i, x)
+        if sup.take("disable_requested"):
+            n = self.settings.ramp_cycles
+            if n <= 1:
+                sup.mode = Mode.DISABLED
+                return ControlWord.DISABLE, 0.0
+            sup.mode = Mode.DISABLING
+            self._disable_ramp = _Ramp(self._u_last, n)
+            return ControlWord.ENABLE, self._disable_ramp.next()
+        # A bug in a step must stop the joint, not the loop.
+        try:
+            return ControlWord.ENABLE, self.controller.step(x, ref)
+        except Exception as exc:  # noqa: BLE001
+            log.exception("controller step failed")
+            self._safe_stop(i, f"controller error: {exc}")
+            return ControlWord.DISABLE, 0.0
+
+    def _enable(self, i: int, x: np.ndarray) -> None:
+        """Start the controller afresh, holding the angle the joint is at."""
+        sup = self.supervisor
+        self.controller.reset()
+        sup.reference = Hold(joint_angle(self.controller, x))
+        sup.mode = Mode.ENABLED
+        log.info("enabled by the operator at cycle %d: %s", i, sup.reference.describe())
 
     def _measurement(self, i: int, fb: Feedback | None) -> np.ndarray | None:
         """The measured state, the model's prediction on a miss, or None: safe stop now."""
@@ -333,7 +454,7 @@ class ControlLoop:
                 self._safe_stop(i, f"drive fault (code {fb.fault_code})")
                 return None
             self._misses_in_row = 0
-            return fb.x
+            return fb.x - self.zero if self.zero is not None else fb.x
         self.jitter.feedback_misses += 1
         self._misses_in_row += 1
         if self._misses_in_row >= self.settings.watchdog_cycles:
@@ -344,9 +465,18 @@ class ControlLoop:
     def _safe_stop(self, i: int, cause: str) -> None:
         if self.fault is None:
             self.fault, self.fault_cycle = cause, i
+            self.faults += 1
+            self.supervisor.mode = Mode.FAULT
+            self._disable_ramp = None
             log.error("safe stop at cycle %d: %s", i, cause)
             self.events.safe_stop(cause)
 
     def _disable(self, counter: int) -> None:
         """Leave the drive disabled with zero torque whatever ended the loop."""
         self.link.send_torque(0.0, ControlWord.DISABLE, counter)
+
+
+def joint_angle(controller: Controller, x: np.ndarray) -> float:
+    """The limited angle y = C x of the controller's model (the link angle without one)."""
+    m = getattr(controller, "model", None)
+    return float(m.C @ x) if m is not None else float(x[2])

@@ -167,6 +167,7 @@ class MpcController(Controller):
             if n_m:
                 M[rows, :n_m] = cbf.margin_map()
             M[rows, i_one] = cbf.base(self.limits.y_min, self.limits.y_max, margin_fixed)
+            self._limit_column = (rows, i_one, margin_fixed)
             M[rows, i_x:i_d] = cbf.Hx
             M[rows, i_d:] = cbf.Hd
             M[-1, i_x:i_d] = self.model.C
@@ -215,6 +216,12 @@ class MpcController(Controller):
             kwargs = {"G": np.asfortranarray(G), "h_u": np.zeros(cbf.rows)}
         solver.setup(P=np.asfortranarray(P), c=c, x_l=self._x_l, x_u=self._x_u, **kwargs)
         self._solver = solver
+
+    def set_angle_limits(self, lower: float, upper: float) -> None:
+        super().set_angle_limits(lower, upper)
+        if self.qp.cbf is not None:  # the limits enter only the constant column of M
+            rows, col, margin_fixed = self._limit_column
+            self._M[rows, col] = self.qp.cbf.base(lower, upper, margin_fixed)
 
     def reset(self) -> None:
         super().reset()
