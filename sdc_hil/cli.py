@@ -10,12 +10,13 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from .errors import SdcError
 
 if TYPE_CHECKING:
     from .experiments.scenario import Scenario
+    from .service_config import ServiceConfig
 
 EXIT_USAGE = 2
 
@@ -81,14 +82,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _scenario(text: str) -> Scenario:
-    """A scenario file, or the name of a built-in one (table2_group1, ...)."""
-    from .experiments.reproduce import scenario_dir
-    from .experiments.scenario import load_scenario
+    from .experiments.scenario import find_scenario
 
-    path = Path(text)
-    if not path.exists() and (scenario_dir() / f"{text}.yaml").exists():
-        path = scenario_dir() / f"{text}.yaml"
-    return load_scenario(path)
+    return find_scenario(text)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -120,32 +116,55 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    from .daemon import BusSpec, ServiceOptions, at_period, run_daemon
-    from .loop import LoopSettings
-    from .realtime import RealtimeSettings
+def _service_config(args: argparse.Namespace) -> ServiceConfig:
+    """The configuration file's settings (or, without one, a scenario run), with every flag
+    given on the command line in place of its key."""
+    from dataclasses import replace
 
-    s = _scenario(args.scenario)
-    if args.period_ms is not None:
-        s = at_period(s, args.period_ms / 1e3)
-    # In one process the virtual bus round trip alone takes ~0.45 ms at 1 kHz (as in `demo`):
-    # with the emulator in here, wait for feedback until 0.8 of the period.
-    budget = 0.8 if args.emulate else LoopSettings.feedback_budget
-    settings = LoopSettings(period_s=s.ts, paced=not args.lockstep,
-                            watchdog_cycles=args.watchdog_cycles, feedback_budget=budget,
-                            lockstep_timeout_s=args.feedback_timeout_ms / 1e3,
-                            stop_ramp_s=args.stop_ramp_s,
-                            startup_timeout_s=args.startup_timeout_s)
-    seconds = args.seconds if args.seconds is not None else s.duration
-    bus = BusSpec(args.interface, args.channel, args.node)
+    from .service_config import ServiceConfig, SocketSettings, Start, load_service_config
+
+    def given(**kw: Any) -> dict[str, Any]:
+        return {k: v for k, v in kw.items() if v is not None and v is not False}
+
+    if args.config is not None:
+        cfg = load_service_config(args.config)
+        cfg = replace(cfg, **given(scenario=args.scenario))
+    elif args.scenario is not None:
+        # A scenario named on the command line is asked to run: enabled from the start, for
+        # the scenario's duration unless --seconds says otherwise.
+        cfg = ServiceConfig(scenario=args.scenario, start=Start.SCENARIO,
+                            seconds=_scenario(args.scenario).duration)
+    else:
+        raise SdcError("run: give --config FILE (see config/daemon.yaml) or --scenario NAME")
+    return replace(
+        cfg, **given(controller=args.controller, seconds=args.seconds, json=args.json,
+                     calibration=args.calibration,
+                     start=Start(args.start) if args.start else None),
+        bus=replace(cfg.bus, **given(interface=args.interface, channel=args.channel,
+                                     node_id=args.node)),
+        loop=replace(cfg.loop, **given(
+            period_ms=args.period_ms, lockstep=args.lockstep,
+            feedback_timeout_ms=args.feedback_timeout_ms, watchdog_cycles=args.watchdog_cycles,
+            startup_timeout_s=args.startup_timeout_s, stop_ramp_s=args.stop_ramp_s)),
+        realtime=replace(cfg.realtime, **given(
+            fifo_priority=args.sched_fifo, cpus=args.cpu, mlockall=args.mlockall,
+            freeze_gc=args.freeze_gc)),
+        socket=replace(cfg.socket or SocketSettings(), path=args.socket) if args.socket
+        else cfg.socket,
+        recording=replace(cfg.recording, **given(
+            rrd=args.record, live=args.live, summary_png=args.summary,
+            capture=str(args.capture) if args.capture else None)),
+    )
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .daemon import ServiceOptions, run_daemon
+
     options = ServiceOptions(
-        realtime=RealtimeSettings(fifo_priority=args.sched_fifo, cpus=args.cpu or (),
-                                  mlockall=args.mlockall, freeze_gc=args.freeze_gc),
         emulate=args.emulate, emulate_trace=Path(args.emulate_trace) if args.emulate_trace
         else None, emulate_watchdog_s=args.emulate_watchdog_ms / 1e3
         if args.emulate_watchdog_ms is not None else None, stall_after_s=args.stall_after)
-    return run_daemon(s, args.controller, bus, settings, seconds, sys.stdout,
-                      Path(args.json) if args.json else None, options)
+    return run_daemon(_service_config(args), sys.stdout, options)
 
 
 def _positive_float(text: str) -> float:
@@ -281,30 +300,46 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--json", metavar="OUT", help="write the metrics and agreement as JSON")
     y.set_defaults(func=cmd_replay)
 
-    u = sub.add_parser("run", help="the controller daemon against the drive on the bus")
-    u.add_argument("--scenario", required=True, help="file or built-in name: controller "
-                   "settings, nominal model, limits and reference")
-    u.add_argument("--controller", type=_controller, default="sdc_mpc")
-    u.add_argument("--interface", default="socketcan", help="python-can interface")
-    u.add_argument("--channel", default="vcan0")
-    u.add_argument("--node", type=_positive_int, default=1, help="CANopen node id of the drive")
+    u = sub.add_parser("run", help="the controller daemon against the drive on the bus",
+                       description="Flags override the keys of --config FILE.")
+    u.add_argument("--config", metavar="FILE", help="daemon configuration (config/daemon.yaml)")
+    u.add_argument("--scenario", help="file or built-in name: controller settings, nominal "
+                   "model, limits and reference (without --config: run it, enabled at once)")
+    u.add_argument("--controller", type=_controller, default=None, help="default sdc_mpc")
+    u.add_argument("--start", choices=("disabled", "scenario"), default=None,
+                   help="disabled: wait for `sdc-hil enable` (the --config default); scenario: "
+                   "follow the scenario's reference at once")
+    u.add_argument("--interface", default=None, help="python-can interface (socketcan)")
+    u.add_argument("--channel", default=None, help="CAN channel (vcan0)")
+    u.add_argument("--node", type=_positive_int, default=None, help="CANopen node id (1)")
     u.add_argument("--seconds", type=_positive_float, default=None,
-                   help="run time (default: the scenario's duration; SIGTERM stops earlier)")
+                   help="run time (--config default: until stopped; with --scenario: its "
+                   "duration)")
     u.add_argument("--period-ms", type=_positive_float, default=None,
                    help="loop period (default: the scenario's ts)")
     u.add_argument("--lockstep", action="store_true",
                    help="unpaced, for an emulator in lockstep: next cycle when the last is done")
-    u.add_argument("--feedback-timeout-ms", type=_positive_float, default=1000.0,
-                   help="with --lockstep: how long one feedback may take")
-    u.add_argument("--watchdog-cycles", type=_positive_int, default=10,
-                   help="cycles without valid feedback before the safe stop (K)")
-    u.add_argument("--startup-timeout-s", type=_positive_float, default=5.0, metavar="S",
-                   help="the drive must answer within S s of starting (default 5)")
-    u.add_argument("--stop-ramp-s", type=_non_negative_float, default=0.2, metavar="S",
-                   help="on SIGTERM/SIGINT: torque to zero over S s, then disable (default "
-                   "0.2; a second signal disables at once)")
+    u.add_argument("--feedback-timeout-ms", type=_positive_float, default=None,
+                   help="with --lockstep: how long one feedback may take (1000)")
+    u.add_argument("--watchdog-cycles", type=_positive_int, default=None,
+                   help="cycles without valid feedback before the safe stop (K, 10)")
+    u.add_argument("--startup-timeout-s", type=_positive_float, default=None, metavar="S",
+                   help="the drive must answer within S s of starting (5)")
+    u.add_argument("--stop-ramp-s", type=_non_negative_float, default=None, metavar="S",
+                   help="on SIGTERM/SIGINT or disable: torque to zero over S s (0.2; a second "
+                   "signal disables at once)")
+    u.add_argument("--calibration", metavar="FILE",
+                   help="nominal model and encoder zeros from `sdc-hil calibrate`")
+    u.add_argument("--socket", metavar="PATH", help="command socket (status, enable, jog, ...)")
     u.add_argument("--json", metavar="OUT", help="write the run's figures as JSON")
     u.add_argument("--verbose", "-v", action="store_true", help="debug logging")
+    tm = u.add_argument_group("telemetry")
+    tm.add_argument("--record", metavar="OUT.rrd", help="Rerun recording of every cycle")
+    tm.add_argument("--live", metavar="URL", help="stream to a Rerun viewer instead (e.g. "
+                    "rerun+http://127.0.0.1:9876/proxy, or 'spawn')")
+    tm.add_argument("--summary", metavar="OUT.png", help="summary plot at the end of the run")
+    tm.add_argument("--capture", type=_capture_path, default=None, metavar="OUT.blf|OUT.asc",
+                    help="every CAN frame of the bus (python-can's BLF or ASC writer)")
     rt = u.add_argument_group("real time (each applied when permitted, else a warning)")
     rt.add_argument("--sched-fifo", type=_fifo_priority, default=None, metavar="PRIO",
                     help="SCHED_FIFO at this priority (1..99)")

@@ -43,7 +43,6 @@ SLACK_ACTIVE = 1e-7  # rad: a slack above this means the soft CBF was relaxed at
 
 class Controller:
     name: str
-    limits: Limits | None = None  # None: a controller that does not know the angle limits
 
     def __init__(self, name: str) -> None:
         self.name = name
@@ -60,9 +59,11 @@ class Controller:
         self._last_u = 0.0
 
     def set_angle_limits(self, lower: float, upper: float) -> None:
-        """New joint-angle bounds (the operator's soft limits) from the next step on."""
-        if self.limits is not None:
-            self.limits = replace(self.limits, y_min=lower, y_max=upper)
+        """New joint-angle bounds (the operator's soft limits) from the next step on; a no-op for
+        a controller without `limits` (one that does not know the angle limits)."""
+        limits: Limits | None = getattr(self, "limits", None)
+        if limits is not None:
+            self.limits = replace(limits, y_min=lower, y_max=upper)
 
     def step(self, measurement: np.ndarray, reference: float) -> float:
         """Torque command for the measured state [theta, theta_dot, q, q_dot] and reference."""

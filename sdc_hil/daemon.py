@@ -26,7 +26,7 @@ import signal
 import sys
 import time
 import uuid
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
@@ -34,18 +34,24 @@ import can
 import numpy as np
 
 from .controller import Controller
-from .errors import SdcError
-from .experiments.scenario import Scenario, scenario_controller
+from .errors import ConfigError, SdcError
+from .experiments.scenario import Scenario, find_scenario, scenario_controller
 from .fileio import write_json_atomic
 from .jitter import format_summary
 from .link import ControllerLink, open_bus
 from .loop import ControlLoop, LoopEvents, LoopResult, LoopSettings
 from .notify import SystemdNotify, WatchdogPinger, watchdog_interval
+from .operator import JointLimits, Operator, load_soft_limits
 from .protocol import FrameIds
-from .realtime import RealtimeReport, RealtimeSettings, apply, gc_frozen
+from .realtime import RealtimeReport, apply, gc_frozen
+from .references import Scripted
+from .service_config import BusSpec, RecordingSettings, ServiceConfig, Start
+from .supervisor import Mode, SoftLimits, Supervisor
 
 if TYPE_CHECKING:
+    from .command.server import CommandServer
     from .experiments.bus_runner import EmulatorThread
+    from .telemetry.recorder import Recorder
 
 log = logging.getLogger(__name__)
 EXIT_SAFE_STOP = 3
@@ -53,15 +59,9 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
 @dataclass(frozen=True)
-class BusSpec:
-    interface: str = "socketcan"
-    channel: str = "vcan0"
-    node_id: int = 1
-
-
-@dataclass(frozen=True)
 class ServiceOptions:
-    realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
+    """What the configuration file does not say: emulation and test aids."""
+
     emulate: bool = False  # firmware_sim in this process stands in for the drive
     emulate_trace: Path | None = None  # with emulate: the emulated rig's trace (.npz) at exit
     emulate_watchdog_s: float | None = None  # with emulate: the drive's command watchdog
@@ -75,19 +75,19 @@ def at_period(s: Scenario, period_s: float) -> Scenario:
 
 
 def measured_tracking(s: Scenario, result: LoopResult) -> dict[str, float | None]:
-    """Tracking as the daemon sees it (measured angles, not the true plant)."""
-    rec = result.record
-    n = result.cycles
-    valid = rec.valid[:n] & np.isfinite(rec.x[:n, 0])  # not the cycles in safe stop
+    """Tracking as the daemon sees it (measured angles, not the true plant) while enabled."""
+    _, rec = result.record.chronological(result.cycles)
+    valid = rec.valid & np.isfinite(rec.x[:, 0]) & (rec.mode == Mode.ENABLED)
     if not valid.any():
         return {"rmse": None, "mae": None, "max_violation": None}
-    y = rec.x[:n, 0][valid] / s.nominal.N_m
-    r = np.clip(rec.reference[:n][valid], s.limits.lower, s.limits.upper)
+    y = rec.x[:, 0][valid] / s.nominal.N_m
+    lower, upper = result.limits
+    r = np.clip(rec.reference[valid], lower, upper)
     e = y - r
     return {
         "rmse": float(np.sqrt(np.mean(e**2))),
         "mae": float(np.max(np.abs(e))),
-        "max_violation": float(max(0.0, np.max(y - s.limits.upper), np.max(s.limits.lower - y))),
+        "max_violation": float(max(0.0, np.max(y - upper), np.max(lower - y))),
     }
 
 
@@ -148,14 +148,20 @@ class ServeResult:
     emulated_drive: dict[str, object] | None = None
 
 
-def _start_emulator(s: Scenario, node_id: int, channel: str,
-                    watchdog_s: float | None) -> EmulatorThread:
+def _start_emulator(s: Scenario, node_id: int, channel: str, watchdog_s: float | None,
+                    scripted: bool) -> EmulatorThread:
+    """The scenario's rig; its load profile only when the scenario runs from the start (the
+    profile's times count from the emulator's start, which an operator's enable is not tied
+    to: a load step on a disabled joint would only spin it into the end stop)."""
     from firmware_sim.emulator import Clock, Emulator
+    from firmware_sim.rig import LoadProfile
 
     from .experiments.bus_runner import EmulatorThread
     from .experiments.rigs import rig_of
 
     rig = rig_of(s, s.seed, node_id=node_id)
+    if not scripted:
+        rig = replace(rig, load=LoadProfile())
     if watchdog_s is not None:
         rig = replace(rig, drive=replace(rig.drive, watchdog_s=watchdog_s))
     thread = EmulatorThread(Emulator(rig, can.Bus(interface="virtual", channel=channel),
@@ -165,10 +171,71 @@ def _start_emulator(s: Scenario, node_id: int, channel: str,
     return thread
 
 
-async def _serve(s: Scenario, controller: str, bus: BusSpec, settings: LoopSettings,
-                 cycles: int, options: ServiceOptions, events: ServiceEvents) -> ServeResult:
+@dataclass(frozen=True)
+class Plan:
+    """A run as the configuration says, checked before anything opens."""
+
+    scenario: Scenario
+    settings: LoopSettings
+    cycles: int | None
+    hard: JointLimits
+    soft: JointLimits
+    zero: np.ndarray | None  # encoder zero offsets to subtract, from the calibration
+
+
+def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
+    s = find_scenario(cfg.scenario)
+    zero = None
+    if cfg.calibration is not None:
+        from .calibration.file import apply_calibration, load_calibration, zero_offsets
+
+        cal = load_calibration(cfg.calibration)
+        s, zero = apply_calibration(s, cal), zero_offsets(cal)
+    if cfg.loop.period_ms is not None:
+        s = at_period(s, cfg.loop.period_ms / 1e3)
+    settings = cfg.loop.settings(s.ts, emulate)
+    hard = JointLimits(*(cfg.limits.hard or (s.limits.lower, s.limits.upper)))
+    soft_file = Path(cfg.limits.soft_file) if cfg.limits.soft_file else None
+    if soft_file is not None and soft_file.exists():
+        soft = load_soft_limits(soft_file, hard)
+    else:
+        soft = JointLimits(s.limits.lower, s.limits.upper)
+        if not hard.contains(soft.lower, soft.upper):
+            raise ConfigError(cfg.scenario, "limits", f"the scenario's limits [{soft.lower:g}, "
+                              f"{soft.upper:g}] leave the rig's hard limits [{hard.lower:g}, "
+                              f"{hard.upper:g}]")
+    cycles = None if cfg.seconds is None else max(1, int(round(cfg.seconds / s.ts)))
+    return Plan(s, settings, cycles, hard, soft, zero)
+
+
+def open_recorder(r: RecordingSettings, s: Scenario, period_s: float) -> Recorder | None:
+    if r.rrd is None and r.live is None:
+        return None
+    from .telemetry.recorder import Recorder, RecordingTarget
+
+    return Recorder(RecordingTarget(path=Path(r.rrd) if r.rrd else None, live=r.live),
+                    recording_name=s.name, period_s=period_s)
+
+
+async def start_command_server(cfg: ServiceConfig, p: Plan, control: ControlLoop,
+                               running: str, realtime: str) -> CommandServer:
+    from .command.server import CommandServer
+
+    assert cfg.socket is not None
+    soft_file = Path(cfg.limits.soft_file) if cfg.limits.soft_file else None
+    operator = Operator(control, p.hard, soft_file, cfg.jog, running, realtime)
+    server = CommandServer(cfg.socket.path, operator.handle, mode=cfg.socket.mode,
+                           owner=cfg.socket.owner, group=cfg.socket.group)
+    await server.start()
+    log.info("commands on %s", cfg.socket.path)
+    return server
+
+
+async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, options: ServiceOptions,
+                 events: ServiceEvents) -> ServeResult:
     loop = asyncio.get_running_loop()
     stop, abort = asyncio.Event(), asyncio.Event()
+    s, settings = p.scenario, p.settings
 
     def on_signal(sig: signal.Signals) -> None:
         if not stop.is_set():
@@ -185,24 +252,35 @@ async def _serve(s: Scenario, controller: str, bus: BusSpec, settings: LoopSetti
     for sig in STOP_SIGNALS:
         loop.add_signal_handler(sig, on_signal, sig)
     emulator = None
-    can_bus = link = None
+    can_bus = link = server = recorder = None
     try:
         events.notify.status("starting: opening the bus")
         if options.emulate:  # before the real-time knobs: the drive's thread does not inherit
-            emulator = _start_emulator(s, bus.node_id, bus.channel, options.emulate_watchdog_s)
-        rt = apply(options.realtime)  # before the bus: its receive thread inherits them
+            emulator = _start_emulator(s, bus.node_id, bus.channel, options.emulate_watchdog_s,
+                                       cfg.start is Start.SCENARIO)
+        rt = apply(cfg.realtime)  # before the bus: its receive thread inherits them
         can_bus = open_bus(bus.interface, bus.channel)
-        link = ControllerLink(can_bus, FrameIds(bus.node_id), loop)
-        ctrl: Controller = scenario_controller(s, controller)
+        capture = cfg.recording.capture
+        link = ControllerLink(can_bus, FrameIds(bus.node_id), loop,
+                              capture=Path(capture) if capture else None)
+        ctrl: Controller = scenario_controller(s, cfg.controller)
+        ctrl.set_angle_limits(p.soft.lower, p.soft.upper)
         if options.stall_after_s is not None:
             ctrl = _Stalling(ctrl, options.stall_after_s)
-        events.running = (f"running: {controller} at {1 / settings.period_s:g} Hz on "
+        supervisor = Supervisor(SoftLimits(p.soft.lower, p.soft.upper),
+                                Scripted(lambda t: float(s.reference(t)), s.name)
+                                if cfg.start is Start.SCENARIO else None)
+        recorder = open_recorder(cfg.recording, s, settings.period_s)
+        events.running = (f"running: {cfg.controller} at {1 / settings.period_s:g} Hz on "
                           f"{bus.interface}:{bus.channel}; real time: {rt.summary()}")
+        control = ControlLoop(link, ctrl, supervisor.reference, settings, p.cycles, events,
+                              supervisor, recorder, p.zero)
+        if cfg.socket is not None:
+            server = await start_command_server(cfg, p, control, events.running, rt.summary())
         events.notify.status(f"starting: waiting for the drive on {bus.interface}:"
                              f"{bus.channel} (node {bus.node_id})")
-        with gc_frozen(options.realtime.freeze_gc):
-            result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings,
-                                       cycles, events).run(stop, abort)
+        with gc_frozen(cfg.realtime.freeze_gc):
+            result = await control.run(stop, abort)
         drive: dict[str, object] | None = None
         if emulator is not None:
             await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
@@ -215,6 +293,12 @@ async def _serve(s: Scenario, controller: str, bus: BusSpec, settings: LoopSetti
             emulator = None
         return ServeResult(result, rt, events.pinger.pings, drive)
     finally:
+        # The drive is disabled by now (the loop's own finally); close what records the run.
+        if server is not None:
+            await server.close()
+        if recorder is not None:
+            stats = recorder.close()
+            log.info("recording: %s", stats)
         if link is not None:
             link.close()
         if can_bus is not None:
@@ -237,8 +321,9 @@ def _stop_torques(result: LoopResult) -> list[float]:
     """The commands from the last one before the stop request to the end (the ramp)."""
     if result.stop_cycle is None:
         return []
-    start = max(result.stop_cycle - 1, 0)
-    return [float(u) + 0.0 for u in result.record.u[start:result.cycles]]  # no -0.0
+    first, rec = result.record.chronological(result.cycles)
+    start = max(result.stop_cycle - 1 - first, 0)
+    return [float(u) + 0.0 for u in rec.u[start:]]  # no -0.0
 
 
 def _how_it_ended(result: LoopResult) -> str:
@@ -252,13 +337,12 @@ def _how_it_ended(result: LoopResult) -> str:
     return "run complete"
 
 
-def run_daemon(s: Scenario, controller: str, bus: BusSpec, settings: LoopSettings,
-               seconds: float, out: TextIO, json_path: Path | None = None,
-               options: ServiceOptions | None = None) -> int:
+def run_daemon(cfg: ServiceConfig, out: TextIO, options: ServiceOptions | None = None) -> int:
     options = options or ServiceOptions()
+    p = plan(cfg, options.emulate)
+    bus = cfg.bus
     if options.emulate:
         bus = replace(bus, interface="virtual", channel=f"sdc-hil-emulated-{uuid.uuid4().hex}")
-    cycles = max(1, int(round(seconds / settings.period_s)))
     notify = SystemdNotify()
     watchdog_s = watchdog_interval()
     if notify.enabled:
@@ -268,8 +352,8 @@ def run_daemon(s: Scenario, controller: str, bus: BusSpec, settings: LoopSetting
     events = ServiceEvents(notify, watchdog_s)
     previous = {sig: signal.getsignal(sig) for sig in STOP_SIGNALS}
     try:
-        served = asyncio.run(_serve(s, controller, bus, settings, cycles, options, events))
-        return _report(s, controller, bus, settings, served, events, out, json_path)
+        served = asyncio.run(_serve(cfg, p, bus, options, events))
+        return _report(cfg, p, bus, served, events, out)
     except SdcError as exc:
         notify.status(f"failed: {exc}")
         raise
@@ -279,11 +363,11 @@ def run_daemon(s: Scenario, controller: str, bus: BusSpec, settings: LoopSetting
         notify.close()
 
 
-def _report(s: Scenario, controller: str, bus: BusSpec, settings: LoopSettings,
-            served: ServeResult, events: ServiceEvents, out: TextIO,
-            json_path: Path | None) -> int:
-    """The run summary on `out`, the JSON, the final STATUS; the exit code."""
-    result = served.loop
+def _report(cfg: ServiceConfig, p: Plan, bus: BusSpec, served: ServeResult,
+            events: ServiceEvents, out: TextIO) -> int:
+    """The run summary on `out`, the JSON and PNG, the final STATUS; the exit code."""
+    s, settings, controller, result = p.scenario, p.settings, cfg.controller, served.loop
+    json_path = Path(cfg.json) if cfg.json else None
     ended = _how_it_ended(result)
     events.stopping(f"stopped: {ended}; drive disabled")
     tracking = measured_tracking(s, result)

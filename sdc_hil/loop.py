@@ -37,6 +37,7 @@ from .jitter import JitterLog, format_summary
 from .link import ControllerLink, Feedback
 from .protocol import COUNTER_FIRST, ControlWord, StatusBits, next_counter
 from .references import Hold, Scripted
+from .settings import Limits
 from .supervisor import Mode, SoftLimits, Supervisor
 from .timer import PeriodicTimer
 
@@ -127,6 +128,8 @@ class LoopResult:
     record: LoopRecord = field(repr=False)
     stopped: str | None = None  # asked to stop: "ramp" (completed) or "at once"; else None
     stop_cycle: int | None = None  # the first cycle after the stop request
+    limits: tuple[float, float] = (-math.inf, math.inf)  # the soft angle limits at the end
+    faults: int = 0  # safe stops, including those an operator reset
 
 
 class LoopEvents:
@@ -155,13 +158,9 @@ class _Ramp:
     def left(self) -> int:
         return self.n - self.k
 
-    @property
-    def last(self) -> float:
-        return self.u0 * (1.0 - self.k / self.n)
-
     def next(self) -> float:
         self.k += 1
-        return self.last
+        return self.u0 * (1.0 - self.k / self.n)
 
 
 class CycleRecorder(Protocol):
@@ -195,7 +194,7 @@ class ControlLoop:
         self.settings = settings
         self.cycles = cycles
         self.events = events or LoopEvents()
-        lim = controller.limits
+        lim: Limits | None = getattr(controller, "limits", None)
         bounds = (lim.y_min, lim.y_max) if lim is not None else (-math.inf, math.inf)
         self.supervisor = supervisor or Supervisor(SoftLimits(*bounds),
                                                    Scripted(reference, "reference"))
@@ -211,6 +210,7 @@ class ControlLoop:
         self.fault_cycle: int | None = None
         self.faults = 0  # safe stops so far (an operator's reset clears `fault`, not this)
         self.cycle = 0  # cycles run so far
+        self.t = 0.0  # the loop time of the present (or last) cycle
         self.last_feedback: Feedback | None = None
         self._misses_in_row = 0
         self._pending: Feedback | None = None  # a sample already in hand for the next cycle
@@ -287,7 +287,9 @@ class ControlLoop:
         log.debug("loop timing at exit:\n%s", format_summary(summary))
         return LoopResult(i, self.fault, self.fault_cycle, summary,
                           {r.value: n for r, n in self.link.rejects.items()},
-                          len(self.link.emergencies), self.record, self.stopped, self.stop_cycle)
+                          len(self.link.emergencies), self.record, self.stopped, self.stop_cycle,
+                          (self.supervisor.limits.lower, self.supervisor.limits.upper),
+                          self.faults)
 
     def _aborted(self) -> bool:
         return self._abort is not None and self._abort.is_set()
@@ -316,7 +318,7 @@ class ControlLoop:
                 log.info("stop requested at cycle %d: %s", i, "no ramp configured" if enabled
                          else "the drive is disabled already")
                 return False
-            u0 = self._u_last if self._disable_ramp is None else self._disable_ramp.last
+            u0 = self._u_last
             self._ramp, self._disable_ramp = _Ramp(u0, self.settings.ramp_cycles), None
             log.info("stop requested at cycle %d: torque %.3f N m to zero over %d cycles", i,
                      u0, self._ramp.n)
@@ -364,6 +366,7 @@ class ControlLoop:
             latency = (fb.received_ns - sent) / 1e3 if fb is not None else math.nan
         if fb is not None:
             self.last_feedback = fb
+        self.t = t
         sup = self.supervisor
         if sup.take("limits_changed"):
             self.controller.set_angle_limits(sup.limits.lower, sup.limits.upper)
@@ -375,7 +378,7 @@ class ControlLoop:
         c1 = time.monotonic_ns()
         link.send_torque(u, word, counter)
         done = time.monotonic_ns()
-        stepped = word is ControlWord.ENABLE and self._ramp is None and self._disable_ramp is None
+        stepped = word is ControlWord.ENABLE and self._ramp is None
         compute = (c1 - c0) / 1e3 if stepped else math.nan
         j = i % self.record.capacity
         rec = self.record
@@ -412,13 +415,16 @@ class ControlLoop:
         if self._ramp is not None:  # stopping: the controller is done, the torque falls to zero
             return ControlWord.ENABLE, self._ramp.next()
         if self._disable_ramp is not None:
-            u = self._disable_ramp.next()
+            # The controller keeps holding while its torque is faded out: a replayed last
+            # command would accelerate a free joint for the whole ramp.
+            scale = self._disable_ramp.next()
             if self._disable_ramp.left == 0:
                 self._disable_ramp = None
                 sup.mode = Mode.DISABLED
                 log.info("disabled by the operator at cycle %d", i)
                 return ControlWord.DISABLE, 0.0
-            return ControlWord.ENABLE, u
+            u = scale * self._step(i, x, ref)
+            return (ControlWord.ENABLE, u) if self.fault is None else (ControlWord.DISABLE, 0.0)
         if sup.mode is Mode.DISABLED:
             if not sup.take("enable_requested"):
                 return ControlWord.DISABLE, 0.0
@@ -429,15 +435,21 @@ class ControlLoop:
                 sup.mode = Mode.DISABLED
                 return ControlWord.DISABLE, 0.0
             sup.mode = Mode.DISABLING
-            self._disable_ramp = _Ramp(self._u_last, n)
-            return ControlWord.ENABLE, self._disable_ramp.next()
+            sup.reference = Hold(float(sup.reference(self.t)))
+            self._disable_ramp = _Ramp(1.0, n)
+            u = self._disable_ramp.next() * self._step(i, x, ref)
+            return (ControlWord.ENABLE, u) if self.fault is None else (ControlWord.DISABLE, 0.0)
+        u = self._step(i, x, ref)
+        return (ControlWord.ENABLE, u) if self.fault is None else (ControlWord.DISABLE, 0.0)
+
+    def _step(self, i: int, x: np.ndarray, ref: float) -> float:
         # A bug in a step must stop the joint, not the loop.
         try:
-            return ControlWord.ENABLE, self.controller.step(x, ref)
+            return self.controller.step(x, ref)
         except Exception as exc:  # noqa: BLE001
             log.exception("controller step failed")
             self._safe_stop(i, f"controller error: {exc}")
-            return ControlWord.DISABLE, 0.0
+            return 0.0
 
     def _enable(self, i: int, x: np.ndarray) -> None:
         """Start the controller afresh, holding the angle the joint is at."""

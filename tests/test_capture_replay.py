@@ -37,10 +37,10 @@ from sdc_hil.cli import main
 from sdc_hil.errors import SdcError
 from sdc_hil.experiments.bus_runner import BusRun, run_on_bus
 from sdc_hil.experiments.metrics import METRICS, compute
-from sdc_hil.experiments.reproduce import load_named, scenario_dir
+from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.rigs import rig_of
 from sdc_hil.experiments.runner import controller_of
-from sdc_hil.experiments.scenario import Scenario
+from sdc_hil.experiments.scenario import Scenario, scenario_dir
 from sdc_hil.link import ControllerLink
 from sdc_hil.loop import ControlLoop, LoopSettings
 from sdc_hil.protocol import FrameIds

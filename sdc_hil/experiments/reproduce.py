@@ -6,7 +6,6 @@ scenario, and the plots of Figures 3-8.
 from __future__ import annotations
 
 from dataclasses import replace
-from importlib import resources
 from pathlib import Path
 from typing import TextIO
 
@@ -14,7 +13,7 @@ from ..controllers import SHORT
 from ..model import Discretization
 from .experiment import ControllerResult, as_json, fmt, print_table, run_experiment
 from .plots import plot_scenario
-from .scenario import Scenario, load_scenario
+from .scenario import Scenario, load_scenario, scenario_dir
 
 TABLE1 = ("table1_limit_0.50", "table1_limit_0.45")
 TABLE2 = ("table2_group1", "table2_group2")
@@ -36,14 +35,6 @@ TABLE4 = ("mpc_dob", "mpc_cbf", "robust_mpc", "sdc_mpc")
 # Worst-case disturbance bound of the robust-MPC row: |d1| from a 30 % inertia error at full
 # torque, |d2| the 6.66 N m load step over the nominal link inertia (rad/s^2).
 ROBUST_D = {"robust_d1_max": 0.3 * 12.0 / 0.70e-3, "robust_d2_max": 6.66 / 1.0e-3}
-
-
-def scenario_dir() -> Path:
-    """config/scenarios of a checkout, else the copy shipped inside the package."""
-    here = Path(__file__).resolve().parents[2] / "config" / "scenarios"
-    if here.is_dir():
-        return here
-    return Path(str(resources.files("sdc_hil") / "data" / "scenarios"))
 
 
 def load_named(name: str, trials: int | None) -> Scenario:

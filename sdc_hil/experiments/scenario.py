@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from enum import Enum
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -230,3 +231,19 @@ def scenario_controller(s: Scenario, name: str) -> Controller:
 def load_scenario(path: str | Path) -> Scenario:
     data, source = load_yaml(path)
     return build(Scenario, data, source)
+
+
+def scenario_dir() -> Path:
+    """config/scenarios of a checkout, else the copy shipped inside the package."""
+    here = Path(__file__).resolve().parents[2] / "config" / "scenarios"
+    if here.is_dir():
+        return here
+    return Path(str(resources.files("sdc_hil") / "data" / "scenarios"))
+
+
+def find_scenario(text: str) -> Scenario:
+    """A scenario file, or the name of a built-in one (table2_group1, ...)."""
+    path = Path(text)
+    if not path.exists() and (scenario_dir() / f"{text}.yaml").exists():
+        path = scenario_dir() / f"{text}.yaml"
+    return load_scenario(path)

@@ -1,0 +1,47 @@
+# The controller daemon on the rig PC: `sdc-hil run --config config/daemon.yaml`
+# (tools/sdc-hil.service runs it as /etc/sdc-hil/daemon.yaml). Every key is optional except
+# `scenario`; relative paths are taken from this file's directory. Flags of `sdc-hil run`
+# override the keys (`sdc-hil run --help`).
+
+scenario: table2_group1   # built-in name or file: controller settings, nominal model, limits
+controller: sdc_mpc
+start: disabled           # disabled: nothing moves until `sdc-hil enable`; scenario: follow it
+# seconds: 600            # run time; left out: until `systemctl stop` (SIGTERM)
+# calibration: /var/lib/sdc-hil/calibration.yaml   # from `sdc-hil calibrate identify`
+# json: /var/lib/sdc-hil/last-run.json
+
+bus:
+  interface: socketcan
+  channel: can0
+  node_id: 1
+
+loop:
+  # period_ms: 1.0        # default: the scenario's ts
+  watchdog_cycles: 10     # K cycles without valid feedback -> safe stop
+  startup_timeout_s: 5.0
+  stop_ramp_s: 0.2        # SIGTERM or `sdc-hil disable`: torque to zero over this
+  record_s: 60.0          # the run summary covers the last this many seconds
+
+realtime:
+  fifo_priority: 80
+  cpus: [1]
+  mlockall: true
+  freeze_gc: false        # a full collection took ~55 ms on the development VM
+
+socket:
+  path: /run/sdc-hil/sdc-hil.sock
+  mode: 0660
+  group: sdc-hil          # members may command the joint (`usermod -aG sdc-hil NAME`)
+
+limits:
+  hard: [-0.6, 0.6]       # rad: the rig's end stops less a margin; soft limits stay inside
+  soft_file: /var/lib/sdc-hil/limits.yaml   # `sdc-hil limits set` writes it atomically
+
+jog:
+  speed: 0.2              # rad/s when `sdc-hil jog` gives none
+  max_speed: 1.0
+
+recording:
+  rrd: /var/lib/sdc-hil/last-run.rrd
+  summary_png: /var/lib/sdc-hil/last-run.png
+  capture: /var/lib/sdc-hil/last-run.blf

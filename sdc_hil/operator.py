@@ -1,0 +1,270 @@
+"""The running daemon's operator commands: status, enable, disable, quick stop, reset, jog,
+limits and reference, as the command socket delivers them.
+
+Every command is checked against the loop's present state before anything changes: a refused
+command raises CommandRefused with the reason and leaves everything as it was. Accepted ones
+become supervisor requests the loop carries out at its next cycle (supervisor.py). Handlers run
+on the loop's own asyncio thread between cycles, so they only read and set fields; the one slow
+step, persisting new soft limits, runs in a worker thread before the limits change.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .command import protocol as proto
+from .command.trajectory import load_trajectory
+from .config import build, load_yaml
+from .errors import ConfigError, SdcError
+from .fileio import write_text_atomic
+from .loop import ControlLoop, joint_angle
+from .protocol import StatusBits
+from .references import Hold, Jog, Reference, Sine, Trajectory
+from .supervisor import Mode, Supervisor
+
+
+class CommandRefused(SdcError, ValueError):
+    """A well-formed command the daemon will not carry out now; the message says why."""
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Angle bounds (rad, the CBF's angle y = theta / N_m)."""
+
+    lower: float
+    upper: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lower) and math.isfinite(self.upper)):
+            raise ValueError(f"limits must be finite, got [{self.lower}, {self.upper}]")
+        if not self.lower < self.upper:
+            raise ValueError(f"lower limit {self.lower} must be below upper limit {self.upper}")
+
+    def contains(self, lo: float, hi: float) -> bool:
+        return self.lower <= lo and hi <= self.upper
+
+
+def load_soft_limits(path: Path, hard: JointLimits) -> JointLimits:
+    """Soft limits persisted by `sdc-hil limits set`; refused outside the hard limits."""
+    data, source = load_yaml(path)
+    soft = build(JointLimits, data, source)
+    if not hard.contains(soft.lower, soft.upper):
+        raise ConfigError(source, "lower" if soft.lower < hard.lower else "upper",
+                          f"soft limits [{soft.lower:g}, {soft.upper:g}] outside the rig's hard "
+                          f"limits [{hard.lower:g}, {hard.upper:g}]")
+    return soft
+
+
+def save_soft_limits(path: Path, limits: JointLimits) -> None:
+    write_text_atomic(path, "# soft joint limits (rad), written by `sdc-hil limits set`\n"
+                      + yaml.safe_dump({"lower": limits.lower, "upper": limits.upper}))
+
+
+@dataclass(frozen=True)
+class JogSettings:
+    speed: float = 0.2  # rad/s when the request names none
+    max_speed: float = 1.0  # rad/s: faster jogs are refused
+
+
+class Operator:
+    def __init__(self, loop: ControlLoop, hard: JointLimits, limits_file: Path | None,
+                 jog: JogSettings, running: str, realtime: str) -> None:
+        self.loop, self.hard, self.limits_file, self.jog_settings = loop, hard, limits_file, jog
+        self.running, self.realtime = running, realtime
+        self._limits_lock = asyncio.Lock()  # one persist-then-apply at a time
+
+    # -- state ------------------------------------------------------------------------------
+    @property
+    def _sup(self) -> Supervisor:
+        return self.loop.supervisor
+
+    def _now(self) -> float:
+        """The loop time of the next cycle (references start there)."""
+        return self.loop.cycle * self.loop.settings.period_s
+
+    def _angle(self) -> float | None:
+        x = self.loop.x_last
+        return joint_angle(self.loop.controller, x) if x is not None else None
+
+    def status(self) -> dict[str, Any]:
+        loop, sup = self.loop, self._sup
+        fb, x = loop.last_feedback, loop.x_last
+        info = loop.controller.info
+        drive = None
+        if fb is not None:
+            drive = {"enabled": bool(fb.status & StatusBits.ENABLED),
+                     "fault": bool(fb.status & StatusBits.FAULT), "fault_code": int(fb.fault_code),
+                     "status_bits": int(fb.status)}
+        return {
+            "running": self.running,
+            "state": sup.mode.name.lower(),
+            "fault": loop.fault,
+            "faults": loop.faults,
+            "drive": drive,
+            "joint": None if x is None else {
+                "angle": self._angle(), "motor": float(x[0]), "motor_velocity": float(x[1]),
+                "link": float(x[2]), "link_velocity": float(x[3])},
+            "reference": {"text": sup.reference.describe(), "value": sup.reference(self._now())},
+            "limits": {"soft": [sup.limits.lower, sup.limits.upper],
+                       "hard": [self.hard.lower, self.hard.upper]},
+            "torque": loop.u_last,
+            "disturbance": [float(v) for v in info.d_hat],
+            "slack": info.slack,
+            "loop": {"cycles": loop.cycle, "period_s": loop.settings.period_s,
+                     "deadline_misses": loop.jitter.deadline_misses,
+                     "feedback_misses": loop.jitter.feedback_misses},
+            "realtime": self.realtime,
+        }
+
+    # -- drive state ------------------------------------------------------------------------
+    def enable(self) -> str:
+        sup, loop = self._sup, self.loop
+        if sup.mode is Mode.FAULT:
+            raise CommandRefused(f"in safe stop ({loop.fault}): `sdc-hil reset` first")
+        if sup.mode is Mode.ENABLED:
+            return "already enabled"
+        if sup.mode is Mode.DISABLING:
+            raise CommandRefused("still disabling (the torque is ramping down): try again")
+        y = self._angle()
+        if y is None:
+            raise CommandRefused("no feedback from the drive yet")
+        lim = sup.limits
+        if not lim.lower <= y <= lim.upper:
+            raise CommandRefused(f"the joint is at {y:.4f} rad, outside the soft limits "
+                                 f"[{lim.lower:g}, {lim.upper:g}]: widen them or move the joint")
+        sup.request_enable()
+        return f"enabling: holding {y:.4f} rad"
+
+    def disable(self) -> str:
+        sup = self._sup
+        if sup.mode is not Mode.ENABLED:
+            return f"already {sup.mode.name.lower()}"
+        sup.request_disable()
+        return (f"disabling: torque to zero over {self.loop.settings.stop_ramp_s:g} s, then the "
+                "drive is disabled")
+
+    def quick_stop(self) -> str:
+        if self._sup.mode is Mode.FAULT:
+            return "in safe stop already: the drive is disabled"
+        self._sup.request_quick_stop()
+        return "quick stop: zero torque now, the drive latches QUICK_STOP until `sdc-hil reset`"
+
+    def reset(self) -> str:
+        if self._sup.mode is not Mode.FAULT:
+            raise CommandRefused(f"nothing to reset: the joint is {self._sup.mode.name.lower()}")
+        self._sup.request_reset()
+        return f"resetting the fault ({self.loop.fault}): the drive stays disabled"
+
+    # -- motion ---------------------------------------------------------------------------
+    def _require_enabled(self, what: str) -> None:
+        if self._sup.mode is not Mode.ENABLED or self._sup.enable_requested:
+            raise CommandRefused(f"{what} needs the joint enabled (it is "
+                                 f"{self._sup.mode.name.lower()}): `sdc-hil enable` first")
+
+    def _check_span(self, what: str, lo: float, hi: float) -> None:
+        lim = self._sup.limits
+        if not (lim.lower <= lo and hi <= lim.upper):
+            beyond = lo if lo < lim.lower else hi
+            raise CommandRefused(f"{what} reaches {beyond:.4f} rad, beyond the soft limits "
+                                 f"[{lim.lower:g}, {lim.upper:g}]")
+
+    def jog(self, to: float | None = None, by: float | None = None,
+            speed: float | None = None) -> str:
+        self._require_enabled("jog")
+        speed = self.jog_settings.speed if speed is None else speed
+        if not 0 < speed <= self.jog_settings.max_speed:
+            raise CommandRefused(f"jog speed {speed:g} rad/s outside (0, "
+                                 f"{self.jog_settings.max_speed:g}]")
+        t0 = self._now()
+        start = float(self._sup.reference(t0))
+        target = to if to is not None else start + (by or 0.0)
+        self._check_span("jog", min(start, target), max(start, target))
+        ref = Jog(start, target, speed, t0)
+        self._sup.set_reference(ref)
+        return ref.describe()
+
+    def set_reference(self, reference: Reference) -> str:
+        """A reference whose times count from the next cycle (built with t0 = `now`)."""
+        self._require_enabled("a new reference")
+        self._check_span("the reference", *reference.span())
+        self._sup.set_reference(reference)
+        return reference.describe()
+
+    async def reference(self, args: proto.Reference) -> str:
+        t0 = self._now()
+        ref: Reference
+        if isinstance(args, proto.HoldReference):
+            ref = Hold(float(self._sup.reference(t0)))
+        elif isinstance(args, proto.StepReference):
+            ref = Hold(args.value)
+        elif isinstance(args, proto.SineReference):
+            ref = Sine(args.amplitude, args.frequency, args.offset, t0)
+        else:
+            self._require_enabled("a new reference")  # before reading a file for nothing
+            try:  # off the loop's thread: a large file takes a while to parse
+                traj = await asyncio.to_thread(load_trajectory, args.path)
+            except ConfigError as exc:
+                raise CommandRefused(str(exc)) from None
+            ref = Trajectory(traj.t, traj.angle, self._now(), f"file {args.path}")
+        return self.set_reference(ref)
+
+    async def handle(self, request: proto.Request) -> dict[str, Any]:
+        """The command server's handler: the reply's fields; CommandRefused -> an error reply."""
+        verb, args = request.verb, request.args
+        if verb == "status":
+            return self.status()
+        if verb == "limits":
+            if isinstance(args, proto.LimitsSet):
+                message = await self.set_limits(args.lower, args.upper)
+                return {"message": message, **self.limits()}
+            return self.limits()
+        simple = {"enable": self.enable, "disable": self.disable, "stop": self.quick_stop,
+                  "reset": self.reset}
+        if verb in simple:
+            return {"message": simple[verb]()}
+        if verb == "jog" and isinstance(args, proto.Jog):
+            return {"message": self.jog(args.to, args.by, args.speed)}
+        if verb == "reference" and args is not None and not isinstance(
+                args, proto.Jog | proto.LimitsShow | proto.LimitsSet):
+            return {"message": await self.reference(args)}
+        raise CommandRefused(f"{verb}: not understood")  # the protocol lets nothing else by
+
+    # -- limits -----------------------------------------------------------------------------
+    def limits(self) -> dict[str, list[float]]:
+        lim = self._sup.limits
+        return {"soft": [lim.lower, lim.upper], "hard": [self.hard.lower, self.hard.upper]}
+
+    async def set_limits(self, lower: float, upper: float) -> str:
+        try:
+            new = JointLimits(lower, upper)
+        except ValueError as exc:
+            raise CommandRefused(str(exc)) from None
+        if not self.hard.contains(lower, upper):
+            raise CommandRefused(f"[{lower:g}, {upper:g}] is outside the rig's hard limits "
+                                 f"[{self.hard.lower:g}, {self.hard.upper:g}]")
+        async with self._limits_lock:
+            y = self._angle()
+            if self._sup.mode is not Mode.DISABLED and y is not None and not (
+                    lower <= y <= upper):
+                raise CommandRefused(f"the joint is at {y:.4f} rad, outside [{lower:g}, "
+                                     f"{upper:g}]: jog inside first")
+            lo, hi = self._sup.reference.span()  # infinite for a scenario's: the CBF clips it
+            if (self._sup.mode is Mode.ENABLED and math.isfinite(lo) and math.isfinite(hi)
+                    and not (lower <= lo and hi <= upper)):
+                raise CommandRefused(f"the present reference ({self._sup.reference.describe()})"
+                                     f" leaves [{lower:g}, {upper:g}]: change it first")
+            if self.limits_file is not None:
+                try:
+                    await asyncio.to_thread(save_soft_limits, self.limits_file, new)
+                except OSError as exc:
+                    raise CommandRefused(f"cannot persist the limits to {self.limits_file}: "
+                                         f"{exc.strerror or exc}; nothing changed") from None
+            self._sup.set_limits(lower, upper)
+        where = f", saved to {self.limits_file}" if self.limits_file is not None else ""
+        return f"soft limits [{lower:g}, {upper:g}] rad{where}"
