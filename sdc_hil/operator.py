@@ -86,7 +86,7 @@ class Operator:
 
     def _now(self) -> float:
         """The loop time of the next cycle (references start there)."""
-        return self.loop.cycle * self.loop.settings.period_s
+        return self.loop.t + self.loop.settings.period_s
 
     def _angle(self) -> float | None:
         x = self.loop.x_last

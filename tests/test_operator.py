@@ -1,0 +1,241 @@
+"""The operator's commands carried out by the loop against the drive emulator (in process).
+
+Lockstep, so every run is deterministic: the emulator advances its plant one period per SYNC
+and the commands are given at fixed cycles from the loop's own cycle hook (the command socket
+calls the same Operator between cycles; tests/test_command_socket.py covers the socket and
+test_service.py the daemon end to end). What is checked is what the operator would see on the
+rig: nothing moves until enable, a jog arrives and holds, refusals name the reason and change
+nothing, disable fades the torque to zero with the joint held, a quick stop latches until reset,
+and soft limits move the CBF bound live and are persisted atomically.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import uuid
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from firmware_sim.emulator import Clock, Emulator
+from firmware_sim.rig import LoadProfile
+from sdc_hil.command import protocol as proto
+from sdc_hil.errors import ConfigError
+from sdc_hil.experiments.reproduce import load_named
+from sdc_hil.experiments.rigs import rig_of
+from sdc_hil.experiments.scenario import scenario_controller
+from sdc_hil.link import ControllerLink
+from sdc_hil.loop import ControlLoop, LoopEvents, LoopSettings
+from sdc_hil.operator import (
+    CommandRefused,
+    JogSettings,
+    JointLimits,
+    Operator,
+    load_soft_limits,
+)
+from sdc_hil.protocol import ControlWord, StatusBits
+from sdc_hil.references import Jog, Sine
+from sdc_hil.supervisor import Mode, SoftLimits, Supervisor
+
+pytestmark = pytest.mark.timeout(120)
+
+HARD = JointLimits(-0.6, 0.6)
+
+
+class Script(LoopEvents):
+    """Calls `actions[i](operator)` after cycle i; keeps what each returned or raised."""
+
+    def __init__(self, actions: dict[int, Callable[[Operator], object]]) -> None:
+        self.actions = actions
+        self.results: dict[int, object] = {}
+        self.operator: Operator | None = None
+        self.cycle_no = 0
+
+    def cycle(self, now_ns: int) -> None:
+        action = self.actions.get(self.cycle_no)
+        self.cycle_no += 1
+        if action is None or self.operator is None:
+            return
+        try:
+            self.results[self.cycle_no - 1] = action(self.operator)
+        except CommandRefused as exc:
+            self.results[self.cycle_no - 1] = exc
+
+
+def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
+        limits_file: Path | None = None, words: list[int] | None = None):
+    s = load_named("table2_group1", None)
+    rig = rig_of(s, 1)
+    rig = replace(rig, load=LoadProfile(), drive=replace(rig.drive, watchdog_s=1.0))
+
+    async def main():
+        channel = f"sdc-hil-{uuid.uuid4().hex}"
+        emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel),
+                            clock=Clock.LOCKSTEP)
+        ctrl_bus = can.Bus(interface="virtual", channel=channel)
+        spy = can.Bus(interface="virtual", channel=channel)  # sees what the drive receives
+        notifier = can.Notifier(spy, [lambda m: words.append(m.data[2]) if words is not None
+                                      and m.arbitration_id == rig.ids.torque_cmd else None])
+        stop = asyncio.Event()
+        task = asyncio.create_task(emulator.run(stop))
+        await emulator.ready.wait()
+        link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
+        script = Script(actions)
+        sup = Supervisor(SoftLimits(s.limits.lower, s.limits.upper))
+        loop = ControlLoop(link, scenario_controller(s, "sdc_mpc"), sup.reference,
+                           LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05),
+                           cycles, script, sup)
+        script.operator = Operator(loop, HARD, limits_file, JogSettings(), "test", "none")
+        try:
+            result = await loop.run()
+            await asyncio.sleep(0.02)
+        finally:
+            link.close()
+            notifier.stop()
+            spy.shutdown()
+            ctrl_bus.shutdown()
+            stop.set()
+            await task
+        return loop, result, script, emulator
+
+    return asyncio.run(main())
+
+
+def test_nothing_moves_until_enabled_then_jog_arrives_and_holds():
+    loop, result, script, emulator = run({
+        50: lambda op: op.jog(to=0.2),
+        100: lambda op: op.enable(),
+        150: lambda op: op.jog(to=0.2, speed=0.5),
+    }, cycles=1200)
+    rec = loop.record
+    assert isinstance(script.results[50], CommandRefused)
+    assert "enable" in str(script.results[50])
+    assert np.all(rec.u[:101] == 0.0) and np.all(rec.mode[:101] == Mode.DISABLED)
+    assert np.all(rec.mode[101:1200] == Mode.ENABLED)
+    # 0.2 rad at 0.5 rad/s: the reference arrives 0.4 s after the jog, the joint shortly after.
+    assert rec.reference[151 + 390] < 0.2 and rec.reference[151 + 410] == 0.2
+    np.testing.assert_allclose(rec.x[1000:1200, 0], 0.2, atol=2e-3)
+    assert result.fault is None
+    np.testing.assert_allclose(emulator.trace().x[-1, 2], 0.2, atol=5e-3)  # the true link
+
+
+def test_jog_and_reference_beyond_the_soft_limits_are_refused_and_change_nothing():
+    loop, _, script, _ = run({
+        10: lambda op: op.enable(),
+        20: lambda op: op.jog(to=0.55),  # inside the hard limits, beyond the soft 0.5
+        21: lambda op: op.jog(by=-0.7),
+        22: lambda op: op.set_reference(Sine(0.3, 1.0, 0.3, op._now())),
+        23: lambda op: op.jog(to=0.1, speed=5.0),  # faster than max_speed
+        30: lambda op: op.status(),
+    }, cycles=40)
+    for i, word in ((20, "0.5500"), (21, "-0.7000"), (22, "0.6000"), (23, "speed")):
+        assert isinstance(script.results[i], CommandRefused), i
+        assert word in str(script.results[i])
+    status = script.results[30]
+    assert status["state"] == "enabled"
+    assert status["reference"]["text"].startswith("hold")
+    assert np.all(loop.record.reference[11:40] == loop.record.reference[11])
+
+
+def test_disable_fades_the_torque_holding_the_joint_then_disables():
+    loop, result, _, emulator = run({
+        10: lambda op: op.enable(),
+        20: lambda op: op.jog(to=0.15, speed=1.0),
+        600: lambda op: op.disable(),
+    }, cycles=800)
+    rec = loop.record
+    n = loop.settings.ramp_cycles
+    ramp = slice(601, 601 + n)
+    assert np.all(rec.mode[ramp][:-1] == Mode.DISABLING)
+    assert np.all(rec.mode[601 + n:800] == Mode.DISABLED) and np.all(rec.u[601 + n:] == 0.0)
+    # While fading, the joint stays where it was held (a replayed torque would push it away).
+    np.testing.assert_allclose(rec.x[ramp, 0], 0.15, atol=3e-3)
+    assert emulator.drive.state.value == "disabled"
+    assert result.fault is None
+
+
+def test_quick_stop_latches_in_the_drive_until_reset():
+    words: list[int] = []
+    loop, result, script, emulator = run({
+        10: lambda op: op.enable(),
+        100: lambda op: op.quick_stop(),
+        150: lambda op: op.enable(),
+        200: lambda op: op.reset(),
+        250: lambda op: op.reset(),  # nothing to reset any more
+        300: lambda op: op.enable(),
+    }, cycles=400, words=words)
+    rec = loop.record
+    assert words[101] == ControlWord.QUICK_STOP
+    assert np.all(rec.mode[102:201] == Mode.FAULT) and np.all(rec.u[101:202] == 0.0)
+    assert isinstance(script.results[150], CommandRefused)
+    assert "reset" in str(script.results[150])
+    assert words[201] == ControlWord.FAULT_RESET
+    assert isinstance(script.results[250], CommandRefused)
+    assert np.all(rec.mode[202:301] == Mode.DISABLED)
+    assert np.all(rec.mode[302:400] == Mode.ENABLED)
+    assert loop.last_feedback.status & StatusBits.ENABLED
+    assert result.fault is None and result.faults == 1
+
+
+def test_soft_limits_move_the_cbf_bound_and_are_persisted(tmp_path):
+    path = tmp_path / "limits.yaml"
+    pending: dict[str, asyncio.Task] = {}
+
+    def set_limits(lo, hi):
+        def act(op):
+            pending[f"{lo},{hi}"] = asyncio.ensure_future(op.set_limits(lo, hi))
+        return act
+
+    loop, _, script, _ = run({
+        10: lambda op: op.enable(),
+        20: set_limits(-0.7, 0.3),  # beyond the hard limits
+        21: set_limits(-0.3, 0.1),  # the joint holds at 0 inside: accepted
+        400: lambda op: op.jog(to=0.2),  # beyond the new upper limit
+        401: lambda op: op.set_reference(Jog(0.0, 0.1, 1.0, op._now())),
+    }, cycles=900, limits_file=path)
+    refused = pending["-0.7,0.3"]
+    assert isinstance(refused.exception(), CommandRefused)
+    assert "hard limits" in str(refused.exception())
+    assert pending["-0.3,0.1"].result().startswith("soft limits [-0.3, 0.1]")
+    assert isinstance(script.results[400], CommandRefused)
+    assert load_soft_limits(path, HARD) == JointLimits(-0.3, 0.1)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp")]
+    # The joint goes to 0.1 and no further: the controller's CBF bound is the new limit.
+    assert loop.controller.limits.y_max == 0.1
+    assert np.max(loop.record.x[401:900, 0]) <= 0.1 + 1e-3
+
+
+def test_soft_limits_file_outside_the_hard_limits_is_a_config_error(tmp_path):
+    path = tmp_path / "limits.yaml"
+    path.write_text("lower: -0.8\nupper: 0.2\n")
+    with pytest.raises(ConfigError, match="lower: soft limits .* outside the rig's hard"):
+        load_soft_limits(path, HARD)
+    path.write_text("lower: 0.3\nupper: 0.2\n")
+    with pytest.raises(ConfigError, match="below upper"):
+        load_soft_limits(path, HARD)
+
+
+def test_handle_dispatches_protocol_requests():
+    replies: dict[int, object] = {}
+
+    def call(req):
+        def act(op):
+            replies[len(replies)] = asyncio.ensure_future(op.handle(req))
+        return act
+
+    run({
+        5: call(proto.Request("enable")),
+        6: call(proto.Request("jog", proto.Jog(by=0.05))),
+        7: call(proto.Request("limits", proto.LimitsShow())),
+        8: call(proto.Request("reference", proto.StepReference(0.02))),
+        9: call(proto.Request("status")),
+    }, cycles=30)
+    assert replies[0].result()["message"].startswith("enabling")
+    assert replies[1].result()["message"].startswith("jog to 0.05")
+    assert replies[2].result() == {"soft": [-0.5, 0.5], "hard": [-0.6, 0.6]}
+    assert replies[3].result()["message"] == "hold 0.0200 rad"
+    assert replies[4].result()["reference"]["text"] == "hold 0.0200 rad"
