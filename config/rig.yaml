@@ -24,6 +24,8 @@ encoders:           # firmware_sim.plant.EncoderParams (here: as the built-in sc
   velocity_filter_hz: 0.0
   velocity_source: tracking
   velocity_noise: 0.02
+  motor_zero_counts: 0   # counts reported at the true angle 0 (absolute encoders read from
+  link_zero_counts: 0    # where they were mounted; |n| < counts_per_rev); `calibrate zero` finds them
 
 load:               # load motor; a LOAD_CMD frame overrides it
   kind: none        # none | step

@@ -174,6 +174,10 @@ class EncoderParams:
     # cycles near the angle limits.
     velocity_source: str = "difference"
     velocity_noise: float = 0.0  # rad/s, for "tracking"
+    # Mounting offsets of absolute encoders: the counts reported at the true angle 0. A real
+    # rig's zero is wherever the encoder disc sat on assembly; `sdc-hil calibrate zero` finds it.
+    motor_zero_counts: int = 0
+    link_zero_counts: int = 0
 
     def __post_init__(self) -> None:
         _require(
@@ -188,13 +192,20 @@ class EncoderParams:
             )
         _finite_non_negative("noise_counts", self.noise_counts)
         _finite_non_negative("velocity_filter_hz", self.velocity_filter_hz)
+        for name, per_rev in (("motor_zero_counts", self.motor_counts_per_rev),
+                              ("link_zero_counts", self.link_counts_per_rev)):
+            value = getattr(self, name)
+            _require(
+                isinstance(value, int) and not isinstance(value, bool) and abs(value) < per_rev,
+                f"{name} must be an int within one revolution (|n| < {per_rev}), got {value!r}",
+            )
 
 
 @dataclass(frozen=True)
 class EncoderSample:
     """One reading of both encoders: the raw counts and what the drive reports from them."""
 
-    motor_counts: int  # multi-turn, not wrapped
+    motor_counts: int  # multi-turn, not wrapped, zero offset included
     link_counts: int
     theta: float  # motor_counts * resolution, rad
     theta_dot: float  # drive's velocity estimate, rad/s
@@ -208,9 +219,11 @@ class EncoderSample:
 class Encoders:
     """Quantizing, optionally noisy position encoders plus the drive's velocity estimate.
 
-    Velocity is the backward difference of consecutive measured positions over ts, optionally
-    low-pass filtered. The first sample after construction or reset() has no predecessor and
-    reports 0.0 velocity (the filter, if any, also starts from 0).
+    Positions are reported as counts + the zero offset (motor_zero_counts, link_zero_counts), as
+    absolute encoders read wherever they were mounted. Velocity is the backward difference of
+    consecutive measured positions over ts (the offset cancels), optionally low-pass filtered.
+    The first sample after construction or reset() has no predecessor and reports 0.0 velocity
+    (the filter, if any, also starts from 0).
     """
 
     def __init__(self, params: EncoderParams, ts: float, seed: int | None = None) -> None:
@@ -241,7 +254,8 @@ class Encoders:
             nm, nl = self._rng.normal(0.0, sigma, 2).tolist()
             cm_true += nm
             cl_true += nl
-        cm, cl = round(cm_true), round(cl_true)
+        cm = round(cm_true) + self.params.motor_zero_counts
+        cl = round(cl_true) + self.params.link_zero_counts
         if self.params.velocity_source == "tracking":
             nv = self.params.velocity_noise
             dm, dl = self._rng.normal(0.0, nv, 2).tolist() if nv > 0.0 else (0.0, 0.0)

@@ -364,6 +364,12 @@ def build_parser() -> argparse.ArgumentParser:
     # watchdog (tests/test_service.py). Not for operators, hence hidden.
     u.add_argument("--stall-after", type=_positive_float, default=None, help=argparse.SUPPRESS)
     u.set_defaults(func=cmd_run)
+
+    from .calibration.cli import register as register_calibrate
+    from .command.verbs import register as register_verbs
+
+    register_verbs(sub)  # status, enable, disable, stop, reset, jog, limits, reference
+    register_calibrate(sub)  # calibrate zero | identify
     return p
 
 

@@ -41,7 +41,7 @@ from .jitter import format_summary
 from .link import ControllerLink, open_bus
 from .loop import ControlLoop, LoopEvents, LoopResult, LoopSettings
 from .notify import SystemdNotify, WatchdogPinger, watchdog_interval
-from .operator import JointLimits, Operator, load_soft_limits
+from .operator import JointLimits, Operator, ServiceInfo, load_soft_limits
 from .protocol import FrameIds
 from .realtime import RealtimeReport, apply, gc_frozen
 from .references import Scripted
@@ -218,12 +218,13 @@ def open_recorder(r: RecordingSettings, s: Scenario, period_s: float) -> Recorde
 
 
 async def start_command_server(cfg: ServiceConfig, p: Plan, control: ControlLoop,
-                               running: str, realtime: str) -> CommandServer:
+                               bus: BusSpec, realtime: str) -> CommandServer:
     from .command.server import CommandServer
 
     assert cfg.socket is not None
     soft_file = Path(cfg.limits.soft_file) if cfg.limits.soft_file else None
-    operator = Operator(control, p.hard, soft_file, cfg.jog, running, realtime)
+    operator = Operator(control, p.hard, soft_file, cfg.jog,
+                        ServiceInfo(cfg.controller, f"{bus.interface}:{bus.channel}", realtime))
     server = CommandServer(cfg.socket.path, operator.handle, mode=cfg.socket.mode,
                            owner=cfg.socket.owner, group=cfg.socket.group)
     await server.start()
@@ -276,7 +277,7 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, options: ServiceOpti
         control = ControlLoop(link, ctrl, supervisor.reference, settings, p.cycles, events,
                               supervisor, recorder, p.zero)
         if cfg.socket is not None:
-            server = await start_command_server(cfg, p, control, events.running, rt.summary())
+            server = await start_command_server(cfg, p, control, bus, rt.summary())
         events.notify.status(f"starting: waiting for the drive on {bus.interface}:"
                              f"{bus.channel} (node {bus.node_id})")
         with gc_frozen(cfg.realtime.freeze_gc):
@@ -363,6 +364,18 @@ def run_daemon(cfg: ServiceConfig, out: TextIO, options: ServiceOptions | None =
         notify.close()
 
 
+def write_summary(path: str, s: Scenario, result: LoopResult) -> Path:
+    """The PNG summary of the cycles the record kept (the last loop.record_s seconds)."""
+    from .telemetry.summary import write_summary_png
+
+    first, r = result.record.chronological(result.cycles)
+    kept = f" (cycles {first}-{result.cycles - 1})" if first else ""
+    return write_summary_png(
+        path, r.t, r.x, r.reference, r.lower, r.upper, r.u, r.d_hat, r.slack, r.compute_us,
+        r.total_us, r.valid, s.ts, f"{s.name}: {result.cycles} cycles{kept}, "
+        f"{_how_it_ended(result)}", gear_ratio=s.nominal.N_m)
+
+
 def _report(cfg: ServiceConfig, p: Plan, bus: BusSpec, served: ServeResult,
             events: ServiceEvents, out: TextIO) -> int:
     """The run summary on `out`, the JSON and PNG, the final STATUS; the exit code."""
@@ -389,6 +402,8 @@ def _report(cfg: ServiceConfig, p: Plan, bus: BusSpec, served: ServeResult,
         out.write(f"SAFE STOP at cycle {result.fault_cycle}: {result.fault}\n")
     else:
         out.write(f"stopped: {ended}\n")
+    if cfg.recording.summary_png is not None:
+        out.write(f"wrote {write_summary(cfg.recording.summary_png, s, result)}\n")
     if json_path is not None:
         write_json_atomic(json_path, {
             "controller": controller, "scenario": s.name, "cycles": result.cycles,

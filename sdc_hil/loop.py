@@ -95,11 +95,18 @@ class LoopRecord:
     valid: np.ndarray  # feedback arrived in time
     compute_us: np.ndarray  # the controller step
     mode: np.ndarray  # supervisor.Mode
+    d_hat: np.ndarray  # the controller's disturbance estimate after the step
+    slack: np.ndarray  # the CBF slack of the step
+    lower: np.ndarray  # the soft limits in force
+    upper: np.ndarray
+    total_us: np.ndarray  # deadline -> torque sent (jitter.py's cycle_total)
 
     @classmethod
     def empty(cls, n: int) -> LoopRecord:
         return cls(np.full(n, np.nan), np.full((n, 4), np.nan), np.zeros(n), np.full(n, np.nan),
-                   np.zeros(n, dtype=bool), np.full(n, np.nan), np.zeros(n, dtype=np.int8))
+                   np.zeros(n, dtype=bool), np.full(n, np.nan), np.zeros(n, dtype=np.int8),
+                   np.zeros((n, 2)), np.zeros(n), np.full(n, np.nan), np.full(n, np.nan),
+                   np.full(n, np.nan))
 
     @property
     def capacity(self) -> int:
@@ -114,7 +121,8 @@ class LoopRecord:
         return cycles - n, LoopRecord(*(a[order] for a in self._arrays()))
 
     def _arrays(self) -> tuple[np.ndarray, ...]:
-        return self.t, self.x, self.u, self.reference, self.valid, self.compute_us, self.mode
+        return (self.t, self.x, self.u, self.reference, self.valid, self.compute_us, self.mode,
+                self.d_hat, self.slack, self.lower, self.upper, self.total_us)
 
 
 @dataclass
@@ -385,13 +393,16 @@ class ControlLoop:
         rec.t[j], rec.reference[j], rec.valid[j] = t, ref, fb is not None
         rec.u[j], rec.compute_us[j], rec.mode[j] = u, compute, sup.mode
         rec.x[j] = x if x is not None else math.nan
+        info = self.controller.info
+        rec.d_hat[j], rec.slack[j] = info.d_hat, info.slack
+        rec.lower[j], rec.upper[j] = sup.limits.lower, sup.limits.upper
         if x is not None:
             self._x_last = x
         self._u_last = u
         wake_us, total_us = (wake - deadline) / 1e3, (done - deadline) / 1e3
+        rec.total_us[j] = total_us
         self.jitter.record(wake_us, latency, compute, total_us)
         if self.recorder is not None:
-            info = self.controller.info
             self.recorder.append(
                 t, rec.x[j], ref, sup.limits.lower, sup.limits.upper, u, info.d_hat,
                 info.h_upper, info.h_lower, info.slack, info.margin, wake_us, latency, compute,

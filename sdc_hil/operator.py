@@ -24,7 +24,7 @@ from .config import build, load_yaml
 from .errors import ConfigError, SdcError
 from .fileio import write_text_atomic
 from .loop import ControlLoop, joint_angle
-from .protocol import StatusBits
+from .protocol import FaultCode, StatusBits
 from .references import Hold, Jog, Reference, Sine, Trajectory
 from .supervisor import Mode, Supervisor
 
@@ -72,11 +72,20 @@ class JogSettings:
     max_speed: float = 1.0  # rad/s: faster jogs are refused
 
 
+@dataclass(frozen=True)
+class ServiceInfo:
+    """What status tells about the daemon itself."""
+
+    controller: str
+    bus: str  # interface:channel
+    realtime: str  # realtime.RealtimeReport.summary()
+
+
 class Operator:
     def __init__(self, loop: ControlLoop, hard: JointLimits, limits_file: Path | None,
-                 jog: JogSettings, running: str, realtime: str) -> None:
+                 jog: JogSettings, info: ServiceInfo) -> None:
         self.loop, self.hard, self.limits_file, self.jog_settings = loop, hard, limits_file, jog
-        self.running, self.realtime = running, realtime
+        self.info = info
         self._limits_lock = asyncio.Lock()  # one persist-then-apply at a time
 
     # -- state ------------------------------------------------------------------------------
@@ -93,33 +102,39 @@ class Operator:
         return joint_angle(self.loop.controller, x) if x is not None else None
 
     def status(self) -> dict[str, Any]:
+        """The reply of `status` (schema: command/protocol.py), plus fault, faults, slack and
+        realtime."""
         loop, sup = self.loop, self._sup
         fb, x = loop.last_feedback, loop.x_last
-        info = loop.controller.info
+        d_hat = loop.controller.info.d_hat
         drive = None
         if fb is not None:
-            drive = {"enabled": bool(fb.status & StatusBits.ENABLED),
-                     "fault": bool(fb.status & StatusBits.FAULT), "fault_code": int(fb.fault_code),
-                     "status_bits": int(fb.status)}
+            faulted = bool(fb.status & StatusBits.FAULT)
+            drive = {"state": "fault" if faulted else "enabled" if fb.status & StatusBits.ENABLED
+                     else "disabled",
+                     "fault": FaultCode(fb.fault_code).name if faulted else None}
+        jitter = loop.jitter
         return {
-            "running": self.running,
+            "service": "safe stop" if loop.fault is not None else "running",
+            "controller": self.info.controller,
+            "rate_hz": 1.0 / loop.settings.period_s,
+            "bus": self.info.bus,
             "state": sup.mode.name.lower(),
             "fault": loop.fault,
             "faults": loop.faults,
             "drive": drive,
             "joint": None if x is None else {
-                "angle": self._angle(), "motor": float(x[0]), "motor_velocity": float(x[1]),
-                "link": float(x[2]), "link_velocity": float(x[3])},
+                "link": float(x[2]), "motor": self._angle(), "velocity": float(x[3])},
             "reference": {"text": sup.reference.describe(), "value": sup.reference(self._now())},
-            "limits": {"soft": [sup.limits.lower, sup.limits.upper],
-                       "hard": [self.hard.lower, self.hard.upper]},
+            "limits": self.limits(),
             "torque": loop.u_last,
-            "disturbance": [float(v) for v in info.d_hat],
-            "slack": info.slack,
-            "loop": {"cycles": loop.cycle, "period_s": loop.settings.period_s,
-                     "deadline_misses": loop.jitter.deadline_misses,
-                     "feedback_misses": loop.jitter.feedback_misses},
-            "realtime": self.realtime,
+            "disturbance": {"motor": float(d_hat[0]), "link": float(d_hat[1])},
+            "slack": loop.controller.info.slack,
+            "loop": {"cycles": loop.cycle, "deadline_misses": jitter.deadline_misses,
+                     "deadline_miss_ratio": jitter.deadline_misses / max(
+                         loop.cycle + jitter.skipped_periods, 1),
+                     "feedback_misses": jitter.feedback_misses},
+            "realtime": self.info.realtime,
         }
 
     # -- drive state ------------------------------------------------------------------------

@@ -35,6 +35,7 @@ from sdc_hil.operator import (
     JogSettings,
     JointLimits,
     Operator,
+    ServiceInfo,
     load_soft_limits,
 )
 from sdc_hil.protocol import ControlWord, StatusBits
@@ -89,7 +90,8 @@ def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
         loop = ControlLoop(link, scenario_controller(s, "sdc_mpc"), sup.reference,
                            LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05),
                            cycles, script, sup)
-        script.operator = Operator(loop, HARD, limits_file, JogSettings(), "test", "none")
+        script.operator = Operator(loop, HARD, limits_file, JogSettings(),
+                                   ServiceInfo("sdc_mpc", "virtual:test", "none"))
         try:
             result = await loop.run()
             await asyncio.sleep(0.02)

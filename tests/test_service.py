@@ -200,17 +200,6 @@ def start_daemon(tmp: Path, systemd: FakeSystemd | None, *args: str, emulate: bo
     return Daemon(proc, tmp)
 
 
-@pytest.fixture
-def daemons() -> Iterator[list[Daemon]]:
-    """Started daemons, killed by PID if a test left one running."""
-    started: list[Daemon] = []
-    yield started
-    for d in started:
-        if d.proc.poll() is None:
-            d.proc.kill()
-            d.proc.wait()
-
-
 def sleep_until(t: float) -> None:
     time.sleep(max(0.0, t - time.monotonic()))
 

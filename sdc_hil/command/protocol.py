@@ -1,0 +1,294 @@
+"""The command socket's wire format: pure encoding and validation, no I/O.
+
+One request per line, a UTF-8 JSON object of at most MAX_LINE bytes with its newline:
+
+    {"id": 7, "cmd": "jog", "to": 0.2, "speed": 0.5}
+
+``id`` (optional, an integer or a string) is echoed in the reply. Verbs and their arguments
+(angles are link angles in rad, speeds in rad/s, frequencies in Hz; only the form is checked
+here, what the rig allows is the daemon's business):
+
+    status | enable | disable | stop (quick stop) | reset (clear a drive fault)
+    jog        exactly one of  to: angle | by: delta;  speed: > 0 (optional)
+    limits     action: "show"  |  action: "set", lower, upper  (lower < upper)
+    reference  kind: "hold" | "step", value | "sine", amplitude >= 0, frequency > 0,
+               offset (optional, 0) | "file", path (a t,angle CSV, see trajectory.py)
+
+One reply per request, one JSON line: ``{"id": 7, "ok": true, ...}`` or ``{"id": 7, "ok":
+false, "error": "reason"}``. JSON has no NaN: a non-finite float in a reply is sent as null,
+which reads "unknown"; numpy scalars and arrays are sent as numbers and lists. An action
+verb's reply may carry ``"message"``: one line for the operator. ``limits`` (show and set)
+replies ``soft`` and ``hard``, each ``[lower, upper]`` in rad. ``status`` replies (null where
+not known, e.g. before the first feedback):
+
+    service     str    the daemon's phase: "starting", "running", "safe stop", "stopping"
+    controller  str    controller name, e.g. "sdc_mpc"
+    rate_hz     float  loop rate
+    bus         str    "interface:channel", e.g. "socketcan:can0"
+    state       str    what the operator asked for: "enabled", "disabled", "quick stop"
+    drive       {"state": str, "fault": str | null}   as the drive reports it
+    joint       {"link": rad, "motor": rad (motor angle / gear ratio), "velocity": rad/s (link)}
+    reference   {"kind": "jog", "target": rad, "speed": rad/s} | {"kind": "hold", "value": rad}
+                | {"kind": "step", "value": rad} | {"kind": "sine", "amplitude": rad,
+                "frequency": Hz, "offset": rad} | {"kind": "file", "path": str, "duration": s}
+                | {"kind": "scenario", "name": str}; a "text" (one line) in any of them is
+                shown as it is, e.g. {"kind": "jog", ..., "text": "jog to 0.2000 rad at ..."}
+    limits      {"soft": [rad, rad], "hard": [rad, rad]}
+    torque      N m    the last commanded motor torque
+    disturbance {"motor": rad/s^2, "link": rad/s^2}   the DOB's estimate d_hat = [d1, d2]
+    loop        {"cycles": int, "deadline_misses": int, "deadline_miss_ratio": float,
+                 "feedback_misses": int}            as in jitter.JitterLog.summary()
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from ..errors import SdcError
+
+MAX_LINE = 4096
+VERBS = ("status", "enable", "disable", "stop", "reset", "jog", "limits", "reference")
+RequestId = int | str
+
+
+class RequestError(SdcError, ValueError):
+    """A request that cannot be taken as it stands; the message says what is wrong."""
+
+
+class ReplyError(SdcError, ValueError):
+    """A reply line that is not a JSON object with a boolean "ok"."""
+
+
+@dataclass(frozen=True)
+class Peer:
+    """The connecting process, from SO_PEERCRED (the kernel's word, not the client's)."""
+
+    pid: int
+    uid: int
+    gid: int
+
+
+@dataclass(frozen=True)
+class Jog:
+    """Exactly one of `to` (target link angle) and `by` (delta) is set; `speed` None: default."""
+
+    to: float | None = None
+    by: float | None = None
+    speed: float | None = None
+
+
+@dataclass(frozen=True)
+class LimitsShow:
+    pass
+
+
+@dataclass(frozen=True)
+class LimitsSet:
+    lower: float
+    upper: float
+
+
+@dataclass(frozen=True)
+class HoldReference:
+    pass
+
+
+@dataclass(frozen=True)
+class StepReference:
+    value: float
+
+
+@dataclass(frozen=True)
+class SineReference:
+    amplitude: float
+    frequency: float
+    offset: float = 0.0
+
+
+@dataclass(frozen=True)
+class FileReference:
+    path: str
+
+
+Reference = HoldReference | StepReference | SineReference | FileReference
+Args = Jog | LimitsShow | LimitsSet | Reference | None
+
+
+@dataclass(frozen=True)
+class Request:
+    """`args` is None for status, enable, disable, stop and reset. `peer` is set by the server."""
+
+    verb: str
+    args: Args = None
+    id: RequestId | None = None
+    peer: Peer | None = None
+
+
+def _number(verb: str, obj: Mapping[str, Any], key: str, *, positive: bool = False,
+            non_negative: bool = False) -> float:
+    value = obj[key]
+    # bool is an int in Python, but `true` is not an angle.
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise RequestError(f"{verb}: {key!r} must be a finite number, got {value!r}")
+    if positive and not value > 0:
+        raise RequestError(f"{verb}: {key!r} must be positive, got {value!r}")
+    if non_negative and value < 0:
+        raise RequestError(f"{verb}: {key!r} must not be negative, got {value!r}")
+    return float(value)
+
+
+def _keys(verb: str, obj: Mapping[str, Any], required: tuple[str, ...],
+          optional: tuple[str, ...] = ()) -> None:
+    """Every required key present and nothing unknown: a typo must not pass as a default."""
+    missing = [k for k in required if k not in obj]
+    if missing:
+        raise RequestError(f"{verb}: missing {', '.join(map(repr, missing))}")
+    extra = sorted(set(obj) - set(required) - set(optional))
+    if extra:
+        raise RequestError(f"{verb}: unexpected argument {', '.join(map(repr, extra))}")
+
+
+def _jog(obj: Mapping[str, Any]) -> Jog:
+    _keys("jog", obj, (), ("to", "by", "speed"))
+    if ("to" in obj) == ("by" in obj):
+        raise RequestError("jog: give exactly one of 'to' (angle) and 'by' (delta)")
+    speed = _number("jog", obj, "speed", positive=True) if "speed" in obj else None
+    if "to" in obj:
+        return Jog(to=_number("jog", obj, "to"), speed=speed)
+    return Jog(by=_number("jog", obj, "by"), speed=speed)
+
+
+def _limits(obj: Mapping[str, Any]) -> LimitsShow | LimitsSet:
+    action = obj.get("action")
+    if action == "show":
+        _keys("limits", obj, ("action",))
+        return LimitsShow()
+    if action == "set":
+        _keys("limits", obj, ("action", "lower", "upper"))
+        lower, upper = _number("limits", obj, "lower"), _number("limits", obj, "upper")
+        if not lower < upper:
+            raise RequestError(f"limits: lower {lower:g} must be below upper {upper:g}")
+        return LimitsSet(lower, upper)
+    raise RequestError(f"limits: 'action' must be \"show\" or \"set\", got {action!r}")
+
+
+def _reference(obj: Mapping[str, Any]) -> Reference:
+    kind = obj.get("kind")
+    v = f"reference {kind}"
+    if kind == "hold":
+        _keys(v, obj, ("kind",))
+        return HoldReference()
+    if kind == "step":
+        _keys(v, obj, ("kind", "value"))
+        return StepReference(_number(v, obj, "value"))
+    if kind == "sine":
+        _keys(v, obj, ("kind", "amplitude", "frequency"), ("offset",))
+        return SineReference(_number(v, obj, "amplitude", non_negative=True),
+                             _number(v, obj, "frequency", positive=True),
+                             _number(v, obj, "offset") if "offset" in obj else 0.0)
+    if kind == "file":
+        _keys(v, obj, ("kind", "path"))
+        path = obj["path"]
+        if not isinstance(path, str) or not path or "\0" in path:
+            raise RequestError(f"{v}: 'path' must be a non-empty string, got {path!r}")
+        return FileReference(path)
+    raise RequestError(
+        f"reference: 'kind' must be one of \"hold\", \"step\", \"sine\", \"file\", got {kind!r}")
+
+
+_NO_ARGS = ("status", "enable", "disable", "stop", "reset")
+_PARSERS = {"jog": _jog, "limits": _limits, "reference": _reference}
+
+
+def request_id(obj: object) -> RequestId | None:
+    """The request's id if it has a valid one: a reply to a bad request still echoes it."""
+    if isinstance(obj, dict):
+        rid = obj.get("id")
+        if isinstance(rid, str) or (isinstance(rid, int) and not isinstance(rid, bool)):
+            return rid
+    return None
+
+
+def decode_line(line: bytes) -> object:
+    """The JSON value of one request line (with or without its newline)."""
+    if len(line) > MAX_LINE:
+        raise RequestError(f"request larger than {MAX_LINE} bytes")
+    try:
+        text = line.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise RequestError(f"request is not valid UTF-8: {exc.reason} at byte {exc.start}") \
+            from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise RequestError(f"request is not valid JSON: {exc}") from None
+    except RecursionError:  # deeply nested [[[[...: a hostile line, not a crash
+        raise RequestError("request is not valid JSON: nested too deeply") from None
+
+
+def parse_request(line: bytes) -> Request:
+    return request_from(decode_line(line))
+
+
+def request_from(obj: object) -> Request:
+    """The Request a decoded JSON value stands for."""
+    if not isinstance(obj, dict):
+        raise RequestError(f"request must be a JSON object, got {type(obj).__name__}")
+    rid = obj.get("id")
+    if "id" in obj and request_id(obj) is None:
+        raise RequestError(f"'id' must be an integer or a string, got {rid!r}")
+    verb = obj.get("cmd")
+    if verb not in VERBS:
+        what = "missing 'cmd'" if verb is None else f"unknown command {verb!r}"
+        raise RequestError(f"{what}; expected one of {', '.join(VERBS)}")
+    args = {k: v for k, v in obj.items() if k not in ("id", "cmd")}
+    if verb in _NO_ARGS:
+        _keys(verb, args, ())
+        return Request(verb, None, rid)
+    return Request(verb, _PARSERS[verb](args), rid)
+
+
+def _finite_or_null(value: Any) -> Any:
+    if hasattr(value, "tolist"):  # numpy scalars and arrays, as the daemon's figures are
+        value = value.tolist()
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_or_null(v) for v in value]
+    return value
+
+
+def _line(obj: Mapping[str, Any]) -> bytes:
+    return json.dumps(_finite_or_null(obj), separators=(",", ":"), allow_nan=False).encode() \
+        + b"\n"
+
+
+def encode_reply(reply: Mapping[str, Any]) -> bytes:
+    return _line(reply)
+
+
+def error_reply(rid: RequestId | None, reason: str) -> bytes:
+    return _line({"id": rid, "ok": False, "error": reason})
+
+
+def encode_request(verb: str, /, **args: Any) -> bytes:
+    """One request line; validated as the server will, so a bad one fails here already."""
+    line = _line({"cmd": verb, **args})
+    parse_request(line)
+    return line
+
+
+def parse_reply(line: bytes) -> dict[str, Any]:
+    try:
+        reply = json.loads(line.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReplyError(f"reply is not valid JSON: {exc}") from None
+    if not isinstance(reply, dict) or not isinstance(reply.get("ok"), bool):
+        raise ReplyError(f"reply is not an object with a boolean 'ok': {line[:200]!r}")
+    return reply

@@ -1,0 +1,315 @@
+"""The daemon's command socket: JSON lines over a Unix socket, on the control loop's event loop.
+
+The 1 kHz loop shares this event loop, so no client may hold it: requests are read in chunks
+into a buffer bounded by max_line, one request is answered per event-loop iteration and at
+most rate_per_s a second per client, a connection is closed after max_bad malformed ones, replies
+are written without awaiting drain, and a client whose unread replies pass
+write_buffer_limit is dropped rather than waited for. A line without its newline for
+idle_timeout_s is taken as abandoned. The socket file is chmod/chowned between bind() and
+listen(): until listen() every connect() is refused, so nobody connects while the file still
+has the umask's mode and our group (os.umask would do it too, but it is process-wide and
+would race with files the CAN and emulator threads create).
+
+The handler executes a valid Request and returns the reply's fields. To refuse, it returns
+{"ok": False, "error": reason} or raises SdcError (logged as a warning); any other exception
+is a bug: logged with its traceback and replied as an internal error, the server goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import grp
+import logging
+import os
+import pwd
+import socket
+import stat
+import struct
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from ..errors import SdcError
+from .protocol import (
+    MAX_LINE,
+    Peer,
+    Request,
+    RequestError,
+    decode_line,
+    encode_reply,
+    error_reply,
+    request_from,
+    request_id,
+)
+
+log = logging.getLogger(__name__)
+Handler = Callable[[Request], Awaitable[dict[str, Any]]]
+_UCRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
+
+
+class CommandSocketError(SdcError, OSError):
+    """The command socket cannot be set up (path, user, group, another daemon)."""
+
+
+def _resolve(who: str | int | None, kind: str) -> int:
+    """A uid or gid from a name or a number; -1 (leave as is) for None."""
+    if who is None:
+        return -1
+    if isinstance(who, int):
+        return who
+    try:
+        return pwd.getpwnam(who).pw_uid if kind == "user" else grp.getgrnam(who).gr_gid
+    except KeyError:
+        raise CommandSocketError(f"unknown {kind} {who!r} for the command socket") from None
+
+
+def _peer(sock: socket.socket | None) -> Peer | None:
+    if sock is None:
+        return None
+    try:
+        return Peer(*_UCRED.unpack(sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED,
+                                                   _UCRED.size)))
+    except OSError:
+        return None
+
+
+@dataclass
+class _Client:
+    peer: Peer | None
+    bad: int = 0  # malformed requests so far
+    tokens: float = 0.0  # requests it may make now (a token bucket, refilled at the rate)
+    stamp: float = 0.0  # when tokens was last refilled, time.monotonic()
+
+    @property
+    def who(self) -> str:
+        p = self.peer
+        return f"pid {p.pid} uid {p.uid} gid {p.gid}" if p else "unknown peer"
+
+
+def _claim(path: Path) -> None:
+    """Remove a stale socket file left by a crashed daemon; refuse a live one or a non-socket."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if not stat.S_ISSOCK(st.st_mode):
+        raise CommandSocketError(f"{path} exists and is not a socket: not replacing it")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.settimeout(1.0)
+    try:
+        probe.connect(str(path))
+    except ConnectionRefusedError:
+        log.info("removing stale command socket %s: nobody answers on it", path)
+        os.unlink(path)
+        return
+    except OSError as exc:
+        raise CommandSocketError(f"cannot tell whether {path} is in use: {exc}") from exc
+    finally:
+        probe.close()
+    raise CommandSocketError(f"another sdc-hil daemon is listening on {path}")
+
+
+class CommandServer:
+    def __init__(self, path: str | Path, handler: Handler, *, mode: int = 0o660,
+                 owner: str | int | None = None, group: str | int | None = None,
+                 max_line: int = MAX_LINE, idle_timeout_s: float = 2.0, max_clients: int = 8,
+                 write_buffer_limit: int = 64 * 1024, rate_per_s: float = 100.0,
+                 burst: int = 20, max_bad: int = 10) -> None:
+        self.path = Path(path)
+        self.handler = handler
+        self.mode, self.owner, self.group = mode, owner, group
+        self.max_line = max_line
+        self.idle_timeout_s = idle_timeout_s
+        self.max_clients = max_clients
+        self.write_buffer_limit = write_buffer_limit
+        self.rate_per_s, self.burst, self.max_bad = rate_per_s, burst, max_bad
+        self._server: asyncio.Server | None = None
+        self._inode: int | None = None
+        self._clients: dict[asyncio.StreamWriter, asyncio.Task[Any]] = {}
+
+    async def __aenter__(self) -> CommandServer:
+        await self.start()
+        return self
+
+    async def __aexit__(self, exc_type: type[BaseException] | None,
+                        exc: BaseException | None, tb: TracebackType | None) -> None:
+        await self.close()
+
+    async def start(self) -> None:
+        if not self.path.parent.is_dir():
+            raise CommandSocketError(f"directory {self.path.parent} for the command socket "
+                                     "does not exist")
+        uid, gid = _resolve(self.owner, "user"), _resolve(self.group, "group")
+        _claim(self.path)
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            try:
+                sock.bind(str(self.path))
+                self._inode = os.stat(self.path).st_ino
+                os.chmod(self.path, self.mode)  # before listen(): see the module docstring
+                if uid != -1 or gid != -1:
+                    os.chown(self.path, uid, gid)
+                sock.listen()
+                sock.setblocking(False)
+                self._server = await asyncio.start_unix_server(self._client, sock=sock,
+                                                               limit=self.max_line)
+            except OSError as exc:
+                raise CommandSocketError(f"command socket {self.path}: {exc}") from exc
+        except BaseException:
+            sock.close()
+            self._unlink()
+            raise
+        st = os.stat(self.path)
+        log.info("command socket %s (mode %o, uid %d, gid %d)", self.path,
+                 stat.S_IMODE(st.st_mode), st.st_uid, st.st_gid)
+
+    async def close(self) -> None:
+        if self._server is not None:
+            self._server.close()
+        tasks = list(self._clients.values())
+        for writer in list(self._clients):
+            writer.transport.abort()  # its task sees end of file and returns
+        if tasks:
+            # A request being executed is given a moment to finish rather than cut short.
+            _, stuck = await asyncio.wait(tasks, timeout=1.0)
+            for task in stuck:  # in the handler still
+                task.cancel()
+            await asyncio.gather(*stuck, return_exceptions=True)
+        if self._server is not None:
+            await self._server.wait_closed()
+            self._server = None
+        self._unlink()
+
+    def _unlink(self) -> None:
+        """Remove our socket file, not one a newer daemon has bound at the same path since."""
+        with contextlib.suppress(OSError):
+            if self._inode is not None and os.stat(self.path).st_ino == self._inode:
+                os.unlink(self.path)
+        self._inode = None
+
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        client = _Client(_peer(writer.get_extra_info("socket")), tokens=self.burst,
+                         stamp=time.monotonic())
+        if len(self._clients) >= self.max_clients:
+            log.warning("refused %s: already %d clients", client.who, self.max_clients)
+            self._hang_up(writer, error_reply(
+                None, f"too many clients ({self.max_clients}): try again later"))
+            return
+        task = asyncio.current_task()
+        assert task is not None  # start_unix_server runs us as a task
+        self._clients[writer] = task
+        log.debug("client connected: %s", client.who)
+        try:
+            await self._serve(reader, writer, client)
+        except ConnectionError as exc:
+            log.debug("client %s: %s", client.who, exc)
+        except asyncio.CancelledError:
+            # By close(), for a handler that would not finish. Not re-raised: 3.11's streams
+            # would log the connection's cancelled task as an error.
+            log.warning("%s: its request was cancelled at close", client.who)
+        finally:
+            del self._clients[writer]
+            if not writer.transport.is_closing():
+                self._close(writer)
+            if client.bad > 1:
+                log.warning("%s sent %d bad requests in all", client.who, client.bad)
+            log.debug("client disconnected: %s", client.who)
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                     client: _Client) -> None:
+        buf = bytearray()
+        while True:
+            end = buf.find(b"\n")
+            if end < 0 and len(buf) < self.max_line:
+                try:
+                    # Only a started line has a deadline: an idle connection may stay open.
+                    async with asyncio.timeout(self.idle_timeout_s if buf else None):
+                        chunk = await reader.read(self.max_line)
+                except TimeoutError:
+                    log.warning("%s left a request unfinished for %g s: closing", client.who,
+                                self.idle_timeout_s)
+                    self._hang_up(writer, error_reply(
+                        None, f"request not finished by a newline within "
+                        f"{self.idle_timeout_s:g} s"))
+                    return
+                if not chunk:
+                    return
+                buf += chunk
+                continue
+            if end < 0 or end + 1 > self.max_line:
+                log.warning("%s sent a request larger than %d bytes: closing", client.who,
+                            self.max_line)
+                self._hang_up(writer, error_reply(
+                    None, f"request larger than {self.max_line} bytes"))
+                return
+            line = bytes(buf[:end + 1])
+            del buf[:end + 1]
+            await self._pace(client)
+            if not self._send(writer, await self._answer(line, client), client):
+                return
+            if client.bad >= self.max_bad:
+                log.warning("%s sent %d bad requests: closing", client.who, client.bad)
+                self._hang_up(writer, error_reply(None, f"{client.bad} bad requests: closing"))
+                return
+            await asyncio.sleep(0)  # one request per iteration: a flood cannot hold the loop
+
+    async def _pace(self, client: _Client) -> None:
+        """At most rate_per_s requests a second per client (bursts of `burst`): a flood waits
+        in its own socket buffer (the stream stops reading) instead of in the loop's time."""
+        now = time.monotonic()
+        client.tokens = min(self.burst, client.tokens + (now - client.stamp) * self.rate_per_s)
+        client.stamp = now
+        if client.tokens < 1.0:
+            await asyncio.sleep((1.0 - client.tokens) / self.rate_per_s)
+            client.tokens, client.stamp = 1.0, time.monotonic()
+        client.tokens -= 1.0
+
+    async def _answer(self, line: bytes, client: _Client) -> bytes:
+        obj: object = None
+        try:
+            obj = decode_line(line)
+            request = replace(request_from(obj), peer=client.peer)
+        except RequestError as exc:
+            client.bad += 1
+            # The first one in full; a flood of them is summed up at disconnect.
+            log.log(logging.WARNING if client.bad == 1 else logging.DEBUG,
+                    "bad request from %s: %s", client.who, exc)
+            return error_reply(request_id(obj), str(exc))
+        log.log(logging.DEBUG if request.verb == "status" else logging.INFO,
+                "%s from %s: %s", request.verb, client.who, request.args)
+        try:
+            result = await self.handler(request)
+            return encode_reply({"id": request.id, "ok": True, **result})
+        except SdcError as exc:
+            log.warning("%s from %s refused: %s", request.verb, client.who, exc)
+            return error_reply(request.id, str(exc))
+        except Exception as exc:
+            log.exception("%s from %s failed", request.verb, client.who)
+            return error_reply(request.id, f"internal error in {request.verb}: "
+                               f"{type(exc).__name__}: {exc}")
+
+    def _send(self, writer: asyncio.StreamWriter, data: bytes, client: _Client) -> bool:
+        """Queue a reply; drop the client instead of waiting when it does not read them."""
+        transport = writer.transport
+        if transport.is_closing():
+            return False
+        writer.write(data)
+        if transport.get_write_buffer_size() > self.write_buffer_limit:
+            log.warning("%s does not read its replies (%d bytes queued): dropped", client.who,
+                        transport.get_write_buffer_size())
+            transport.abort()
+            return False
+        return True
+
+    def _hang_up(self, writer: asyncio.StreamWriter, reason: bytes) -> None:
+        writer.write(reason)
+        self._close(writer)
+
+    def _close(self, writer: asyncio.StreamWriter) -> None:
+        """Close after what is queued has gone; aborted if the client never takes it."""
+        writer.close()
+        asyncio.get_running_loop().call_later(self.idle_timeout_s, writer.transport.abort)

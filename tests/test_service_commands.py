@@ -1,0 +1,199 @@
+"""The command socket end to end: `sdc-hil run --config` with the emulated drive, driven by the
+CLI verbs an operator types, and hostile clients against the running loop.
+
+The daemon is its own process (as under systemd), paced at 500 Hz with the drive emulator in
+it (see test_service.py for why in process, and why 2 ms); the verbs are `python -m
+sdc_hil.cli VERB --socket PATH` processes. The hostile clients run in a process of their own,
+so they compete with the daemon as a real client would and not through this test's GIL.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from sdc_hil.command.client import request
+from sdc_hil.operator import JointLimits, load_soft_limits
+from tests.test_service import REPO, Daemon, start_daemon
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def write_config(tmp: Path) -> Path:
+    cfg = tmp / "daemon.yaml"
+    cfg.write_text(textwrap.dedent("""\
+        scenario: table2_group1
+        start: disabled
+        socket:
+          path: sdc-hil.sock
+          mode: 0660
+        limits:
+          hard: [-0.6, 0.6]
+          soft_file: limits.yaml
+        jog:
+          speed: 0.5
+    """))
+    return cfg
+
+
+def start(tmp: Path, daemons: list[Daemon]) -> tuple[Daemon, Path]:
+    d = start_daemon(tmp, None, "--config", str(write_config(tmp)))
+    daemons.append(d)
+    sock = tmp / "sdc-hil.sock"
+    deadline = time.monotonic() + 60
+    while True:
+        assert d.proc.poll() is None, d.stderr
+        assert time.monotonic() < deadline, "the daemon did not answer on its socket"
+        try:
+            if request(sock, "status")["joint"] is not None:
+                return d, sock
+        except Exception:  # noqa: BLE001 - not listening yet
+            pass
+        time.sleep(0.2)
+
+
+def cli(sock: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "sdc_hil.cli", *args, "--socket", str(sock)],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+
+
+def wait_for(sock: Path, what, timeout_s: float = 20.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        status = request(sock, "status")
+        if what(status):
+            return status
+        assert time.monotonic() < deadline, status
+        time.sleep(0.1)
+
+
+def test_the_verbs_move_and_stop_the_emulated_joint(tmp_path: Path,
+                                                    daemons: list[Daemon]) -> None:
+    d, sock = start(tmp_path, daemons)
+    shown = cli(sock, "status")
+    assert shown.returncode == 0, shown.stderr
+    assert "State: disabled" in shown.stdout and "sdc_mpc at 500 Hz" in shown.stdout
+
+    refused = cli(sock, "jog", "--to", "0.1")
+    assert refused.returncode == 1 and "`sdc-hil enable` first" in refused.stderr
+    assert cli(sock, "enable").returncode == 0
+    wait_for(sock, lambda s: s["state"] == "enabled")
+
+    beyond = cli(sock, "jog", "--to", "0.55")
+    assert beyond.returncode == 1
+    assert "beyond the soft limits [-0.5, 0.5]" in beyond.stderr
+    hard = cli(sock, "limits", "set", "--lower", "-0.8", "--upper", "0.3")
+    assert hard.returncode == 1 and "outside the rig's hard limits" in hard.stderr
+
+    assert cli(sock, "jog", "--to", "0.2").returncode == 0  # at the configured 0.5 rad/s
+    s = wait_for(sock, lambda s: abs(s["joint"]["motor"] - 0.2) < 5e-3
+                 and s["reference"]["value"] == 0.2)
+    assert s["fault"] is None
+
+    narrowed = cli(sock, "limits", "set", "--lower", "-0.4", "--upper", "0.3")
+    assert narrowed.returncode == 0, narrowed.stderr
+    assert load_soft_limits(tmp_path / "limits.yaml", JointLimits(-0.6, 0.6)) == JointLimits(
+        -0.4, 0.3)
+    assert "[-0.400, 0.300]" in cli(sock, "limits", "show").stdout
+    assert cli(sock, "jog", "--to", "0.35").returncode == 1
+
+    sine = cli(sock, "reference", "sine", "--amplitude", "0.05", "--frequency", "1",
+               "--offset", "0.2")
+    assert sine.returncode == 0, sine.stderr
+    assert cli(sock, "disable").returncode == 0
+    wait_for(sock, lambda s: s["state"] == "disabled" and s["drive"]["state"] == "disabled")
+
+    assert cli(sock, "enable").returncode == 0
+    wait_for(sock, lambda s: s["state"] == "enabled")
+    assert cli(sock, "stop").returncode == 0
+    s = wait_for(sock, lambda s: s["drive"]["state"] == "fault")
+    assert s["state"] == "fault" and s["drive"]["fault"] == "QUICK_STOP" and s["torque"] == 0.0
+    assert cli(sock, "reset").returncode == 0
+    wait_for(sock, lambda s: s["state"] == "disabled" and s["drive"]["state"] == "disabled")
+
+    as_json = cli(sock, "status", "--json")
+    assert json.loads(as_json.stdout)["faults"] == 1
+    d.proc.send_signal(signal.SIGTERM)
+    assert d.wait() == 0, d.stderr
+    assert not sock.exists()  # the server removes its socket file
+
+
+HOSTILE = textwrap.dedent("""\
+    import socket, sys, time
+    path, seconds = sys.argv[1], float(sys.argv[2])
+    def connect():
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(path)
+        s.setblocking(False)
+        return s
+    half = connect(); half.send(b'{"cmd": "sta')               # never finished
+    big = connect()                                            # 1 MB without a newline
+    deaf = connect()                                           # asks, never reads
+    garbage = connect()
+    end = time.monotonic() + seconds
+    sent = 0
+    while time.monotonic() < end:
+        for s, data in ((big, b"x" * 4096), (deaf, b'{"cmd": "status"}\\n' * 64),
+                        (garbage, b"\\xff{not json]\\n" * 64)):
+            try:
+                sent += s.send(data)
+            except (BlockingIOError, BrokenPipeError, ConnectionResetError):
+                pass
+        time.sleep(0.001)
+    print(sent)
+""")
+
+
+def misses(sock: Path) -> tuple[int, int]:
+    loop = request(sock, "status")["loop"]
+    return loop["deadline_misses"], loop["cycles"]
+
+
+def test_hostile_clients_leave_the_deadline_misses_unchanged(tmp_path: Path,
+                                                             daemons: list[Daemon]) -> None:
+    d, sock = start(tmp_path, daemons)
+    assert request(sock, "enable")["ok"]
+    wait_for(sock, lambda s: s["state"] == "enabled")
+    seconds = 3.0
+
+    def window(code: str) -> tuple[float, str]:
+        m0, c0 = misses(sock)
+        run = subprocess.run([sys.executable, "-c", code, str(sock), str(seconds)],
+                             capture_output=True, text=True, timeout=60)
+        assert run.returncode == 0, run.stderr
+        m1, c1 = misses(sock)
+        return (m1 - m0) / (c1 - c0), f"{m1 - m0} of {c1 - c0}"
+
+    idle = "import sys, time; time.sleep(float(sys.argv[2]))"
+    before, before_text = window(idle)
+    attacked, attacked_text = window(HOSTILE)
+    after, after_text = window(idle)
+    print(f"deadline misses: quiet {before_text}, under attack {attacked_text}, quiet again "
+          f"{after_text} cycles")
+    # Stated: at most one percentage point above the worse of the quiet windows around it (the
+    # in-process emulator shares the CPU, and a loaded machine misses ~1 % of 2 ms periods
+    # anyway, varying over seconds: hence a window on either side).
+    assert attacked <= max(before, after) + 0.01
+    s = request(sock, "status")
+    assert s["state"] == "enabled" and s["fault"] is None
+    d.proc.send_signal(signal.SIGTERM)
+    assert d.wait() == 0, d.stderr
+
+
+def test_a_second_daemon_on_the_same_socket_is_refused(tmp_path: Path,
+                                                       daemons: list[Daemon]) -> None:
+    _, sock = start(tmp_path, daemons)
+    (tmp_path / "second").mkdir()
+    second = start_daemon(tmp_path / "second", None, "--config", str(write_config(tmp_path)))
+    daemons.append(second)
+    assert second.wait() == 2
+    assert f"another sdc-hil daemon is listening on {sock}" in second.stderr
+    assert socket.socket(socket.AF_UNIX).connect_ex(str(sock)) == 0  # the first still is
