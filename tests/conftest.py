@@ -1,11 +1,17 @@
-"""Fixtures shared by the daemon tests (test_service.py, test_service_commands.py)."""
+"""Fixtures shared by the daemon and telemetry tests."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
+
+RERUN = Path(sys.executable).parent / "rerun"  # rerun-sdk's command line
 
 
 @pytest.fixture
@@ -17,3 +23,17 @@ def daemons() -> Iterator[list[Any]]:
         if d.proc.poll() is None:
             d.proc.kill()
             d.proc.wait()
+
+
+@pytest.fixture(scope="session")
+def rerun_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """An environment for the `rerun` command line with its own config and analytics off (it
+    would otherwise send usage data off this machine)."""
+    if not RERUN.exists():
+        pytest.skip(f"no rerun executable at {RERUN}: pip install rerun-sdk into this venv")
+    home = tmp_path_factory.mktemp("rerun-home")
+    env = {**os.environ, "XDG_CONFIG_HOME": str(home / "config"),
+           "XDG_DATA_HOME": str(home / "data")}
+    subprocess.run([str(RERUN), "analytics", "disable"], env=env, check=True,
+                   capture_output=True, timeout=60)
+    return env

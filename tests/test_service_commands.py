@@ -18,11 +18,16 @@ import textwrap
 import time
 from pathlib import Path
 
+import can
+import numpy as np
 import pytest
 
 from sdc_hil.command.client import request
 from sdc_hil.operator import JointLimits, load_soft_limits
+from sdc_hil.protocol import ControlWord
+from tests.conftest import RERUN
 from tests.test_service import REPO, Daemon, start_daemon
+from tests.test_telemetry import read_series
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -197,3 +202,40 @@ def test_a_second_daemon_on_the_same_socket_is_refused(tmp_path: Path,
     assert second.wait() == 2
     assert f"another sdc-hil daemon is listening on {sock}" in second.stderr
     assert socket.socket(socket.AF_UNIX).connect_ex(str(sock)) == 0  # the first still is
+
+
+def test_sigterm_in_motion_leaves_complete_recordings(tmp_path: Path, daemons: list[Daemon],
+                                                      rerun_env: dict[str, str]) -> None:
+    """Issue 4, acceptance 2: SIGTERM while the joint holds against the load step. The torque
+    ramps to zero and the drive is disabled; the Rerun recording verifies and holds every
+    cycle the loop ran, the CAN capture reads back with python-can, and the PNG is there."""
+    rrd, blf, png = tmp_path / "run.rrd", tmp_path / "run.blf", tmp_path / "run.png"
+    d = start_daemon(tmp_path, None, "--record", str(rrd), "--capture", str(blf),
+                     "--summary", str(png))
+    daemons.append(d)
+    deadline = time.monotonic() + 60
+    while "running: sdc_mpc" not in d.stderr:
+        assert d.proc.poll() is None and time.monotonic() < deadline, d.stderr
+        time.sleep(0.1)
+    time.sleep(2.5)  # past the 6.66 N m load step of 1.6 s: in motion, the torque far from 0
+    d.proc.send_signal(signal.SIGTERM)
+    assert d.wait() == 0, d.stderr
+    run = d.result()
+    assert run["stopped"] == "ramp" and abs(run["stop_torques"][0]) > 1.0
+    assert run["stop_torques"][-1] == 0.0
+    assert run["emulated_drive"]["state"] == "disabled"
+
+    verify = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], env=rerun_env,
+                            capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    cycles, _, torque = read_series(rrd, "torque/command")
+    assert len(cycles) == run["cycles"]  # every cycle, the ramp's last zero included
+    np.testing.assert_array_equal(cycles, np.arange(run["cycles"]))
+    np.testing.assert_allclose(torque[-len(run["stop_torques"]):], run["stop_torques"],
+                               rtol=0, atol=1e-12)
+
+    frames = list(can.LogReader(blf))
+    torque_frames = [m for m in frames if m.arbitration_id == 0x201]
+    assert len(torque_frames) == run["cycles"] + 1  # one a cycle, and the final DISABLE
+    assert torque_frames[-1].data[2] == ControlWord.DISABLE
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

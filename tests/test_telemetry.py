@@ -11,7 +11,6 @@ they would contact Rerun's servers, and test traffic stays on this machine.
 from __future__ import annotations
 
 import logging
-import os
 import signal
 import socket
 import subprocess
@@ -39,21 +38,10 @@ from sdc_hil.telemetry.summary import write_summary_png  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 REPO = Path(__file__).resolve().parents[1]
-RERUN = Path(sys.executable).parent / "rerun"
+from tests.conftest import RERUN  # noqa: E402
+
 PERIOD = 1e-3
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-@pytest.fixture(scope="module")
-def rerun_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
-    if not RERUN.exists():
-        pytest.skip(f"no rerun executable at {RERUN}: pip install rerun-sdk into this venv")
-    home = tmp_path_factory.mktemp("rerun-home")
-    env = {**os.environ, "XDG_CONFIG_HOME": str(home / "config"),
-           "XDG_DATA_HOME": str(home / "data")}
-    subprocess.run([str(RERUN), "analytics", "disable"], env=env, check=True,
-                   capture_output=True, timeout=60)
-    return env
 
 
 def verify(path: Path, env: dict[str, str], footer: bool = True) -> None:
