@@ -65,6 +65,10 @@ class Controller:
         if limits is not None:
             self.limits = replace(limits, y_min=lower, y_max=upper)
 
+    def applied(self, u: float) -> None:
+        """The loop applied u instead of the last step's torque (the operator's disable fades
+        it): a controller with state driven by its input (the DOB) takes the difference in."""
+
     def step(self, measurement: np.ndarray, reference: float) -> float:
         """Torque command for the measured state [theta, theta_dot, q, q_dot] and reference."""
         t0 = time.perf_counter()

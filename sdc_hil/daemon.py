@@ -129,6 +129,9 @@ class _Stalling(Controller):
         self.model = getattr(inner, "model", None)  # the loop predicts with it on a miss
         self._t0: float | None = None
 
+    def applied(self, u: float) -> None:
+        self.inner.applied(u)
+
     def step(self, measurement: np.ndarray, reference: float) -> float:
         now = time.monotonic()
         if self._t0 is None:

@@ -434,8 +434,7 @@ class ControlLoop:
                 sup.mode = Mode.DISABLED
                 log.info("disabled by the operator at cycle %d", i)
                 return ControlWord.DISABLE, 0.0
-            u = scale * self._step(i, x, ref)
-            return (ControlWord.ENABLE, u) if self.fault is None else (ControlWord.DISABLE, 0.0)
+            return self._faded(i, x, ref, scale)
         if sup.mode is Mode.DISABLED:
             if not sup.take("enable_requested"):
                 return ControlWord.DISABLE, 0.0
@@ -448,10 +447,17 @@ class ControlLoop:
             sup.mode = Mode.DISABLING
             sup.reference = Hold(float(sup.reference(self.t)))
             self._disable_ramp = _Ramp(1.0, n)
-            u = self._disable_ramp.next() * self._step(i, x, ref)
-            return (ControlWord.ENABLE, u) if self.fault is None else (ControlWord.DISABLE, 0.0)
+            return self._faded(i, x, ref, self._disable_ramp.next())
         u = self._step(i, x, ref)
         return (ControlWord.ENABLE, u) if self.fault is None else (ControlWord.DISABLE, 0.0)
+
+    def _faded(self, i: int, x: np.ndarray, ref: float, scale: float) -> tuple[ControlWord, float]:
+        """The controller's torque times `scale`, the controller told what was applied."""
+        u = scale * self._step(i, x, ref)
+        if self.fault is not None:
+            return ControlWord.DISABLE, 0.0
+        self.controller.applied(u)
+        return ControlWord.ENABLE, u
 
     def _step(self, i: int, x: np.ndarray, ref: float) -> float:
         # A bug in a step must stop the joint, not the loop.

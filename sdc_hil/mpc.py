@@ -223,6 +223,12 @@ class MpcController(Controller):
             rows, col, margin_fixed = self._limit_column
             self._M[rows, col] = self.qp.cbf.base(lower, upper, margin_fixed)
 
+    def applied(self, u: float) -> None:
+        if self.observer is not None:
+            w = self._w
+            self.observer.correct_input(u - w[-1])  # w[-1]: the torque it advanced with
+            w[-1] = u
+
     def reset(self) -> None:
         super().reset()
         if self.observer is not None:

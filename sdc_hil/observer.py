@@ -33,7 +33,8 @@ class DisturbanceObserver:
         n_d = m.Bd.shape[1]
         E = np.eye(n_d) - self.L @ m.Bd  # (I - L Bd)
         # z(t+1) = E d_hat(t) - L A x(t) - L B u(t) = W [x(t); d_hat(t); u(t)]: one product.
-        self._W = np.hstack([-self.L @ m.A, E, -(self.L @ m.B)[:, None]])
+        self._LB = self.L @ m.B
+        self._W = np.hstack([-self.L @ m.A, E, -self._LB[:, None]])
         self._stacked = np.zeros(self._W.shape[1])
         self.z = np.zeros(n_d)
         self._primed = False
@@ -62,3 +63,7 @@ class DisturbanceObserver:
     def advance_stacked(self, xdu: np.ndarray) -> None:
         """`advance` from [x(t); d_hat(t); u(t)] already stacked in one vector (no copies)."""
         np.dot(self._W, xdu, out=self.z)
+
+    def correct_input(self, du: float) -> None:
+        """The input applied at the last advance was du more than the one it was given."""
+        self.z -= self._LB * du

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from firmware_sim.emulator import Clock, Emulator
-from firmware_sim.rig import LoadProfile
+from firmware_sim.rig import LoadKind, LoadProfile
 from sdc_hil.command import protocol as proto
 from sdc_hil.errors import ConfigError
 from sdc_hil.experiments.reproduce import load_named
@@ -68,10 +68,11 @@ class Script(LoopEvents):
 
 
 def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
-        limits_file: Path | None = None, words: list[int] | None = None):
+        limits_file: Path | None = None, words: list[int] | None = None,
+        load: LoadProfile | None = None):
     s = load_named("table2_group1", None)
     rig = rig_of(s, 1)
-    rig = replace(rig, load=LoadProfile(), drive=replace(rig.drive, watchdog_s=1.0))
+    rig = replace(rig, load=load or LoadProfile(), drive=replace(rig.drive, watchdog_s=1.0))
 
     async def main():
         channel = f"sdc-hil-{uuid.uuid4().hex}"
@@ -158,6 +159,20 @@ def test_disable_fades_the_torque_holding_the_joint_then_disables():
     np.testing.assert_allclose(rec.x[ramp, 0], 0.15, atol=3e-3)
     assert emulator.drive.state.value == "disabled"
     assert result.fault is None
+
+
+def test_the_observer_sees_the_faded_torque():
+    """Fading the torque under a 2 N m load: the DOB is told the torque actually applied, so
+    its estimate stays on the load instead of running off with the fade."""
+    load = LoadProfile(kind=LoadKind.STEP, time=0.0, magnitude=2.0)
+    loop, _, _, _ = run({10: lambda op: op.enable(), 600: lambda op: op.disable()},
+                        cycles=800, load=load)
+    rec = loop.record
+    n = loop.settings.ramp_cycles
+    np.testing.assert_allclose(rec.d_hat[590:600, 1], 2.0 / 1.0e-3, rtol=0.05)  # load / I_m
+    # Motor side: ~0 before the fade; told the full torque was applied it would reach
+    # ~5600 rad/s^2 by the end of the ramp (measured).
+    assert np.max(np.abs(rec.d_hat[590:600 + n, 0])) < 50.0
 
 
 def test_quick_stop_latches_in_the_drive_until_reset():
