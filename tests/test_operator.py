@@ -170,9 +170,9 @@ def test_the_observer_sees_the_faded_torque():
     rec = loop.record
     n = loop.settings.ramp_cycles
     np.testing.assert_allclose(rec.d_hat[590:600, 1], 2.0 / 1.0e-3, rtol=0.05)  # load / I_m
-    # Motor side: ~0 before the fade; told the full torque was applied it would reach
-    # ~5600 rad/s^2 by the end of the ramp (measured).
-    assert np.max(np.abs(rec.d_hat[590:600 + n, 0])) < 50.0
+    # Motor side: ~0 before the fade, ~110 rad/s^2 by its end as the joint starts to give way
+    # (the inertia mismatch); told the full torque was applied it reaches ~5600 (measured).
+    assert np.max(np.abs(rec.d_hat[590:600 + n, 0])) < 500.0
 
 
 def test_quick_stop_latches_in_the_drive_until_reset():
