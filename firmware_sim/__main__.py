@@ -22,6 +22,7 @@ from typing import NoReturn
 
 import can
 
+from sdc_hil.argtypes import fraction, non_negative_float, positive_float
 from sdc_hil.errors import ConfigError
 
 from .emulator import Clock, Emulator
@@ -38,28 +39,7 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{PROG}: error: {message}\n")
 
 
-def _fraction(text: str) -> float:
-    value = _non_negative(text)
-    if value > 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
-    return value
 
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value >= 0.0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"must be finite and >= 0, got {text}")
-    return value
-
-
-def _positive(text: str) -> float:
-    value = _non_negative(text)
-    if value == 0.0:
-        raise argparse.ArgumentTypeError("must be > 0")
-    return value
 
 
 def parser() -> argparse.ArgumentParser:
@@ -68,12 +48,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--interface", choices=("virtual", "socketcan"), default="socketcan")
     p.add_argument("--channel", default="vcan0")
     p.add_argument("--clock", choices=[c.value for c in Clock], default=Clock.LOCKSTEP.value)
-    p.add_argument("--drop", type=_fraction, default=0.0, help="fraction of feedback frames lost")
-    p.add_argument("--latency-ms", type=_non_negative, default=0.0, help="feedback delay, ms")
-    p.add_argument("--malformed", type=_fraction, default=0.0, help="fraction of junk cycles")
-    p.add_argument("--silent-after", type=_non_negative, default=None, metavar="S",
+    p.add_argument("--drop", type=fraction, default=0.0, help="fraction of feedback frames lost")
+    p.add_argument("--latency-ms", type=non_negative_float, default=0.0, help="feedback delay, ms")
+    p.add_argument("--malformed", type=fraction, default=0.0, help="fraction of junk cycles")
+    p.add_argument("--silent-after", type=non_negative_float, default=None, metavar="S",
                    help="send nothing at all after S seconds")  # fmt: skip
-    p.add_argument("--duration", type=_positive, default=None, metavar="S",
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="stop after S seconds (default: until SIGTERM/SIGINT)")  # fmt: skip
     p.add_argument("--trace", type=Path, default=None, metavar="OUT.npz",
                    help="write the true-plant trace here on exit")  # fmt: skip

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .argtypes import node_id, non_negative_float, positive_float, positive_int
 from .errors import SdcError
 
 if TYPE_CHECKING:
@@ -167,15 +168,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     return run_daemon(_service_config(args), sys.stdout, options)
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
 
 def _controller(text: str) -> str:
     names = _controllers(text)
@@ -184,21 +176,12 @@ def _controller(text: str) -> str:
     return names[0]
 
 
-def _non_negative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 <= value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a non-negative number, got {text}")
-    return value
-
 
 def _fifo_priority(text: str) -> int:
     import os
 
     lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
-    value = _positive_int(text)
+    value = positive_int(text)
     if not lo <= value <= hi:
         raise argparse.ArgumentTypeError(f"SCHED_FIFO priority must lie in {lo}..{hi}, "
                                          f"got {value}")
@@ -214,15 +197,6 @@ def _cpus(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected CPU numbers like 1 or 2,3, got {text!r}")
     return cpus
 
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
 
 
 def _capture_path(text: str) -> Path:
@@ -245,7 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("scenario", help="scenario YAML (see config/scenarios)")
     e.add_argument("--controllers", type=_controllers, default=None,
                    help="comma-separated names (default: the scenario's list)")
-    e.add_argument("--trials", type=_positive_int, default=None, help="override the trial count")
+    e.add_argument("--trials", type=positive_int, default=None, help="override the trial count")
     e.add_argument("--json", metavar="OUT", help="write the metrics as JSON")
     e.add_argument("--plot", metavar="OUT.png", help="write angle/zoom/velocity plot")
     e.set_defaults(func=cmd_experiment)
@@ -253,24 +227,24 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("reproduce", help="Tables 1-3 of the paper, ablations and Figures 3-8")
     r.add_argument("--json", metavar="OUT", help="write every figure as JSON")
     r.add_argument("--plots", metavar="DIR", help="write the PNG figures into DIR")
-    r.add_argument("--trials", type=_positive_int, default=None,
+    r.add_argument("--trials", type=positive_int, default=None,
                    help="override the trial count (the paper averages 3)")
     r.set_defaults(func=cmd_reproduce)
 
     b = sub.add_parser("bench", help="controller step time against bare solvers")
     b.add_argument("--json", metavar="OUT", help="write the figures as JSON")
-    b.add_argument("--horizons", type=_positive_int, nargs="+", default=[5, 10, 20, 40],
+    b.add_argument("--horizons", type=positive_int, nargs="+", default=[5, 10, 20, 40],
                    metavar="N", help="horizons to measure (default 5 10 20 40)")
     b.add_argument("--loop", action="store_true",
                    help="instead: the 1 kHz loop in real time against the emulator")
-    b.add_argument("--seconds", type=_positive_float, default=10.0,
+    b.add_argument("--seconds", type=positive_float, default=10.0,
                    help="with --loop: how long (default 10 s)")
     b.set_defaults(func=cmd_bench)
 
     d = sub.add_parser("demo", help="emulator + controller loop, Table 2 scenario at 1 kHz")
     d.add_argument("--scenario", default="table2_group1", help="file or built-in name")
     d.add_argument("--controller", type=_controller, default="sdc_mpc")
-    d.add_argument("--seconds", type=_positive_float, default=None,
+    d.add_argument("--seconds", type=positive_float, default=None,
                    help="run time (default: the scenario's duration)")
     d.add_argument("--plot", metavar="OUT.png", default="out/demo.png")
     d.add_argument("--json", metavar="OUT", default="out/demo.json")
@@ -290,7 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--scenario", default="table2_group1",
                    help="file or built-in name: the live run's (default table2_group1)")
     y.add_argument("--controller", type=_controller, default="sdc_mpc")
-    y.add_argument("--node", type=_positive_int, default=1, help="CANopen node id of the drive")
+    y.add_argument("--node", type=node_id, default=1, help="CANopen node id of the drive")
     y.add_argument("--timing", choices=("auto", "cycles", "capture"), default="auto",
                    help="cycle times: i*Ts (cycles), the period index from the SYNC "
                    "timestamps (capture), or lockstep runs by cycles and paced by capture "
@@ -311,21 +285,21 @@ def build_parser() -> argparse.ArgumentParser:
                    "follow the scenario's reference at once")
     u.add_argument("--interface", default=None, help="python-can interface (socketcan)")
     u.add_argument("--channel", default=None, help="CAN channel (vcan0)")
-    u.add_argument("--node", type=_positive_int, default=None, help="CANopen node id (1)")
-    u.add_argument("--seconds", type=_positive_float, default=None,
+    u.add_argument("--node", type=node_id, default=None, help="CANopen node id (1)")
+    u.add_argument("--seconds", type=positive_float, default=None,
                    help="run time (--config default: until stopped; with --scenario: its "
                    "duration)")
-    u.add_argument("--period-ms", type=_positive_float, default=None,
+    u.add_argument("--period-ms", type=positive_float, default=None,
                    help="loop period (default: the scenario's ts)")
     u.add_argument("--lockstep", action="store_true",
                    help="unpaced, for an emulator in lockstep: next cycle when the last is done")
-    u.add_argument("--feedback-timeout-ms", type=_positive_float, default=None,
+    u.add_argument("--feedback-timeout-ms", type=positive_float, default=None,
                    help="with --lockstep: how long one feedback may take (1000)")
-    u.add_argument("--watchdog-cycles", type=_positive_int, default=None,
+    u.add_argument("--watchdog-cycles", type=positive_int, default=None,
                    help="cycles without valid feedback before the safe stop (K, 10)")
-    u.add_argument("--startup-timeout-s", type=_positive_float, default=None, metavar="S",
+    u.add_argument("--startup-timeout-s", type=positive_float, default=None, metavar="S",
                    help="the drive must answer within S s of starting (5)")
-    u.add_argument("--stop-ramp-s", type=_non_negative_float, default=None, metavar="S",
+    u.add_argument("--stop-ramp-s", type=non_negative_float, default=None, metavar="S",
                    help="on SIGTERM/SIGINT or disable: torque to zero over S s (0.2; a second "
                    "signal disables at once)")
     u.add_argument("--calibration", metavar="FILE",
@@ -357,12 +331,12 @@ def build_parser() -> argparse.ArgumentParser:
                     "(replaces --interface/--channel)")
     em.add_argument("--emulate-trace", metavar="OUT.npz",
                     help="with --emulate: write the emulated rig's true trace at exit")
-    em.add_argument("--emulate-watchdog-ms", type=_positive_float, default=None, metavar="MS",
+    em.add_argument("--emulate-watchdog-ms", type=positive_float, default=None, metavar="MS",
                     help="with --emulate: the emulated drive's command watchdog (default: the "
                     "rig's, 50 ms; sharing this process, it trips on a loaded machine)")
     # Testing only: the controller step hangs after S s, so the loop stops pinging the
     # watchdog (tests/test_service.py). Not for operators, hence hidden.
-    u.add_argument("--stall-after", type=_positive_float, default=None, help=argparse.SUPPRESS)
+    u.add_argument("--stall-after", type=positive_float, default=None, help=argparse.SUPPRESS)
     u.set_defaults(func=cmd_run)
 
     from .calibration.cli import register as register_calibrate

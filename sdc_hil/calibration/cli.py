@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
+from ..argtypes import node_id, positive_float
 from .file import Calibration, load_calibration, write_calibration
 
 if TYPE_CHECKING:
@@ -21,24 +22,6 @@ if TYPE_CHECKING:
 DEFAULT_OUT = "out/calibration.yaml"
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
-
-def _node(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if not 1 <= value <= 127:
-        raise argparse.ArgumentTypeError(f"node id must lie in 1..127, got {value}")
-    return value
 
 
 def _target(args: argparse.Namespace, s: Scenario) -> Target:
@@ -121,11 +104,11 @@ def _common(p: argparse.ArgumentParser, seconds: float, what: str) -> None:
                    help="file or built-in name: nominal model, limits, sample time")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="FILE",
                    help=f"calibration file to update (default {DEFAULT_OUT})")
-    p.add_argument("--seconds", type=_positive_float, default=seconds,
+    p.add_argument("--seconds", type=positive_float, default=seconds,
                    help=f"{what} (default {seconds:g} s)")
     p.add_argument("--interface", default="socketcan", help="python-can interface")
     p.add_argument("--channel", default="vcan0")
-    p.add_argument("--node", type=_node, default=1, help="CANopen node id of the drive")
+    p.add_argument("--node", type=node_id, default=1, help="CANopen node id of the drive")
     p.add_argument("--lockstep", action="store_true",
                    help="unpaced, for an emulator in lockstep: next cycle when the last is done")
     em = p.add_argument_group("without a drive")

@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ..argtypes import finite_float, non_negative_float, positive_float
 from ..errors import ConfigError
 from .client import ClientError, request
 from .protocol import RequestError
@@ -33,28 +33,7 @@ EXIT_REFUSED, EXIT_USAGE, EXIT_UNREACHABLE = 1, 2, 3
 Reply = dict[str, Any]
 
 
-def _finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
-    return value
 
-
-def _positive(text: str) -> float:
-    value = _finite(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    value = _finite(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must not be negative, got {text}")
-    return value
 
 
 def _f(value: Any, spec: str) -> str:
@@ -230,9 +209,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     j = verb("jog", "move the joint to an angle, or by an angle, within the soft limits", cmd_jog)
     to = j.add_mutually_exclusive_group(required=True)
-    to.add_argument("--to", type=_finite, metavar="ANGLE", help="target link angle, rad")
-    to.add_argument("--by", type=_finite, metavar="DELTA", help="relative move, rad")
-    j.add_argument("--speed", type=_positive, metavar="RAD_S",
+    to.add_argument("--to", type=finite_float, metavar="ANGLE", help="target link angle, rad")
+    to.add_argument("--by", type=finite_float, metavar="DELTA", help="relative move, rad")
+    j.add_argument("--speed", type=positive_float, metavar="RAD_S",
                    help="rad/s (default: the daemon's jog speed)")
 
     lim = verb("limits", "show or set the soft limits (the CBF bounds)", None)
@@ -240,19 +219,19 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     verb("show", "the soft and the hard limits", cmd_limits, lsub, "limits")
     ls = verb("set", "new soft limits, within the hard limits; persisted", cmd_limits, lsub,
               "limits")
-    ls.add_argument("--lower", type=_finite, required=True, metavar="L", help="rad")
-    ls.add_argument("--upper", type=_finite, required=True, metavar="U", help="rad")
+    ls.add_argument("--lower", type=finite_float, required=True, metavar="L", help="rad")
+    ls.add_argument("--upper", type=finite_float, required=True, metavar="U", help="rad")
 
     ref = verb("reference", "what the joint follows", None)
     rsub = ref.add_subparsers(dest="kind", required=True, metavar="KIND")
     verb("hold", "hold the present angle", cmd_reference, rsub, "reference")
     st = verb("step", "step to an angle", cmd_reference, rsub, "reference")
-    st.add_argument("value", type=_finite, metavar="VALUE", help="rad")
+    st.add_argument("value", type=finite_float, metavar="VALUE", help="rad")
     sn = verb("sine", "offset + amplitude sin(2 pi frequency t)", cmd_reference, rsub,
               "reference")
-    sn.add_argument("--amplitude", type=_non_negative, required=True, metavar="A", help="rad")
-    sn.add_argument("--frequency", type=_positive, required=True, metavar="F", help="Hz")
-    sn.add_argument("--offset", type=_finite, default=0.0, metavar="O", help="rad (default 0)")
+    sn.add_argument("--amplitude", type=non_negative_float, required=True, metavar="A", help="rad")
+    sn.add_argument("--frequency", type=positive_float, required=True, metavar="F", help="Hz")
+    sn.add_argument("--offset", type=finite_float, default=0.0, metavar="O", help="rad (default 0)")
     fl = verb("file", "a trajectory CSV of t,angle lines (see sdc_hil/command/trajectory.py)",
               cmd_reference, rsub, "reference")
     fl.add_argument("path", metavar="PATH")
