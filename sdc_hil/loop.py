@@ -80,7 +80,17 @@ class LoopSettings:
 
     @property
     def ramp_cycles(self) -> int:
-        return int(math.ceil(self.stop_ramp_s / self.period_s - 1e-9))
+        return ramp_cycles(self.stop_ramp_s, self.period_s)
+
+
+def ramp_cycles(stop_ramp_s: float, period_s: float) -> int:
+    """How many cycles the stop ramp takes (replay.py replays it)."""
+    return int(math.ceil(stop_ramp_s / period_s - 1e-9))
+
+
+def ramp_torque(u0: float, k: int, n: int) -> float:
+    """Command k = 1..n of the stop ramp from u0: the n-th is exactly zero."""
+    return u0 * (1.0 - k / n)
 
 
 @dataclass
@@ -156,7 +166,8 @@ class LoopEvents:
 
 @dataclass
 class _Ramp:
-    """The stop ramp: u0 * (1 - k / n) for k = 1..n, so the n-th command is exactly zero."""
+    """The stop ramp's commands one by one (ramp_torque); the operator's disable fades the
+    controller's torque with u0 = 1."""
 
     u0: float
     n: int
@@ -168,7 +179,7 @@ class _Ramp:
 
     def next(self) -> float:
         self.k += 1
-        return self.u0 * (1.0 - self.k / self.n)
+        return ramp_torque(self.u0, self.k, self.n)
 
 
 class CycleRecorder(Protocol):

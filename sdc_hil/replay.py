@@ -49,7 +49,7 @@ from can.io.blf import BLFParseError
 from .capture import CaptureError, check_capture_path
 from .errors import FrameError
 from .experiments.scenario import Scenario, scenario_controller
-from .loop import predict
+from .loop import predict, ramp_cycles, ramp_torque
 from .protocol import (
     TORQUE,
     ControlWord,
@@ -363,16 +363,6 @@ class Replay:
     def skipped_periods(self, ts: float) -> int:
         """Periods without a cycle, as the cycle times have it (0 in lockstep)."""
         return int(round(float(self.t[-1]) / ts)) - (self.steps - 1) if self.steps else 0
-
-
-def ramp_torque(u0: float, k: int, n: int) -> float:
-    """Command k = 1..n of the loop's stop ramp from u0 (loop.py's _Ramp, repeated here)."""
-    return u0 * (1.0 - k / n)
-
-
-def ramp_cycles(stop_ramp_s: float, ts: float) -> int:
-    """How many cycles the loop's stop ramp takes (LoopSettings.ramp_cycles)."""
-    return int(math.ceil(stop_ramp_s / ts - 1e-9))
 
 
 def replay(run: CapturedRun, s: Scenario, controller: str = "sdc_mpc",
