@@ -110,6 +110,9 @@ class ServiceEvents(LoopEvents):
     def safe_stop(self, cause: str) -> None:
         self.notify.status(f"safe stop: {cause}")
 
+    def reset(self) -> None:
+        self.notify.status(self.running)
+
     def stopping(self, text: str) -> None:
         if self.stopping_sent:
             self.notify.status(text)

@@ -10,9 +10,12 @@ disabled, the cause reported. The loop itself never dies of a bad step or frame.
 Before the first cycle the loop sends SYNCs until the drive answers one (the drive stays
 disabled meanwhile); no answer within startup_timeout_s is a fault before anything moved.
 
-Asked to stop (`stop`, the daemon's first SIGTERM) the loop ramps the torque linearly from the
-last command to zero over stop_ramp_s, still sending SYNC and checking feedback every cycle,
-then disables the drive; `abort` (a second signal) disables it at the next command instead.
+Asked to stop (`stop`, the daemon's first SIGTERM) the loop fades the controller's torque to
+zero over stop_ramp_s, the controller still holding the reference where it was (and SYNC and
+feedback checked every cycle), then disables the drive; `abort` (a second signal) disables it
+at the next command instead. An operator's disable fades the same way and leaves the drive
+disabled (supervisor.py has the operator's states).
+
 Its owner hears of the start, every cycle and a safe stop through LoopEvents (the daemon's
 systemd notifications and watchdog pings come from there, so a hung loop stops pinging).
 
@@ -42,6 +45,7 @@ from .supervisor import Mode, SoftLimits, Supervisor
 from .timer import PeriodicTimer
 
 log = logging.getLogger(__name__)
+RESET_GRACE_CYCLES = 10  # after FAULT_RESET, cycles the drive may still report the fault
 
 
 def predict(controller: Controller, x_last: np.ndarray | None, u_last: float) -> np.ndarray:
@@ -64,7 +68,9 @@ class LoopSettings:
     summary_every_s: float = 5.0  # periodic jitter summary in the log (0: only at the end)
     startup_timeout_s: float = 5.0  # the drive must answer a SYNC within this before we start
     stop_ramp_s: float = 0.2  # asked to stop (or disable): torque from the last command to 0
-    record_s: float = 60.0  # an open-ended run keeps the last this many seconds per cycle
+    # Per-cycle record kept: the last this many seconds (None: every cycle of a run of given
+    # length, as the experiments want; 60 s for an open-ended one).
+    record_s: float | None = None
 
     def __post_init__(self) -> None:
         if not self.period_s > 0:
@@ -75,7 +81,7 @@ class LoopSettings:
             raise ValueError(f"watchdog_cycles must be at least 1, got {self.watchdog_cycles}")
         if not 0 <= self.stop_ramp_s < math.inf:
             raise ValueError(f"stop_ramp_s must be finite and >= 0, got {self.stop_ramp_s}")
-        if not 0 < self.record_s < math.inf:
+        if self.record_s is not None and not 0 < self.record_s < math.inf:
             raise ValueError(f"record_s must be finite and positive, got {self.record_s}")
 
     @property
@@ -163,14 +169,20 @@ class LoopEvents:
     def safe_stop(self, cause: str) -> None:
         """The loop went into safe stop (zero torque, drive disabled) for `cause`."""
 
+    def reset(self) -> None:
+        """An operator's reset cleared the safe stop: the drive is disabled, the loop runs."""
+
 
 @dataclass
-class _Ramp:
-    """The stop ramp's commands one by one (ramp_torque); the operator's disable fades the
-    controller's torque with u0 = 1."""
+class _Fade:
+    """Stopping or disabling: the controller keeps holding the reference where it was while
+    its torque is scaled by ramp_torque(1, k, n), k = 1..n, to exactly zero; then the loop
+    ends (`end`) or the drive is disabled (`disable`). Closed loop on purpose: replaying the
+    last command instead accelerates a free joint for the whole ramp (measured: 1.5 rad past
+    the limit from a 1 rad/s jog)."""
 
-    u0: float
     n: int
+    then: str  # "end" | "disable"
     k: int = 0
 
     @property
@@ -179,7 +191,7 @@ class _Ramp:
 
     def next(self) -> float:
         self.k += 1
-        return ramp_torque(self.u0, self.k, self.n)
+        return ramp_torque(1.0, self.k, self.n)
 
 
 class CycleRecorder(Protocol):
@@ -220,8 +232,10 @@ class ControlLoop:
         self.recorder = recorder
         self.zero = zero
         period_us = settings.period_s * 1e6
-        capacity = (cycles + settings.ramp_cycles if cycles is not None  # a stop may come last
-                    else int(math.ceil(settings.record_s / settings.period_s)))
+        kept = (None if settings.record_s is None and cycles is not None
+                else int(math.ceil((settings.record_s or 60.0) / settings.period_s)))
+        planned = cycles + settings.ramp_cycles if cycles is not None else None  # stop at last
+        capacity = min(c for c in (kept, planned) if c is not None)
         self.jitter = JitterLog(capacity=capacity, period_us=period_us,
                                 histogram_us=max(1000, int(2 * period_us)))
         self.record = LoopRecord.empty(capacity)
@@ -235,8 +249,8 @@ class ControlLoop:
         self._pending: Feedback | None = None  # a sample already in hand for the next cycle
         self._x_last: np.ndarray | None = None
         self._u_last = 0.0
-        self._ramp: _Ramp | None = None  # the stop ramp: the loop ends after it
-        self._disable_ramp: _Ramp | None = None  # the operator's disable: DISABLED after it
+        self._fade: _Fade | None = None  # stopping or disabling
+        self._resetting = 0  # cycles the drive still has to clear its fault after a reset
         self._stop: asyncio.Event | None = None
         self._abort: asyncio.Event | None = None
         self.stopped: str | None = None
@@ -320,27 +334,30 @@ class ControlLoop:
             self.stop_cycle = i if self.stop_cycle is None else self.stop_cycle
             log.warning("stopping at once at cycle %d: zero torque, drive disabled", i)
             return False
-        if self._ramp is not None:
+        if self._fade is not None and self._fade.then == "end":
             if self.fault is not None:  # a safe stop cut the ramp: the drive is disabled
                 self.stopped = "at once"
                 return False
-            if self._ramp.left > 0:
+            if self._fade.left > 0:
                 return True
             self.stopped = "ramp"
             log.info("stop ramp done at cycle %d: disabling the drive", i)
             return False
         if self._stop is not None and self._stop.is_set():
             self.stop_cycle = i
-            enabled = self.fault is None and self.supervisor.mode is not Mode.DISABLED
-            if not enabled or self.settings.ramp_cycles == 0:
+            enabled = self.fault is None and self.supervisor.mode in (Mode.ENABLED,
+                                                                      Mode.DISABLING)
+            if not enabled or self.settings.ramp_cycles <= 1:
                 self.stopped = "at once"
                 log.info("stop requested at cycle %d: %s", i, "no ramp configured" if enabled
                          else "the drive is disabled already")
                 return False
-            u0 = self._u_last
-            self._ramp, self._disable_ramp = _Ramp(u0, self.settings.ramp_cycles), None
-            log.info("stop requested at cycle %d: torque %.3f N m to zero over %d cycles", i,
-                     u0, self._ramp.n)
+            if self._fade is None:
+                self._fade = _Fade(self.settings.ramp_cycles, "end")
+            self._fade.then = "end"  # a disable under way becomes the stop
+            self.supervisor.mode = Mode.STOPPING
+            log.info("stop requested at cycle %d: fading the controller's torque (%.3f N m) "
+                     "to zero over %d cycles, the joint held", i, self._u_last, self._fade.left)
             return True
         return self.cycles is None or i < self.cycles
 
@@ -393,11 +410,11 @@ class ControlLoop:
         # An abort that came while this cycle waited for feedback: no torque any more.
         x = self._measurement(i, fb) if self.fault is None and not self._aborted() else None
         c0 = time.monotonic_ns()
-        word, u = self._command(i, x, ref)
+        word, u = self._command(i, x, ref, fb is not None and bool(fb.status & StatusBits.FAULT))
         c1 = time.monotonic_ns()
         link.send_torque(u, word, counter)
         done = time.monotonic_ns()
-        stepped = word is ControlWord.ENABLE and self._ramp is None
+        stepped = word is ControlWord.ENABLE
         compute = (c1 - c0) / 1e3 if stepped else math.nan
         j = i % self.record.capacity
         rec = self.record
@@ -419,7 +436,8 @@ class ControlLoop:
                 info.h_upper, info.h_lower, info.slack, info.margin, wake_us, latency, compute,
                 total_us, fb is not None, int(sup.mode))
 
-    def _command(self, i: int, x: np.ndarray | None, ref: float) -> tuple[ControlWord, float]:
+    def _command(self, i: int, x: np.ndarray | None, ref: float,
+                 fault_bit: bool) -> tuple[ControlWord, float]:
         """The control word and torque of this cycle; carries out the supervisor's requests."""
         sup = self.supervisor
         if x is None:  # safe stop: the drive disabled every cycle until an operator's reset
@@ -428,46 +446,49 @@ class ControlLoop:
                 log.info("fault reset by the operator at cycle %d (was: %s)", i, self.fault)
                 self.fault = self.fault_cycle = None
                 self._misses_in_row = 0
+                self._resetting = RESET_GRACE_CYCLES
                 sup.mode = Mode.DISABLED
+                self.events.reset()
                 return ControlWord.FAULT_RESET, 0.0
             return ControlWord.DISABLE, 0.0
+        if self._resetting and fault_bit:
+            return ControlWord.FAULT_RESET, 0.0  # the drive has not cleared it yet: again
         if sup.take("quick_stop_requested"):
             self._safe_stop(i, "quick stop by the operator")
             return ControlWord.QUICK_STOP, 0.0
-        if self._ramp is not None:  # stopping: the controller is done, the torque falls to zero
-            return ControlWord.ENABLE, self._ramp.next()
-        if self._disable_ramp is not None:
-            # The controller keeps holding while its torque is faded out: a replayed last
-            # command would accelerate a free joint for the whole ramp.
-            scale = self._disable_ramp.next()
-            if self._disable_ramp.left == 0:
-                self._disable_ramp = None
-                sup.mode = Mode.DISABLED
-                log.info("disabled by the operator at cycle %d", i)
-                return ControlWord.DISABLE, 0.0
-            return self._faded(i, x, ref, scale)
+        if self._fade is not None:
+            return self._faded(i, x, ref)
         if sup.mode is Mode.DISABLED:
-            if not sup.take("enable_requested"):
+            sup.disable_requested = False  # disabled already
+            if not sup.take("enable_requested") or not self._enable(i, x):
                 return ControlWord.DISABLE, 0.0
-            self._enable(i, x)
         if sup.take("disable_requested"):
             n = self.settings.ramp_cycles
             if n <= 1:
                 sup.mode = Mode.DISABLED
                 return ControlWord.DISABLE, 0.0
             sup.mode = Mode.DISABLING
-            sup.reference = Hold(float(sup.reference(self.t)))
-            self._disable_ramp = _Ramp(1.0, n)
-            return self._faded(i, x, ref, self._disable_ramp.next())
+            self._fade = _Fade(n, "disable")
+            return self._faded(i, x, ref)
         u = self._step(i, x, ref)
         return (ControlWord.ENABLE, u) if self.fault is None else (ControlWord.DISABLE, 0.0)
 
-    def _faded(self, i: int, x: np.ndarray, ref: float, scale: float) -> tuple[ControlWord, float]:
-        """The controller's torque times `scale`, the controller told what was applied."""
-        u = scale * self._step(i, x, ref)
+    def _faded(self, i: int, x: np.ndarray, ref: float) -> tuple[ControlWord, float]:
+        """A fade's cycle: the controller's torque times the fade, the controller told what
+        was applied (its DOB would read the difference as a disturbance)."""
+        fade, sup = self._fade, self.supervisor
+        assert fade is not None
+        if fade.k == 0:  # hold the reference where it is now
+            sup.reference = Hold(ref)
+        u = fade.next() * self._step(i, x, sup.reference(self.t))
         if self.fault is not None:
             return ControlWord.DISABLE, 0.0
         self.controller.applied(u)
+        if fade.left == 0 and fade.then == "disable":
+            self._fade = None
+            sup.mode = Mode.DISABLED
+            log.info("disabled by the operator at cycle %d", i)
+            return ControlWord.DISABLE, 0.0
         return ControlWord.ENABLE, u
 
     def _step(self, i: int, x: np.ndarray, ref: float) -> float:
@@ -479,20 +500,37 @@ class ControlLoop:
             self._safe_stop(i, f"controller error: {exc}")
             return 0.0
 
-    def _enable(self, i: int, x: np.ndarray) -> None:
-        """Start the controller afresh, holding the angle the joint is at."""
+    def _enable(self, i: int, x: np.ndarray) -> bool:
+        """Start the controller afresh, holding the angle the joint is at; refused (the
+        operator's check is a cycle old) when that angle is outside the soft limits now."""
         sup = self.supervisor
+        y = joint_angle(self.controller, x)
+        if not sup.limits.lower <= y <= sup.limits.upper:
+            log.warning("enable refused at cycle %d: the joint is at %.4f rad, outside the "
+                        "soft limits [%g, %g]", i, y, sup.limits.lower, sup.limits.upper)
+            return False
         self.controller.reset()
-        sup.reference = Hold(joint_angle(self.controller, x))
+        sup.reference = Hold(y)
         sup.mode = Mode.ENABLED
         log.info("enabled by the operator at cycle %d: %s", i, sup.reference.describe())
+        return True
 
     def _measurement(self, i: int, fb: Feedback | None) -> np.ndarray | None:
         """The measured state, the model's prediction on a miss, or None: safe stop now."""
         if fb is not None:
             if fb.status & StatusBits.FAULT:
-                self._safe_stop(i, f"drive fault (code {fb.fault_code})")
-                return None
+                if self._resetting:  # a reset the drive has not taken yet (a lost frame)
+                    self._resetting -= 1
+                    if not self._resetting:
+                        self._safe_stop(i, f"reset failed: the drive still reports fault "
+                                           f"code {fb.fault_code} after {RESET_GRACE_CYCLES} "
+                                           "cycles")
+                        return None
+                else:
+                    self._safe_stop(i, f"drive fault (code {fb.fault_code})")
+                    return None
+            else:
+                self._resetting = 0
             self._misses_in_row = 0
             return fb.x - self.zero if self.zero is not None else fb.x
         self.jitter.feedback_misses += 1
@@ -507,7 +545,8 @@ class ControlLoop:
             self.fault, self.fault_cycle = cause, i
             self.faults += 1
             self.supervisor.mode = Mode.FAULT
-            self._disable_ramp = None
+            if self._fade is not None and self._fade.then == "disable":
+                self._fade = None
             log.error("safe stop at cycle %d: %s", i, cause)
             self.events.safe_stop(cause)
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from .command import protocol as proto
@@ -27,6 +28,8 @@ from .loop import ControlLoop, joint_angle
 from .protocol import FaultCode, StatusBits
 from .references import Hold, Jog, Reference, Sine, Trajectory
 from .supervisor import Mode, Supervisor
+
+START_TOLERANCE = 1e-3  # rad: how far a new sine or trajectory may start from the present
 
 
 class CommandRefused(SdcError, ValueError):
@@ -87,6 +90,7 @@ class Operator:
         self.loop, self.hard, self.limits_file, self.jog_settings = loop, hard, limits_file, jog
         self.info = info
         self._limits_lock = asyncio.Lock()  # one persist-then-apply at a time
+        self._limits_pending = False
 
     # -- state ------------------------------------------------------------------------------
     @property
@@ -146,6 +150,10 @@ class Operator:
             return "already enabled"
         if sup.mode is Mode.DISABLING:
             raise CommandRefused("still disabling (the torque is ramping down): try again")
+        if sup.mode is Mode.STOPPING:
+            raise CommandRefused("the daemon is stopping")
+        if self._limits_pending:
+            raise CommandRefused("the soft limits are being changed: try again")
         y = self._angle()
         if y is None:
             raise CommandRefused("no feedback from the drive yet")
@@ -158,6 +166,9 @@ class Operator:
 
     def disable(self) -> str:
         sup = self._sup
+        if sup.mode is Mode.DISABLED and sup.enable_requested:
+            sup.enable_requested = False
+            return "enable cancelled: the drive stays disabled"
         if sup.mode is not Mode.ENABLED:
             return f"already {sup.mode.name.lower()}"
         sup.request_disable()
@@ -178,9 +189,26 @@ class Operator:
 
     # -- motion ---------------------------------------------------------------------------
     def _require_enabled(self, what: str) -> None:
-        if self._sup.mode is not Mode.ENABLED or self._sup.enable_requested:
+        sup = self._sup
+        if sup.mode is not Mode.ENABLED or sup.enable_requested or sup.disable_requested:
             raise CommandRefused(f"{what} needs the joint enabled (it is "
-                                 f"{self._sup.mode.name.lower()}): `sdc-hil enable` first")
+                                 f"{sup.mode.name.lower()}): `sdc-hil enable` first")
+        if self._limits_pending:
+            raise CommandRefused("the soft limits are being changed: try again")
+
+    def _check_rate(self, what: str, rate: float) -> None:
+        """References are held to the jog's speed limit, like a jog."""
+        if rate > self.jog_settings.max_speed:
+            raise CommandRefused(f"{what} moves at up to {rate:.3g} rad/s, faster than "
+                                 f"jog.max_speed {self.jog_settings.max_speed:g} rad/s")
+
+    def _check_start(self, what: str, start: float) -> None:
+        """A reference must start where the present one is: a jump is a step the controller
+        answers with full torque."""
+        present = float(self._sup.reference(self._now()))
+        if abs(start - present) > START_TOLERANCE:
+            raise CommandRefused(f"{what} starts at {start:.4f} rad, the joint is held at "
+                                 f"{present:.4f} rad: `sdc-hil jog --to {start:.4f}` first")
 
     def _check_span(self, what: str, lo: float, hi: float) -> None:
         lim = self._sup.limits
@@ -217,8 +245,10 @@ class Operator:
         if isinstance(args, proto.HoldReference):
             ref = Hold(float(self._sup.reference(t0)))
         elif isinstance(args, proto.StepReference):
-            ref = Hold(args.value)
+            return self.jog(to=args.value)  # a step is taken at the jog speed
         elif isinstance(args, proto.SineReference):
+            self._check_rate("the sine", 2 * math.pi * args.frequency * args.amplitude)
+            self._check_start("the sine", args.offset)
             ref = Sine(args.amplitude, args.frequency, args.offset, t0)
         else:
             self._require_enabled("a new reference")  # before reading a file for nothing
@@ -226,6 +256,9 @@ class Operator:
                 traj = await asyncio.to_thread(load_trajectory, args.path)
             except ConfigError as exc:
                 raise CommandRefused(str(exc)) from None
+            slopes = np.abs(np.diff(traj.angle)) / np.diff(traj.t) if len(traj.t) > 1 else [0.0]
+            self._check_rate("the trajectory", float(np.max(slopes)))
+            self._check_start("the trajectory", float(traj.angle[0]))
             ref = Trajectory(traj.t, traj.angle, self._now(), f"file {args.path}")
         return self.set_reference(ref)
 
@@ -264,9 +297,9 @@ class Operator:
             raise CommandRefused(f"[{lower:g}, {upper:g}] is outside the rig's hard limits "
                                  f"[{self.hard.lower:g}, {self.hard.upper:g}]")
         async with self._limits_lock:
-            y = self._angle()
-            if self._sup.mode is not Mode.DISABLED and y is not None and not (
-                    lower <= y <= upper):
+            y, sup = self._angle(), self._sup
+            moving = sup.mode is not Mode.DISABLED or sup.enable_requested
+            if moving and y is not None and not (lower <= y <= upper):
                 raise CommandRefused(f"the joint is at {y:.4f} rad, outside [{lower:g}, "
                                      f"{upper:g}]: jog inside first")
             lo, hi = self._sup.reference.span()  # infinite for a scenario's: the CBF clips it
@@ -275,11 +308,16 @@ class Operator:
                 raise CommandRefused(f"the present reference ({self._sup.reference.describe()})"
                                      f" leaves [{lower:g}, {upper:g}]: change it first")
             if self.limits_file is not None:
+                # Meanwhile enable, jog and references are refused: they would be checked
+                # against the limits about to go.
+                self._limits_pending = True
                 try:
                     await asyncio.to_thread(save_soft_limits, self.limits_file, new)
                 except OSError as exc:
                     raise CommandRefused(f"cannot persist the limits to {self.limits_file}: "
                                          f"{exc.strerror or exc}; nothing changed") from None
+                finally:
+                    self._limits_pending = False
             self._sup.set_limits(lower, upper)
         where = f", saved to {self.limits_file}" if self.limits_file is not None else ""
         return f"soft limits [{lower:g}, {upper:g}] rad{where}"

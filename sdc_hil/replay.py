@@ -369,9 +369,10 @@ def replay(run: CapturedRun, s: Scenario, controller: str = "sdc_mpc",
            timing: Timing = Timing.AUTO, stop_ramp_s: float = 0.2) -> Replay:
     """Feed the captured measurements into a fresh controller, as the live loop did.
 
-    A run that ends in a completed stop ramp (a daemon stopped by SIGTERM: its last `n`
-    commands fall linearly to exactly zero) is replayed with that ramp, if the ramp of
-    ``stop_ramp_s`` reproduces those commands; otherwise every cycle is the controller's.
+    A run that ends in a completed stop fade (a daemon stopped by SIGTERM: its last `n`
+    commands are the controller's, holding the reference of the fade's first cycle, scaled
+    down to exactly zero) is replayed with that fade, if the fade of ``stop_ramp_s``
+    reproduces those commands; otherwise every cycle is the controller's.
     """
     stopped = np.nonzero((run.control != int(ControlWord.ENABLE)) | run.fault)[0]
     disabled_from = int(stopped[0]) if stopped.size else None
@@ -392,18 +393,20 @@ def _replay(run: CapturedRun, s: Scenario, controller: str, timing: Timing, n: i
     ref, x, u = np.zeros(n), np.zeros((n, 4)), np.zeros(n)
     d_hat, slack, margin, step_time = np.zeros((n, 2)), np.zeros(n), np.zeros(n), np.zeros(n)
     x_last: np.ndarray | None = None
-    u_last = u0 = 0.0
+    u_last = hold = 0.0
     info = ctrl.info
     for i in range(n):
         xi = run.x[i] if run.valid[i] else predict(ctrl, x_last, u_last)
         r = float(s.reference(np.asarray(t_all[i])))  # one t at a time, as the loop does
-        if ramp_from is not None and i >= ramp_from:
-            u0 = u_last if i == ramp_from else u0
-            ui = ramp_torque(u0, i - ramp_from + 1, n_ramp)
+        if ramp_from is not None and i >= ramp_from:  # the stop fade, holding as the loop
+            hold = r if i == ramp_from else hold
+            r = hold
+            ui = ramp_torque(1.0, i - ramp_from + 1, n_ramp) * ctrl.step(xi, r)
+            ctrl.applied(ui)
         else:
             ui = ctrl.step(xi, r)
-            d_hat[i], slack[i], margin[i] = info.d_hat, info.slack, info.margin
-            step_time[i] = info.step_time
+        d_hat[i], slack[i], margin[i] = info.d_hat, info.slack, info.margin
+        step_time[i] = info.step_time
         ref[i], x[i], u[i] = r, xi, ui
         x_last, u_last = xi, ui
     diff = np.abs(u - run.torque[:n])

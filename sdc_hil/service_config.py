@@ -85,7 +85,8 @@ class LoopConfig:
     def settings(self, period_s: float, emulate: bool) -> LoopSettings:
         # In one process the virtual bus round trip alone takes ~0.45 ms at 1 kHz (as in
         # `demo`): with the emulator in here, wait for feedback until 0.8 of the period.
-        budget = self.feedback_budget or (0.8 if emulate else LoopSettings.feedback_budget)
+        budget = (self.feedback_budget if self.feedback_budget is not None
+                  else 0.8 if emulate else LoopSettings.feedback_budget)
         return LoopSettings(
             period_s=period_s, paced=not self.lockstep, feedback_budget=budget,
             watchdog_cycles=self.watchdog_cycles,
@@ -113,6 +114,9 @@ class ServiceConfig:
     def __post_init__(self) -> None:
         if self.seconds is not None and not self.seconds > 0:
             raise ValueError(f"seconds must be positive, got {self.seconds}")
+        if self.start is Start.DISABLED and self.socket is None:
+            raise ValueError("start: disabled needs a `socket:` to enable the joint from (or "
+                             "start: scenario)")
 
 
 def load_service_config(path: str | Path) -> ServiceConfig:
@@ -127,8 +131,8 @@ def load_service_config(path: str | Path) -> ServiceConfig:
         return None if p is None else rel(p)
 
     # A bare name is a built-in scenario (table2_group1); a path is relative to this file.
-    scenario = (rel(cfg.scenario) if "/" in cfg.scenario or cfg.scenario.endswith(".yaml")
-                else cfg.scenario)
+    scenario = (rel(cfg.scenario) if "/" in cfg.scenario
+                or cfg.scenario.endswith((".yaml", ".yml")) else cfg.scenario)
     r = cfg.recording
     return replace(
         cfg, scenario=scenario, calibration=opt(cfg.calibration), json=opt(cfg.json),

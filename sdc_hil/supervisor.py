@@ -6,6 +6,7 @@ effect at the next cycle boundary and no lock is needed.
 
     DISABLED --enable--> ENABLED --disable--> DISABLING (torque ramps to 0) --> DISABLED
     any --quick stop / safe stop--> FAULT --reset--> DISABLED
+    ENABLED, DISABLING --SIGTERM--> STOPPING (torque fades to 0) --> the loop ends
 
 Enabling starts the controller afresh (observer and margin reset) holding the angle the joint
 is at, so nothing moves until a jog or a reference asks for it.
@@ -26,6 +27,7 @@ class Mode(enum.IntEnum):
     ENABLED = 1
     FAULT = 2
     DISABLING = 3
+    STOPPING = 4  # the daemon is stopping (SIGTERM): the torque fades, then the loop ends
 
 
 @dataclass

@@ -395,16 +395,18 @@ def test_the_daemon_runs_on_a_calibration_file(tmp_path: Path) -> None:
     """`sdc-hil run --calibration FILE` (or `calibration:` in its config): the controller's
     nominal model is the calibrated one and the loop subtracts the encoder zeros."""
     from sdc_hil.daemon import plan
-    from sdc_hil.service_config import ServiceConfig
+    from sdc_hil.service_config import ServiceConfig, Start
 
     cal = Calibration(J_m=6.1e-4, I_m=1.4e-3, K_m=30.5, motor_zero_rad=0.01,
                       link_zero_rad=-0.02, method="zero")
     path = write_calibration(cal, tmp_path / "calibration.yaml")
-    p = plan(ServiceConfig(scenario="table1_limit_0.50", calibration=str(path)), emulate=False)
+    p = plan(ServiceConfig(scenario="table1_limit_0.50", start=Start.SCENARIO,
+                           calibration=str(path)), emulate=False)
     n = p.scenario.nominal
     assert (n.J_0, n.I_m, n.K_m) == (6.1e-4, 1.4e-3, 30.5)
     np.testing.assert_array_equal(p.zero, [0.01, 0.0, -0.02, 0.0])
     bad = tmp_path / "bad.yaml"
     bad.write_text("J_m: -1\nI_m: 1.0e-3\nK_m: 38.5\n")
     with pytest.raises(ConfigError, match="bad.yaml: J_m"):
-        plan(ServiceConfig(scenario="table1_limit_0.50", calibration=str(bad)), emulate=False)
+        plan(ServiceConfig(scenario="table1_limit_0.50", start=Start.SCENARIO,
+                           calibration=str(bad)), emulate=False)

@@ -69,7 +69,7 @@ class Script(LoopEvents):
 
 def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
         limits_file: Path | None = None, words: list[int] | None = None,
-        load: LoadProfile | None = None):
+        load: LoadProfile | None = None, stop_at: int | None = None):
     s = load_named("table2_group1", None)
     rig = rig_of(s, 1)
     rig = replace(rig, load=load or LoadProfile(), drive=replace(rig.drive, watchdog_s=1.0))
@@ -86,6 +86,9 @@ def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
         task = asyncio.create_task(emulator.run(stop))
         await emulator.ready.wait()
         link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
+        stop_event = asyncio.Event()
+        if stop_at is not None:  # the daemon's first SIGTERM, after cycle stop_at
+            actions[stop_at] = lambda op: stop_event.set()
         script = Script(actions)
         sup = Supervisor(SoftLimits(s.limits.lower, s.limits.upper))
         loop = ControlLoop(link, scenario_controller(s, "sdc_mpc"), sup.reference,
@@ -94,7 +97,7 @@ def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
         script.operator = Operator(loop, HARD, limits_file, JogSettings(),
                                    ServiceInfo("sdc_mpc", "virtual:test", "none"))
         try:
-            result = await loop.run()
+            result = await loop.run(stop_event)
             await asyncio.sleep(0.02)
         finally:
             link.close()
@@ -254,5 +257,81 @@ def test_handle_dispatches_protocol_requests():
     assert replies[0].result()["message"].startswith("enabling")
     assert replies[1].result()["message"].startswith("jog to 0.05")
     assert replies[2].result() == {"soft": [-0.5, 0.5], "hard": [-0.6, 0.6]}
-    assert replies[3].result()["message"] == "hold 0.0200 rad"
-    assert replies[4].result()["reference"]["text"] == "hold 0.0200 rad"
+    assert replies[3].result()["message"] == "jog to 0.0200 rad at 0.20 rad/s"  # a step jogs
+    assert replies[4].result()["reference"]["text"] == "jog to 0.0200 rad at 0.20 rad/s"
+
+
+def test_sigterm_during_a_jog_fades_with_the_joint_held():
+    """Stopping 1 rad/s into a jog: the controller keeps holding the reference of the stop
+    cycle while its torque fades; replaying the last torque open loop took the link 1.5 rad
+    past the limit (measured before the fade was closed loop)."""
+    loop, result, script, emulator = run({
+        10: lambda op: op.enable(),
+        20: lambda op: op.jog(to=0.45, speed=1.0),
+        230: lambda op: op.jog(to=0.0),  # during the stop: refused
+    }, cycles=2000, stop_at=220)
+    assert result.stopped == "ramp" and result.stop_cycle == 221
+    assert isinstance(script.results[230], CommandRefused)
+    n = loop.settings.ramp_cycles
+    assert result.cycles == 221 + n
+    rec = loop.record
+    assert np.all(rec.mode[221:221 + n] == Mode.STOPPING)
+    held = rec.reference[221]
+    assert np.all(rec.reference[221:221 + n] == held) and 0.19 < held < 0.22
+    true_link = emulator.trace().x[:, 2]
+    assert np.max(np.abs(true_link)) < 0.25  # held near 0.2, far from the 0.5 limit
+    assert rec.u[220 + n] == 0.0 and emulator.drive.state.value == "disabled"
+
+
+def test_a_disable_right_after_an_enable_wins():
+    loop, _, script, _ = run({
+        10: lambda op: (op.enable(), op.disable()),
+    }, cycles=40)
+    assert script.results[10][1] == "enable cancelled: the drive stays disabled"
+    assert np.all(loop.record.mode[:40] == Mode.DISABLED)
+
+
+def test_limits_changed_with_an_enable_pending_are_checked_against_the_joint(tmp_path):
+    pending: dict[str, asyncio.Task] = {}
+
+    def enable_then_narrow(op):
+        op.enable()
+        pending["set"] = asyncio.ensure_future(op.set_limits(-0.4, -0.15))
+
+    loop, _, _, _ = run({10: enable_then_narrow}, cycles=200, limits_file=tmp_path / "l.yaml")
+    assert isinstance(pending["set"].exception(), CommandRefused)
+    assert "outside [-0.4, -0.15]" in str(pending["set"].exception())
+    assert np.all(loop.record.mode[11:200] == Mode.ENABLED)
+    np.testing.assert_allclose(loop.record.x[11:200, 0], 0.0, atol=2e-3)  # held, not driven
+
+
+def test_references_are_held_to_the_jog_speed_and_must_start_where_the_joint_is(tmp_path):
+    fast = tmp_path / "fast.csv"
+    fast.write_text("0, 0\n0.01, 0.3\n")
+    replies: dict[int, asyncio.Task] = {}
+
+    def ask(i, args):
+        def act(op):
+            replies[i] = asyncio.ensure_future(op.reference(args))
+        return act
+
+    run({
+        10: lambda op: op.enable(),
+        20: ask(0, proto.SineReference(0.3, 40.0, 0.0)),  # 75 rad/s peak
+        21: ask(1, proto.SineReference(0.05, 0.5, 0.3)),  # starts 0.3 rad away
+        22: ask(2, proto.FileReference(str(fast))),  # 30 rad/s
+        23: ask(3, proto.SineReference(0.05, 0.5, 0.0)),  # 0.16 rad/s from here: taken
+    }, cycles=60)
+    assert "faster than jog.max_speed" in str(replies[0].exception())
+    assert "jog --to 0.3000" in str(replies[1].exception())
+    assert "faster than jog.max_speed" in str(replies[2].exception())
+    assert replies[3].result().startswith("sine 0.0500 rad")
+
+
+def test_start_disabled_without_a_socket_is_a_config_error(tmp_path):
+    from sdc_hil.service_config import load_service_config
+
+    cfg = tmp_path / "daemon.yaml"
+    cfg.write_text("scenario: table2_group1\n")
+    with pytest.raises(ConfigError, match="start: disabled needs a `socket:`"):
+        load_service_config(cfg)

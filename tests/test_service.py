@@ -247,18 +247,22 @@ def test_ready_status_watchdog_stopping_and_the_torque_ramp(
                for s in systemd.statuses())
     assert systemd.statuses()[-1].startswith("stopped: ramped to zero on request")
 
-    # What the daemon commanded: the last torque, then linearly to exactly zero over the ramp.
+    # What the daemon commanded: the last torque, then the controller's torque (still holding)
+    # faded by (1 - k/n) to exactly zero over the ramp: within that envelope of the 12 N m
+    # torque bound, and on it near the start (the load step needs ~6.7 N m).
     r = d.result()
     assert r["stopped"] == "ramp" and r["fault"] is None
     n = round(RAMP_S / (PERIOD_MS / 1e3))
     u = np.array(r["stop_torques"])
     print(f"torque at SIGTERM {u[0]:.3f} N m")
     assert len(u) == n + 1 and abs(u[0]) > 0.01  # in motion: 10 counts of the torque frame
-    np.testing.assert_allclose(u[1:], u[0] * (1 - np.arange(1, n + 1) / n), rtol=0, atol=1e-12)
-    # What the drive applied (its trace, 1 mN m resolution): non-increasing in magnitude down
-    # to zero over the ramp's rows, and then DISABLE (a zero torque alone leaves it enabled).
+    envelope = 12.0 * (1 - np.arange(1, n + 1) / n)
+    assert np.all(np.abs(u[1:]) <= envelope + 1e-6) and u[-1] == 0.0  # PIQP's bound tolerance
+    assert abs(u[1]) > 0.9 * abs(u[0])
+    # What the drive applied (its trace, 1 mN m resolution): the same, and then DISABLE (a
+    # zero torque alone leaves it enabled).
     rig = np.abs(d.rig_torque()[-n:])
-    assert np.all(np.diff(rig) <= 1e-3 + 1e-9) and rig[0] > 0.9 * abs(u[0]) and rig[-1] == 0
+    assert np.all(rig <= envelope + 1e-3) and rig[-1] == 0
     assert r["emulated_drive"] == {"state": "disabled", "applied_torque": 0.0, "fault": "NONE"}
     assert r["watchdog_pings"] == len(pings)
 
