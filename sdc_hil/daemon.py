@@ -210,6 +210,10 @@ def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
             raise ConfigError(cfg.scenario, "limits", f"the scenario's limits [{soft.lower:g}, "
                               f"{soft.upper:g}] leave the rig's hard limits [{hard.lower:g}, "
                               f"{hard.upper:g}]")
+    if cfg.socket is not None and not Path(cfg.socket.path).parent.is_dir():
+        # Checked before anything opens: a failed start must not replace the last run's files.
+        raise ConfigError("config", "socket.path", f"directory {Path(cfg.socket.path).parent} does "
+                          "not exist (under systemd, RuntimeDirectory=sdc-hil creates it)")
     cycles = None if cfg.seconds is None else max(1, int(round(cfg.seconds / s.ts)))
     return Plan(s, settings, cycles, hard, soft, zero)
 
