@@ -5,8 +5,10 @@ scenario (limits +-0.50 rad, reference peaking beyond them, so the CBF rows are 
 part of the run), with the true plant of firmware_sim as experiments/runner.py does. Each
 `controller.step()` is timed: that is everything the loop would do per sample (observer,
 vectors, PIQP update and solve, checks). The QP the controller solved at each step is
-recorded, and the same sequence of QPs is then re-solved, each solver set up once and only
-updated per step, by a bare PIQP DenseSolver and by DAQP, OSQP and quadprog where installed.
+recorded (in its original units; the controller hands PIQP an exactly rescaled copy, see
+mpc.solver_scaling), and the same sequence of QPs is then re-solved, each solver set up once and
+only updated per step, by a bare PIQP DenseSolver set up as the controller sets up its own
+(same settings and scaling), and by DAQP, OSQP and quadprog where installed.
 Each solver's objective and first input are compared with PIQP's, so a fast but inaccurate
 solver shows.
 
@@ -36,7 +38,8 @@ from .errors import ConfigError
 from .experiments.runner import controller_of, encoders_of, plant_of
 from .experiments.scenario import Channel, Scenario, load_scenario
 from .fileio import write_json_atomic
-from .mpc import MpcController
+from .mpc import MpcController, new_solver
+from .settings import ControllerSettings
 
 SCENARIO_FILE = "table1_limit_0.50.yaml"
 CONTROLLER = "sdc_mpc"
@@ -81,6 +84,11 @@ class QpSequence:
     h_u: np.ndarray  # (steps, rows)
     warmup: int
     slack: bool  # the last variable is the CBF slack
+    # How the controller hands this QP to PIQP: v = var_scale * v', rows times row_scale, and
+    # its solver settings (mpc.solver_scaling, mpc.new_solver); the bare PIQP run does the same.
+    var_scale: np.ndarray
+    row_scale: float
+    settings: ControllerSettings
 
     @property
     def nv(self) -> int:
@@ -110,18 +118,20 @@ class QpSequence:
 
 
 def _fixed_qp(ctrl: MpcController) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The constant part (P, G, x_l, x_u) of the QP the controller set up.
+    """The constant part (P, G, x_l, x_u) of the QP the controller set up, in original units.
 
     Read back from the controller's solver arrays rather than rebuilt, so the bench solves the
-    QP the controller solves; P gets the slack entry _setup_solver adds to qp.P.
+    QP the controller solves; P gets the slack entry _setup_solver adds to qp.P. G and the bounds
+    are unscaled from what PIQP was given (exact: the scales are powers of two).
     """
     N, nv = ctrl._n_u, ctrl._nv
+    S, r = ctrl._S, ctrl._row_scale
     P = np.zeros((nv, nv))
     P[:N, :N] = ctrl.qp.P
     if ctrl._soft:
         P[N, N] = 2.0 * ctrl.settings.slack_quadratic
-    G = ctrl._G.copy() if ctrl.qp.cbf is not None else np.zeros((0, nv))
-    return P, G, ctrl._x_l.copy(), ctrl._x_u.copy()
+    G = ctrl._G / r / S if ctrl.qp.cbf is not None else np.zeros((0, nv))
+    return P, G, ctrl._x_l * S, ctrl._x_u * S
 
 
 @dataclass(frozen=True)
@@ -142,6 +152,7 @@ def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
     if not isinstance(ctrl, MpcController):  # pragma: no cover - CONTROLLER is an MPC
         raise TypeError(f"{CONTROLLER} is not an MpcController")
     P, G, x_l, x_u = _fixed_qp(ctrl)
+    S, r = ctrl._S, ctrl._row_scale
     total = warmup + steps
     t = np.arange(total) * scenario.ts
     ref = scenario.reference(t).tolist()
@@ -162,14 +173,14 @@ def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
             t0 = clock()
             torque = ctrl.step(meas, ref[k])
             t1 = clock()
-            c[k] = ctrl._c
+            c[k] = ctrl._c / S  # back to original units, exactly
             if G.shape[0]:
-                h_u[k] = ctrl._h_u
+                h_u[k] = ctrl._h_u / r
             if k >= warmup:
                 j = k - warmup
                 step_ns[j] = t1 - t0
                 solve_ns[j] = round(info.solve_time * 1e9)
-                v[j] = ctrl._solver.result.x
+                v[j] = ctrl._solver.result.x * S
                 fallbacks += info.fallback
                 slack_steps += info.slack > 1e-7
             torque = min(max(torque, lo), hi)
@@ -178,7 +189,7 @@ def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
                 plant.step(torque, load)
             else:
                 plant.step(torque + load, 0.0)
-    qp = QpSequence(P, G, x_l, x_u, c, h_u, warmup, ctrl._soft)
+    qp = QpSequence(P, G, x_l, x_u, c, h_u, warmup, ctrl._soft, S.copy(), r, ctrl.settings)
     cbf_active = 0
     if qp.rows:
         gap = qp.h_u[warmup:] - v @ G.T
@@ -192,25 +203,26 @@ def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
 Runner = Callable[[QpSequence], tuple[np.ndarray, np.ndarray, int]]
 
 
-def _run_piqp(qp: QpSequence, eps: float = 1e-8, max_iter: int = 100) -> tuple[
-        np.ndarray, np.ndarray, int]:
-    solver = piqp.DenseSolver()
-    solver.settings.verbose = False
-    solver.settings.compute_timings = False
-    solver.settings.eps_abs = eps
-    solver.settings.eps_rel = eps
-    solver.settings.max_iter = max_iter
-    c = qp.c[0].copy()
+def _run_piqp(qp: QpSequence) -> tuple[np.ndarray, np.ndarray, int]:
+    """PIQP as the controller uses it: its settings, its scaling of the QP (undone on the
+    solution), set up once, c and h_u updated per step."""
+    solver = new_solver(qp.settings)
+    S, r = qp.var_scale, qp.row_scale
+    # The scaled data, computed up front: the timed step only copies, as the controller's does.
+    c_s = qp.c * S
+    h_s = qp.h_u * r
+    c = c_s[0].copy()
     kwargs: dict[str, np.ndarray] = {}
     h = np.zeros(qp.rows)
     if qp.rows:
-        kwargs = {"G": np.asfortranarray(qp.G), "h_u": h}
-    solver.setup(P=np.asfortranarray(qp.P), c=c, x_l=qp.x_l, x_u=qp.x_u, **kwargs)
+        kwargs = {"G": np.asfortranarray(r * qp.G * S), "h_u": h}
+    solver.setup(P=np.asfortranarray(qp.P * np.outer(S, S)), c=c, x_l=qp.x_l / S,
+                 x_u=qp.x_u / S, **kwargs)
 
     def step(k: int) -> tuple[np.ndarray, bool]:
-        c[:] = qp.c[k]
+        c[:] = c_s[k]
         if qp.rows:
-            h[:] = qp.h_u[k]
+            h[:] = h_s[k]
             solver.update(c=c, h_u=h)
         else:
             solver.update(c=c)
@@ -219,7 +231,8 @@ def _run_piqp(qp: QpSequence, eps: float = 1e-8, max_iter: int = 100) -> tuple[
 
     # PIQP carries state from one solve to the next: given the controller's whole history it
     # returns bit-identical solutions, which checks that the bench solves the same QPs.
-    return _drive(qp, step, full_warmup=True)
+    ns, v, ok = _drive(qp, step, full_warmup=True)
+    return ns, v * S, ok  # unscaled outside the timed steps
 
 
 def _run_daqp(qp: QpSequence) -> tuple[np.ndarray, np.ndarray, int]:
@@ -355,7 +368,7 @@ class SolverSpec:
 
 
 SOLVERS: tuple[SolverSpec, ...] = (
-    SolverSpec("piqp", "PIQP DenseSolver, bare (eps 1e-8)", "piqp", _run_piqp),
+    SolverSpec("piqp", "PIQP DenseSolver, bare (as in the loop)", "piqp", _run_piqp),
     SolverSpec("daqp", "DAQP Model (warm active set)", "daqp", _run_daqp),
     SolverSpec("osqp", "OSQP warm start, default eps 1e-3", "osqp", _osqp_runner(None)),
     SolverSpec("osqp_1e-6", "OSQP warm start, eps 1e-6", "osqp", _osqp_runner(1e-6)),

@@ -13,6 +13,13 @@ Decision vector v = [U; s]: s >= 0 is one slack shared by all CBF rows (an l-inf
 constraint) with cost slack_linear * s + slack_quadratic * s^2. With slack_linear larger than
 the l1 norm of the CBF multipliers the penalty is exact (Kerrigan & Maciejowski 2000): s is 0
 whenever the hard problem is feasible, and the QP is always feasible.
+
+PIQP is handed the same QP in scaled units (`solver_scaling`): v = S v' with S = 1 on the
+torques and a power of two on the slack, and every CBF row times ROW_SCALE, with PIQP's own
+Ruiz equilibration off. Both are exact in floating point (powers of two) and change nothing but
+the conditioning: on the closed-loop QPs of the bench (N = 10) PIQP needs 7.6 interior-point
+iterations on average, at most 12, instead of 12.1 and 18 with its equilibration on the QP as
+given, with the same accuracy against a 1e-10 solve (measured, README "Benchmark").
 """
 
 from __future__ import annotations
@@ -30,6 +37,51 @@ from .model import DiscreteModel, steady_state_map
 from .observer import DisturbanceObserver
 from .prediction import condense
 from .settings import ControllerSettings, Limits, Margin
+
+# Solver scaling (see the module docstring). Measured over the closed-loop QP sequences of every
+# scenario and MPC variant at N = 5..40 (2000 steps each): rows x 10..30 and a slack scale that
+# brings its Hessian entry to the torques' mean give the fewest iterations. PIQP's own Ruiz
+# equilibration (10 passes, its default, on the QP as given) took 40-80 % more iterations
+# (N = 10 bench: 12.1 mean, 18 max vs 7.6 and 12); 1 or 3 passes on top of this scaling ~20 %
+# more. With the slack active for long (infeasible_load) the worst case is not better: up to 27
+# iterations vs 18 at N = 10 (29 vs 22 at N = 40), though the mean still drops from 13.5 to 7.4.
+ROW_SCALE = 32.0
+PRECONDITIONER_ITER = 0
+
+
+def _power_of_two(x: float) -> float:
+    return float(2.0 ** round(np.log2(x)))
+
+
+def solver_scaling(P_u: np.ndarray, settings: ControllerSettings, soft: bool,
+                   with_rows: bool) -> tuple[np.ndarray, float]:
+    """(S, r): PIQP solves for v' = v / S, with the CBF rows multiplied by r.
+
+    S is 1 on the torques; on the slack it brings the slack's Hessian entry 2 slack_quadratic S^2
+    to the mean diagonal of the torque Hessian P_u (or the linear cost slack_linear S to 100
+    without a quadratic term). Both are powers of two, so scaling and unscaling are exact.
+    """
+    n_u = P_u.shape[0]
+    S = np.ones(n_u + (1 if soft else 0))
+    if soft:
+        p_u = float(np.mean(np.diag(P_u)))
+        if settings.slack_quadratic > 0:
+            S[n_u] = _power_of_two(np.sqrt(p_u / (2.0 * settings.slack_quadratic)))
+        elif settings.slack_linear > 0:
+            S[n_u] = _power_of_two(100.0 / settings.slack_linear)
+    return S, (ROW_SCALE if with_rows else 1.0)
+
+
+def new_solver(settings: ControllerSettings) -> piqp.DenseSolver:
+    """A PIQP DenseSolver with the controller's settings (shared with `sdc-hil bench`)."""
+    solver = piqp.DenseSolver()
+    solver.settings.verbose = False
+    solver.settings.compute_timings = False
+    solver.settings.eps_abs = settings.solver_eps
+    solver.settings.eps_rel = settings.solver_eps
+    solver.settings.max_iter = settings.solver_max_iter
+    solver.settings.preconditioner_iter = PRECONDITIONER_ITER
+    return solver
 
 
 def state_weight(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
@@ -136,6 +188,10 @@ class MpcController(Controller):
                 d_max = np.array([settings.robust_d1_max, settings.robust_d2_max])
                 margin_fixed = np.minimum(fixed_margin(self.qp.cbf, d_max), settings.margin_cap)
         self._margin_const = float(margin_fixed[-1])  # info.margin unless adaptive
+        # The QP handed to PIQP is in scaled units: v = S v', CBF rows times r (solver_scaling).
+        self._S, self._row_scale = solver_scaling(self.qp.P, settings, self._soft,
+                                                  self.qp.cbf is not None)
+        self._slack_scale = float(self._S[-1]) if self._soft else 1.0
         self._setup_vectors(margin_fixed)
         self._setup_solver()
         self.reset()
@@ -149,6 +205,7 @@ class MpcController(Controller):
         is computed first and enters as variables). The 1 carries the constant terms: the slack
         cost, the limits and a fixed margin. y = C x0 feeds the diagnostics. The last n + n_d + 1
         entries [x0; d_hat; u] are what the observer advances from; u is not in M's columns.
+        c and h_u come out in the solver's scaled units (S c, r h_u), the scaling folded into M.
         """
         qp, N, nv, n = self.qp, self._n_u, self._nv, self.model.n
         n_d = self.model.Bd.shape[1]
@@ -161,7 +218,7 @@ class MpcController(Controller):
         M[:N, i_x:i_d] = qp.c_x
         M[:N, i_d:] = qp.c_d
         if self._soft:
-            M[N, i_one] = self.settings.slack_linear
+            M[N, i_one] = self.settings.slack_linear * self._slack_scale
         if cbf is not None:
             rows = slice(nv, nv + n_h)
             if n_m:
@@ -170,6 +227,7 @@ class MpcController(Controller):
             self._limit_column = (rows, i_one, margin_fixed)
             M[rows, i_x:i_d] = cbf.Hx
             M[rows, i_d:] = cbf.Hd
+            M[rows] *= self._row_scale
             M[-1, i_x:i_d] = self.model.C
         self._M = M
         self._w = np.zeros(M.shape[1] + 1)
@@ -181,7 +239,7 @@ class MpcController(Controller):
         self._d = self._w[i_d:-1]
         self._xdu = self._w[i_x:]
         self._out = np.zeros(M.shape[0])
-        # Views: after each step they hold the vectors PIQP was given.
+        # Views: after each step they hold the vectors PIQP was given (scaled: S c, r h_u).
         self._c = self._out[:nv]
         self._h_u = self._out[nv : nv + n_h]
 
@@ -192,25 +250,21 @@ class MpcController(Controller):
         c = np.zeros(nv)
         self._x_l = np.full(nv, float(self.limits.u_min))
         self._x_u = np.full(nv, float(self.limits.u_max))
-        if self._soft:
-            P[N, N] = 2.0 * self.settings.slack_quadratic
-            c[N] = self.settings.slack_linear
+        k, r = self._slack_scale, self._row_scale
+        if self._soft:  # in the scaled slack s' = s / k (0 <= s' like 0 <= s)
+            P[N, N] = 2.0 * self.settings.slack_quadratic * k * k
+            c[N] = self.settings.slack_linear * k
             # Never updated, so an infinite bound (dropped by PIQP at setup) is safe here.
             self._x_l[N], self._x_u[N] = 0.0, np.inf
-        solver = piqp.DenseSolver()
-        solver.settings.verbose = False
-        solver.settings.compute_timings = False
-        solver.settings.eps_abs = self.settings.solver_eps
-        solver.settings.eps_rel = self.settings.solver_eps
-        solver.settings.max_iter = self.settings.solver_max_iter
+        solver = new_solver(self.settings)
         kwargs: dict[str, np.ndarray] = {}
         cbf = self.qp.cbf
         if cbf is not None:
             G = np.zeros((cbf.rows, nv))
-            G[:, :N] = cbf.Gu
+            G[:, :N] = r * cbf.Gu
             if self._soft:
-                G[:, N] = -1.0
-            self._G = G
+                G[:, N] = -r * k
+            self._G = G  # scaled, as PIQP has it
             # One-sided rows: h_l is left out. A huge finite h_l (1e29, even 1e10) makes PIQP
             # report PRIMAL_INFEASIBLE or stall on feasible problems (measured, PIQP 0.7.0).
             kwargs = {"G": np.asfortranarray(G), "h_u": np.zeros(cbf.rows)}
@@ -221,7 +275,7 @@ class MpcController(Controller):
         super().set_angle_limits(lower, upper)
         if self.qp.cbf is not None:  # the limits enter only the constant column of M
             rows, col, margin_fixed = self._limit_column
-            self._M[rows, col] = self.qp.cbf.base(lower, upper, margin_fixed)
+            self._M[rows, col] = self._row_scale * self.qp.cbf.base(lower, upper, margin_fixed)
 
     def applied(self, u: float) -> None:
         if self.observer is not None:
@@ -270,7 +324,7 @@ class MpcController(Controller):
             info.status = "PIQP_SOLVED"
             v = self._solver.result.x
             u = v.item(0)
-            info.slack = v.item(self._n_u) if self._soft else 0.0
+            info.slack = v.item(self._n_u) * self._slack_scale if self._soft else 0.0
         else:
             info.status = status.name
             u = self._fallback(x, reference, d_hat)

@@ -158,15 +158,20 @@ def test_cbf_rows_are_the_discrete_hocbf_along_the_horizon(method: Discretizatio
 
 def qp_problem(c: MpcController) -> tuple[np.ndarray, np.ndarray, np.ndarray | None,
                                            np.ndarray | None, np.ndarray, np.ndarray]:
-    """(P, c, G, h_u, x_l, x_u) of the QP the controller handed to PIQP at its last step."""
+    """(P, c, G, h_u, x_l, x_u) of the QP the controller handed to PIQP at its last step.
+
+    In original units: PIQP is given v' = v / S with the CBF rows times r (mpc.solver_scaling),
+    undone here; P is rebuilt from the condensed Hessian and the settings, not read back.
+    """
     N, nv = c.settings.horizon, c._nv
+    S, r = c._S, c._row_scale
     P = np.zeros((nv, nv))
     P[:N, :N] = c.qp.P
     if nv > N:  # the soft variants' slack s
         P[N, N] = 2.0 * c.settings.slack_quadratic
-    G = c._G.copy() if c.qp.cbf is not None else None
-    h = c._h_u.copy() if c.qp.cbf is not None else None
-    return P, c._c.copy(), G, h, c._x_l.copy(), c._x_u.copy()
+    G = c._G / r / S if c.qp.cbf is not None else None
+    h = c._h_u / r if c.qp.cbf is not None else None
+    return P, c._c / S, G, h, c._x_l * S, c._x_u * S
 
 
 def solve_with_quadprog(P: np.ndarray, c: np.ndarray, G: np.ndarray | None,
@@ -230,7 +235,7 @@ def test_qp_solution_agrees_with_quadprog(method: Discretization, name: str) -> 
                 assert name == "sdc_mpc_hard" and not solved, c.info.status
                 continue
             assert solved, f"PIQP: {c.info.status}, quadprog solved it"
-            v = c._solver.result.x
+            v = c._solver.result.x * c._S  # back to original units
             f, f_ref = 0.5 * v @ P @ v + lin @ v, 0.5 * v_ref @ P @ v_ref + lin @ v_ref
             assert abs(f - f_ref) <= 1e-6 * max(abs(f_ref), 1.0), (f, f_ref)
             # PIQP's point is feasible (to its tolerance) and its first input is the torque.
@@ -239,6 +244,8 @@ def test_qp_solution_agrees_with_quadprog(method: Discretization, name: str) -> 
                 assert np.all(G @ v - h <= 1e-6)
                 cbf_active += bool(np.any(G @ v_ref - h > -1e-6))
             compared += 1
+            if v.size > c.settings.horizon:  # the reported slack is in original units
+                assert c.info.slack == v[-1]
             slack_active += bool(v.size > c.settings.horizon and v[-1] > 1e-7)
             box_active += bool(np.any(np.abs(np.abs(v_ref[: c.settings.horizon]) - 12.0) < 1e-6))
     # Not a vacuous comparison: many solved, and constrained ones among them.
@@ -248,6 +255,21 @@ def test_qp_solution_agrees_with_quadprog(method: Discretization, name: str) -> 
         assert cbf_active > 0
     if name == "sdc_mpc":
         assert slack_active > 0
+
+
+@pytest.mark.parametrize("name", MPC_NAMES)
+def test_solver_scaling_is_exact_and_undone(name: str) -> None:
+    """PIQP gets v' = v / S and the CBF rows times r: powers of two (exact), torques unscaled,
+    and undoing them gives back the CBF rows [Gu, -1] built by cbf.horizon_rows."""
+    c = mpc(name, model(Discretization.ZOH))
+    N, S, r = c.settings.horizon, c._S, c._row_scale
+    for k in [*S.tolist(), r]:
+        assert k > 0 and math.frexp(k)[0] == 0.5, k
+    assert np.all(S[:N] == 1.0)
+    if c.qp.cbf is None:
+        return
+    G = c.qp.cbf.Gu if S.size == N else np.hstack([c.qp.cbf.Gu, -np.ones((c.qp.cbf.rows, 1))])
+    assert np.array_equal(c._G / r / S, G)
 
 
 @METHODS
