@@ -30,6 +30,7 @@ from .references import Hold, Jog, Reference, Sine, Trajectory
 from .supervisor import Mode, Supervisor
 
 START_TOLERANCE = 1e-3  # rad: how far a new sine or trajectory may start from the present
+ENABLE_MAX_SPEED = 0.2  # rad/s (link side): a joint coasting faster is not enabled
 
 
 class CommandRefused(SdcError, ValueError):
@@ -101,6 +102,10 @@ class Operator:
         """The loop time of the next cycle (references start there)."""
         return self.loop.t + self.loop.settings.period_s
 
+    def _gear(self) -> float:
+        m = getattr(self.loop.controller, "model", None)
+        return 1.0 / float(m.C[0]) if m is not None else 1.0  # C = [1/N_m, 0, 0, 0]
+
     def _angle(self) -> float | None:
         x = self.loop.x_last
         return joint_angle(self.loop.controller, x) if x is not None else None
@@ -161,6 +166,11 @@ class Operator:
         if not lim.lower <= y <= lim.upper:
             raise CommandRefused(f"the joint is at {y:.4f} rad, outside the soft limits "
                                  f"[{lim.lower:g}, {lim.upper:g}]: widen them or move the joint")
+        x = self.loop.x_last
+        speed = max(abs(float(x[1])) / self._gear(), abs(float(x[3]))) if x is not None else 0.0
+        if speed > ENABLE_MAX_SPEED:
+            raise CommandRefused(f"the joint is moving at {speed:.2f} rad/s: enabling would "
+                                 "brake it at full torque; wait until it is at rest")
         sup.request_enable()
         return f"enabling: holding {y:.4f} rad"
 

@@ -167,7 +167,7 @@ def test_disable_fades_the_torque_holding_the_joint_then_disables():
 def test_the_observer_sees_the_faded_torque():
     """Fading the torque under a 2 N m load: the DOB is told the torque actually applied, so
     its estimate stays on the load instead of running off with the fade."""
-    load = LoadProfile(kind=LoadKind.STEP, time=0.0, magnitude=2.0)
+    load = LoadProfile(kind=LoadKind.STEP, time=0.1, magnitude=2.0)  # after the enable
     loop, _, _, _ = run({10: lambda op: op.enable(), 600: lambda op: op.disable()},
                         cycles=800, load=load)
     rec = loop.record
@@ -335,3 +335,13 @@ def test_start_disabled_without_a_socket_is_a_config_error(tmp_path):
     cfg.write_text("scenario: table2_group1\n")
     with pytest.raises(ConfigError, match="start: disabled needs a `socket:`"):
         load_service_config(cfg)
+
+
+def test_a_coasting_joint_is_not_enabled():
+    """Disabled under a 2 N m load the joint spins up; enabling it then would brake it at full
+    torque (the operator is told to wait)."""
+    load = LoadProfile(kind=LoadKind.STEP, time=0.0, magnitude=2.0)
+    loop, _, script, _ = run({30: lambda op: op.enable()}, cycles=40, load=load)
+    assert isinstance(script.results[30], CommandRefused)
+    assert "is moving at" in str(script.results[30])
+    assert np.all(loop.record.mode[:40] == Mode.DISABLED)
