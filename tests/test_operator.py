@@ -341,7 +341,7 @@ def test_a_coasting_joint_is_not_enabled():
     """Disabled under a 2 N m load the joint spins up; enabling it then would brake it at full
     torque (the operator is told to wait)."""
     load = LoadProfile(kind=LoadKind.STEP, time=0.0, magnitude=2.0)
-    loop, _, script, _ = run({30: lambda op: op.enable()}, cycles=40, load=load)
-    assert isinstance(script.results[30], CommandRefused)
-    assert "is moving at" in str(script.results[30])
+    loop, _, script, _ = run({12: lambda op: op.enable()}, cycles=40, load=load)
+    assert isinstance(script.results[12], CommandRefused)
+    assert "is moving at" in str(script.results[12])
     assert np.all(loop.record.mode[:40] == Mode.DISABLED)
