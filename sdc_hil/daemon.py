@@ -220,11 +220,10 @@ def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
 
 def open_recorder(r: RecordingSettings, s: Scenario, period_s: float) -> Recorder | None:
     if r.rrd is None and r.live is None:
-        return None
-    from .telemetry.recorder import Recorder, RecordingTarget
+        return None  # rerun is imported only for a recording
+    from .telemetry.recorder import recorder_from_options
 
-    return Recorder(RecordingTarget(path=Path(r.rrd) if r.rrd else None, live=r.live),
-                    recording_name=s.name, period_s=period_s)
+    return recorder_from_options(r.rrd, r.live, recording_name=s.name, period_s=period_s)
 
 
 async def start_command_server(cfg: ServiceConfig, p: Plan, control: ControlLoop,
