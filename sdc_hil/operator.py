@@ -159,6 +159,10 @@ class Operator:
             raise CommandRefused("the daemon is stopping")
         if self._limits_pending:
             raise CommandRefused("the soft limits are being changed: try again")
+        fb = loop.last_feedback
+        if fb is not None and fb.status & StatusBits.FAULT:
+            raise CommandRefused(f"the drive still reports {FaultCode(fb.fault_code).name}: "
+                                 "wait for the reset to take, or `sdc-hil reset` again")
         y = self._angle()
         if y is None:
             raise CommandRefused("no feedback from the drive yet")
