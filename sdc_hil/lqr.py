@@ -32,12 +32,21 @@ class LqrCbfController(Controller):
         m, lim, s = self.model, self.limits, self.settings
         reference = min(max(reference, lim.y_min), lim.y_max)  # as MpcController with a CBF
         u_nom = self._u_bar_r * reference - float(self.K @ (x - self._x_bar_r * reference))
-        lo, hi = one_step_bounds(m.A, m.B, m.C, x, lim.y_min, lim.y_max, s.gamma1, s.gamma2)
-        lo_t, hi_t = max(lo, lim.u_min), min(hi, lim.u_max)
-        y = float(m.C @ x)
-        info.h_upper, info.h_lower = lim.y_max - y, y - lim.y_min
         info.status = "filtered"
-        if lo_t <= hi_t:
-            return min(max(u_nom, lo_t), hi_t)
-        info.slack = max(lo_t - hi_t, 0.0)
-        return lim.u_min if info.h_upper < info.h_lower else lim.u_max
+        return cbf_filter(m, x, u_nom, lim.y_min, lim.y_max, lim.u_min, lim.u_max, s.gamma1,
+                          s.gamma2, info)
+
+
+def cbf_filter(m: DiscreteModel, x: np.ndarray, u_nom: float, y_min: float, y_max: float,
+               u_min: float, u_max: float, gamma1: float, gamma2: float,
+               info: StepInfo) -> float:
+    """u_nom clipped to the one-step CBF interval within the torque bounds; where the two do
+    not meet, the torque bound on the side of the nearer limit, the gap counted as slack."""
+    lo, hi = one_step_bounds(m.A, m.B, m.C, x, y_min, y_max, gamma1, gamma2)
+    lo, hi = max(lo, u_min), min(hi, u_max)
+    y = float(m.C @ x)
+    info.h_upper, info.h_lower = y_max - y, y - y_min
+    if lo <= hi:
+        return min(max(u_nom, lo), hi)
+    info.slack = lo - hi
+    return u_min if info.h_upper < info.h_lower else u_max

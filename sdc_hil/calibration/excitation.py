@@ -16,8 +16,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..cbf import one_step_bounds
 from ..controller import Controller, StepInfo
+from ..lqr import cbf_filter
 from ..model import DiscreteModel, steady_state_map
 from ..mpc import lqr_gain
 from ..settings import ControllerSettings, Limits
@@ -106,12 +106,6 @@ class ExcitationController(Controller):
         k = (self.counters.steps - 1) % len(self.dither)
         u = (self._u_bar_r * reference - float(self.K @ (x - self._x_bar_r * reference))
              + float(self.dither[k]))
-        lo, hi = one_step_bounds(m.A, m.B, m.C, x, self.y_min, self.y_max, s.gamma1, s.gamma2)
-        lo, hi = max(lo, self.u_min), min(hi, self.u_max)
-        y = float(m.C @ x)
-        info.h_upper, info.h_lower = self.y_max - y, y - self.y_min
         info.status = "excitation"
-        if lo <= hi:
-            return min(max(u, lo), hi)
-        info.slack = lo - hi
-        return self.u_min if info.h_upper < info.h_lower else self.u_max
+        return cbf_filter(m, x, u, self.y_min, self.y_max, self.u_min, self.u_max, s.gamma1,
+                          s.gamma2, info)
