@@ -66,8 +66,9 @@ class Controller:
             self.limits = replace(limits, y_min=lower, y_max=upper)
 
     def applied(self, u: float) -> None:
-        """The loop applied u instead of the last step's torque (the operator's disable fades
-        it): a controller with state driven by its input (the DOB) takes the difference in."""
+        """The loop applied u instead of the last step's torque (a stop or disable fades it): a
+        controller with state driven by its input (the DOB) takes the difference in."""
+        self._last_u = u
 
     def step(self, measurement: np.ndarray, reference: float) -> float:
         """Torque command for the measured state [theta, theta_dot, q, q_dot] and reference."""

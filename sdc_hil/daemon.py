@@ -135,6 +135,13 @@ class _Stalling(Controller):
     def applied(self, u: float) -> None:
         self.inner.applied(u)
 
+    def reset(self) -> None:
+        self.inner.reset()
+        self.info, self.counters = self.inner.info, self.inner.counters
+
+    def set_angle_limits(self, lower: float, upper: float) -> None:
+        self.inner.set_angle_limits(lower, upper)
+
     def step(self, measurement: np.ndarray, reference: float) -> float:
         now = time.monotonic()
         if self._t0 is None:
@@ -210,10 +217,12 @@ def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
             raise ConfigError(cfg.scenario, "limits", f"the scenario's limits [{soft.lower:g}, "
                               f"{soft.upper:g}] leave the rig's hard limits [{hard.lower:g}, "
                               f"{hard.upper:g}]")
-    if cfg.socket is not None and not Path(cfg.socket.path).parent.is_dir():
-        # Checked before anything opens: a failed start must not replace the last run's files.
-        raise ConfigError("config", "socket.path", f"directory {Path(cfg.socket.path).parent} does "
-                          "not exist (under systemd, RuntimeDirectory=sdc-hil creates it)")
+    if cfg.socket is not None:
+        # Before anything opens: a refused start (another daemon on the socket, say) must not
+        # truncate the capture or the recording a running daemon is writing.
+        from .command.server import check_socket
+
+        check_socket(cfg.socket.path, cfg.socket.owner, cfg.socket.group)
     cycles = None if cfg.seconds is None else max(1, int(round(cfg.seconds / s.ts)))
     return Plan(s, settings, cycles, hard, soft, zero)
 

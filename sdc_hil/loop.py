@@ -67,7 +67,7 @@ class LoopSettings:
     lockstep_timeout_s: float = 1.0  # unpaced: how long one feedback may take
     summary_every_s: float = 5.0  # periodic jitter summary in the log (0: only at the end)
     startup_timeout_s: float = 5.0  # the drive must answer a SYNC within this before we start
-    stop_ramp_s: float = 0.2  # asked to stop (or disable): torque from the last command to 0
+    stop_ramp_s: float = 0.2  # asked to stop (or disable): the torque fades to 0 over this
     # Per-cycle record kept: the last this many seconds (None: every cycle of a run of given
     # length, as the experiments want; 60 s for an open-ended one).
     record_s: float | None = None
@@ -411,6 +411,7 @@ class ControlLoop:
         x = self._measurement(i, fb) if self.fault is None and not self._aborted() else None
         c0 = time.monotonic_ns()
         word, u = self._command(i, x, ref, fb is not None and bool(fb.status & StatusBits.FAULT))
+        ref = float(sup.reference(t))  # as the command used it (an enable or a fade holds)
         c1 = time.monotonic_ns()
         link.send_torque(u, word, counter)
         done = time.monotonic_ns()
@@ -462,6 +463,7 @@ class ControlLoop:
             sup.disable_requested = False  # disabled already
             if not sup.take("enable_requested") or not self._enable(i, x):
                 return ControlWord.DISABLE, 0.0
+            ref = sup.reference(self.t)  # the hold, not what was asked before the enable
         if sup.take("disable_requested"):
             n = self.settings.ramp_cycles
             if n <= 1:

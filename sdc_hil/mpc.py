@@ -278,6 +278,7 @@ class MpcController(Controller):
             self._M[rows, col] = self._row_scale * self.qp.cbf.base(lower, upper, margin_fixed)
 
     def applied(self, u: float) -> None:
+        super().applied(u)
         if self.observer is not None:
             w = self._w
             self.observer.correct_input(u - w[-1])  # w[-1]: the torque it advanced with

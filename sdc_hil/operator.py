@@ -261,6 +261,7 @@ class Operator:
         elif isinstance(args, proto.StepReference):
             return self.jog(to=args.value)  # a step is taken at the jog speed
         elif isinstance(args, proto.SineReference):
+            self._require_enabled("a new reference")
             self._check_rate("the sine", 2 * math.pi * args.frequency * args.amplitude)
             self._check_start("the sine", args.offset)
             ref = Sine(args.amplitude, args.frequency, args.offset, t0)

@@ -69,10 +69,11 @@ class Script(LoopEvents):
 
 def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
         limits_file: Path | None = None, words: list[int] | None = None,
-        load: LoadProfile | None = None, stop_at: int | None = None):
+        load: LoadProfile | None = None, stop_at: int | None = None, start_at: float = 0.0):
     s = load_named("table2_group1", None)
     rig = rig_of(s, 1)
-    rig = replace(rig, load=load or LoadProfile(), drive=replace(rig.drive, watchdog_s=1.0))
+    rig = replace(rig, load=load or LoadProfile(), drive=replace(rig.drive, watchdog_s=1.0),
+                  plant=replace(rig.plant, initial_state=(start_at, 0.0, start_at, 0.0)))
 
     async def main():
         channel = f"sdc-hil-{uuid.uuid4().hex}"
@@ -345,3 +346,14 @@ def test_a_coasting_joint_is_not_enabled():
     assert isinstance(script.results[12], CommandRefused)
     assert "is moving at" in str(script.results[12])
     assert np.all(loop.record.mode[:40] == Mode.DISABLED)
+
+
+def test_enabling_away_from_zero_holds_without_a_kick():
+    """The joint at rest at 0.3 rad: the first enabled cycle already holds 0.3 rad (it once
+    used the reference from before the enable, 0, and commanded -12 N m)."""
+    loop, _, _, _ = run({20: lambda op: op.enable()}, cycles=120, start_at=0.3)
+    rec = loop.record
+    assert np.all(rec.reference[21:120] == rec.reference[21])
+    np.testing.assert_allclose(rec.reference[21], 0.3, atol=1e-3)
+    assert np.max(np.abs(rec.u[21:120])) < 1.0
+    np.testing.assert_allclose(rec.x[21:120, 0], 0.3, atol=2e-3)

@@ -50,7 +50,8 @@ def write_config(tmp: Path) -> Path:
 
 
 def start(tmp: Path, daemons: list[Daemon]) -> tuple[Daemon, Path]:
-    d = start_daemon(tmp, None, "--config", str(write_config(tmp)))
+    cfg = tmp / "daemon.yaml"
+    d = start_daemon(tmp, None, "--config", str(cfg if cfg.exists() else write_config(tmp)))
     daemons.append(d)
     sock = tmp / "sdc-hil.sock"
     deadline = time.monotonic() + 60
@@ -195,13 +196,21 @@ def test_hostile_clients_leave_the_deadline_misses_unchanged(tmp_path: Path,
 
 def test_a_second_daemon_on_the_same_socket_is_refused(tmp_path: Path,
                                                        daemons: list[Daemon]) -> None:
-    _, sock = start(tmp_path, daemons)
+    """Refused before it opens anything: the first daemon's capture stays whole."""
+    cfg = write_config(tmp_path)
+    with cfg.open("a") as f:
+        f.write("recording:\n  capture: run.blf\n")
+    first, sock = start(tmp_path, daemons)
     (tmp_path / "second").mkdir()
-    second = start_daemon(tmp_path / "second", None, "--config", str(write_config(tmp_path)))
+    second = start_daemon(tmp_path / "second", None, "--config", str(cfg))
     daemons.append(second)
     assert second.wait() == 2
     assert f"another sdc-hil daemon is listening on {sock}" in second.stderr
     assert socket.socket(socket.AF_UNIX).connect_ex(str(sock)) == 0  # the first still is
+    first.proc.send_signal(signal.SIGTERM)
+    assert first.wait() == 0, first.stderr
+    frames = list(can.LogReader(tmp_path / "run.blf"))
+    assert len(frames) > 1000  # a few seconds of SYNC, feedback and torque frames
 
 
 def test_sigterm_in_motion_leaves_complete_recordings(tmp_path: Path, daemons: list[Daemon],

@@ -90,6 +90,20 @@ class _Client:
         return f"pid {p.pid} uid {p.uid} gid {p.gid}" if p else "unknown peer"
 
 
+def check_socket(path: str | Path, owner: str | int | None = None,
+                 group: str | int | None = None) -> tuple[int, int]:
+    """What start() needs before it binds, as (uid, gid) for chown (-1: leave): the directory,
+    the owner and group, and the path free (a stale socket removed). The daemon calls it before
+    it opens anything else, so a refused start touches none of a running daemon's files."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise CommandSocketError(f"directory {path.parent} for the command socket does not "
+                                 "exist (under systemd, RuntimeDirectory=sdc-hil creates it)")
+    uid, gid = _resolve(owner, "user"), _resolve(group, "group")
+    _claim(path)
+    return uid, gid
+
+
 def _claim(path: Path) -> None:
     """Remove a stale socket file left by a crashed daemon; refuse a live one or a non-socket."""
     try:
@@ -140,11 +154,7 @@ class CommandServer:
         await self.close()
 
     async def start(self) -> None:
-        if not self.path.parent.is_dir():
-            raise CommandSocketError(f"directory {self.path.parent} for the command socket "
-                                     "does not exist")
-        uid, gid = _resolve(self.owner, "user"), _resolve(self.group, "group")
-        _claim(self.path)
+        uid, gid = check_socket(self.path, self.owner, self.group)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             try:
