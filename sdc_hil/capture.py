@@ -27,6 +27,7 @@ from pathlib import Path
 import can
 
 from .errors import SdcError
+from .realtime import background_thread
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +77,7 @@ class CaptureWriter(can.Listener):
 
     # -- the writer thread ---------------------------------------------------------------------
     def _drain(self) -> None:
+        background_thread()
         while (msg := self._queue.get()) is not None:
             if self.error is not None:
                 continue  # keep draining so the loop's puts never pile up

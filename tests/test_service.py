@@ -710,3 +710,27 @@ def test_plain_format_outside_systemd() -> None:
         logging.getLogger().removeHandler(handler)
         logging.getLogger().setLevel(logging.WARNING)
     assert TIMESTAMP.match(out.getvalue()) and "DEBUG   sdc_hil.test: shown" in out.getvalue()
+
+
+def test_writer_threads_drop_to_background_priority() -> None:
+    """The recording and capture writers run SCHED_OTHER at nice 10 even in a SCHED_FIFO
+    process (threads inherit the policy): they must not compete with the loop."""
+    import threading
+
+    from sdc_hil.realtime import BACKGROUND_NICE, background_thread, set_fifo
+
+    seen: dict[str, int] = {}
+
+    def worker() -> None:
+        fifo_refused = set_fifo(10)
+        seen["fifo"] = int(fifo_refused is None and os.sched_getscheduler(0) == os.SCHED_FIFO)
+        background_thread()
+        seen["policy"] = os.sched_getscheduler(0)
+        seen["nice"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    if not seen["fifo"]:
+        pytest.skip("SCHED_FIFO not permitted here: run as root or with CAP_SYS_NICE")
+    assert seen["policy"] == os.SCHED_OTHER and seen["nice"] == BACKGROUND_NICE

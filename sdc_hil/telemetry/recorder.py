@@ -25,6 +25,7 @@ import numpy as np
 import rerun as rr
 
 from ..errors import ConfigError, SdcError
+from ..realtime import background_thread
 
 log = logging.getLogger(__name__)
 
@@ -200,6 +201,7 @@ class Recorder:
         self.close()
 
     def _write_blocks(self) -> None:
+        background_thread()
         while (item := self._full.get()) is not None:
             data, n = item
             # Copied out before the block is reused: Rerun may keep views of its inputs.
