@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +26,7 @@ from .errors import ConfigError, SdcError
 from .fileio import write_text_atomic
 from .loop import ControlLoop, joint_angle
 from .protocol import FaultCode, StatusBits
-from .references import Hold, Jog, Reference, Sine, Trajectory
+from .references import Hold, Jog, Reference, Sine
 from .supervisor import Mode, Supervisor
 
 START_TOLERANCE = 1e-3  # rad: how far a new sine or trajectory may start from the present
@@ -274,7 +274,7 @@ class Operator:
             slopes = np.abs(np.diff(traj.angle)) / np.diff(traj.t) if len(traj.t) > 1 else [0.0]
             self._check_rate("the trajectory", float(np.max(slopes)))
             self._check_start("the trajectory", float(traj.angle[0]))
-            ref = Trajectory(traj.t, traj.angle, self._now(), f"file {args.path}")
+            ref = replace(traj, t0=self._now(), source=f"file {args.path}")
         return self.set_reference(ref)
 
     async def handle(self, request: proto.Request) -> dict[str, Any]:

@@ -79,23 +79,28 @@ class Sine:
         return self.offset - a, self.offset + a
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # eq=False: arrays do not compare to one bool
 class Trajectory:
-    """Angles at times from t0 on, linearly interpolated; the last angle is held."""
+    """Angles at times t from t0 on, linearly interpolated; before the first point the first
+    angle, after the last the last one (command/trajectory.py reads them from a file)."""
 
-    times: np.ndarray
-    angles: np.ndarray
-    t0: float
+    t: np.ndarray
+    angle: np.ndarray
+    t0: float = 0.0
     source: str = "trajectory"
 
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
     def __call__(self, t: float) -> float:
-        return float(np.interp(t - self.t0, self.times, self.angles))
+        return float(np.interp(t - self.t0, self.t, self.angle))
 
     def describe(self) -> str:
-        return f"{self.source} ({len(self.times)} points over {self.times[-1]:g} s)"
+        return f"{self.source} ({len(self.t)} points over {self.duration:g} s)"
 
     def span(self) -> tuple[float, float]:
-        return float(self.angles.min()), float(self.angles.max())
+        return float(self.angle.min()), float(self.angle.max())
 
 
 class Scripted:

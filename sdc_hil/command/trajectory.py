@@ -16,29 +16,15 @@ point it is the first angle, after the last it holds the last one.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import ConfigError
+from ..references import Trajectory
 
 MAX_POINTS = 1_000_000  # far more than any test profile; bounds the daemon's memory and time
 MAX_BYTES = 32 * 1024 * 1024  # read at most this much: a path like /dev/zero never ends
-
-
-@dataclass(frozen=True, eq=False)  # eq=False: arrays do not compare to one bool
-class Trajectory:
-    t: np.ndarray
-    angle: np.ndarray
-    source: str
-
-    @property
-    def duration(self) -> float:
-        return float(self.t[-1])
-
-    def __call__(self, t: float) -> float:
-        return float(np.interp(t, self.t, self.angle))
 
 
 def _row(source: str, number: int, line: str) -> tuple[float, float]:
@@ -73,7 +59,7 @@ def parse_trajectory(text: str, source: str = "<trajectory>") -> Trajectory:
     if not rows:
         raise ConfigError(source, "", "no points: expected lines of 't,angle'")
     data = np.array(rows)
-    return Trajectory(data[:, 0].copy(), data[:, 1].copy(), source)
+    return Trajectory(data[:, 0].copy(), data[:, 1].copy(), source=source)
 
 
 def load_trajectory(path: str | Path) -> Trajectory:
