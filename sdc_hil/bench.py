@@ -35,8 +35,8 @@ import numpy as np
 import piqp
 
 from .errors import ConfigError
-from .experiments.runner import controller_of, encoders_of, plant_of
-from .experiments.scenario import Channel, Scenario, load_scenario
+from .experiments.runner import controller_of, drive_plant, encoders_of, plant_of
+from .experiments.scenario import Scenario, load_scenario
 from .fileio import write_json_atomic
 from .mpc import MpcController, new_solver
 from .settings import ControllerSettings
@@ -156,9 +156,6 @@ def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
     total = warmup + steps
     t = np.arange(total) * scenario.ts
     ref = scenario.reference(t).tolist()
-    lo, hi = scenario.limits.torque_min, scenario.limits.torque_max
-    dist = scenario.disturbance
-    on_link = dist.channel is Channel.LINK
     c = np.zeros((total, ctrl._nv))
     h_u = np.zeros((total, G.shape[0]))
     v = np.zeros((steps, ctrl._nv))
@@ -183,12 +180,7 @@ def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
                 v[j] = ctrl._solver.result.x * S
                 fallbacks += info.fallback
                 slack_steps += info.slack > 1e-7
-            torque = min(max(torque, lo), hi)
-            load = dist.torque(float(t[k]))
-            if on_link:
-                plant.step(torque, load)
-            else:
-                plant.step(torque + load, 0.0)
+            drive_plant(plant, scenario, torque, float(t[k]))
     qp = QpSequence(P, G, x_l, x_u, c, h_u, warmup, ctrl._soft, S.copy(), r, ctrl.settings)
     cbf_active = 0
     if qp.rows:

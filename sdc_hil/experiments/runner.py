@@ -73,22 +73,25 @@ def run(s: Scenario, name: str, seed: int) -> Trace:
     u = np.zeros(n)
     d_hat = np.zeros((n, 2))
     slack, margin, step_time = np.zeros(n), np.zeros(n), np.zeros(n)
-    lo, hi = s.limits.torque_min, s.limits.torque_max
-    dist = s.disturbance
-    on_link = dist.channel is Channel.LINK
     info = ctrl.info
     for k in range(n):
         x[k] = plant.state
         torque = ctrl.step(np.asarray(enc.measure(x[k])), float(ref[k]))
-        torque = min(max(torque, lo), hi)
-        load = dist.torque(float(t[k]))
-        if on_link:
-            plant.step(torque, load)
-        else:
-            plant.step(torque + load, 0.0)
-        u[k] = torque
+        u[k] = drive_plant(plant, s, torque, float(t[k]))
         d_hat[k] = info.d_hat
         slack[k], margin[k], step_time[k] = info.slack, info.margin, info.step_time
     c = ctrl.counters
     return Trace(name, seed, t, ref, x, u, d_hat, slack, margin, step_time,
                  c.solver_failures, c.slack_steps)
+
+
+def drive_plant(plant: Plant, s: Scenario, torque: float, t: float) -> float:
+    """One plant step under the commanded torque, clipped to the scenario's torque bounds, and
+    the scenario's load at time t; returns the torque applied (`sdc-hil bench` uses it too)."""
+    torque = min(max(torque, s.limits.torque_min), s.limits.torque_max)
+    load = s.disturbance.torque(t)
+    if s.disturbance.channel is Channel.LINK:
+        plant.step(torque, load)
+    else:
+        plant.step(torque + load, 0.0)
+    return torque
