@@ -406,12 +406,14 @@ class ControlLoop:
         sup = self.supervisor
         if sup.take("limits_changed"):
             self.controller.set_angle_limits(sup.limits.lower, sup.limits.upper)
-        ref = float(sup.reference(t))
+        asked = sup.reference
+        ref = float(asked(t))
         # An abort that came while this cycle waited for feedback: no torque any more.
         x = self._measurement(i, fb) if self.fault is None and not self._aborted() else None
         c0 = time.monotonic_ns()
         word, u = self._command(i, x, ref, fb is not None and bool(fb.status & StatusBits.FAULT))
-        ref = float(sup.reference(t))  # as the command used it (an enable or a fade holds)
+        if sup.reference is not asked:  # an enable or a fade began to hold: record the hold
+            ref = float(sup.reference(t))
         c1 = time.monotonic_ns()
         link.send_torque(u, word, counter)
         done = time.monotonic_ns()
