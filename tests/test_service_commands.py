@@ -32,9 +32,9 @@ from tests.test_telemetry import read_series
 pytestmark = pytest.mark.timeout(300)
 
 
-def write_config(tmp: Path) -> Path:
+def write_config(tmp: Path, extra: str = "") -> Path:
     cfg = tmp / "daemon.yaml"
-    cfg.write_text(textwrap.dedent("""\
+    cfg.write_text(extra + textwrap.dedent("""\
         scenario: table2_group1
         start: disabled
         socket:
@@ -165,29 +165,32 @@ def misses(sock: Path) -> tuple[int, int]:
 
 def test_hostile_clients_leave_the_deadline_misses_unchanged(tmp_path: Path,
                                                              daemons: list[Daemon]) -> None:
+    write_config(tmp_path, "realtime: {fifo_priority: 80}\n")  # as deployed, where permitted
     d, sock = start(tmp_path, daemons)
     assert request(sock, "enable")["ok"]
     wait_for(sock, lambda s: s["state"] == "enabled")
-    seconds = 3.0
+    seconds = 2.0
 
-    def window(code: str) -> tuple[float, str]:
+    def window(code: str) -> float:
         m0, c0 = misses(sock)
         run = subprocess.run([sys.executable, "-c", code, str(sock), str(seconds)],
                              capture_output=True, text=True, timeout=60)
         assert run.returncode == 0, run.stderr
         m1, c1 = misses(sock)
-        return (m1 - m0) / (c1 - c0), f"{m1 - m0} of {c1 - c0}"
+        return (m1 - m0) / (c1 - c0)
 
     idle = "import sys, time; time.sleep(float(sys.argv[2]))"
-    before, before_text = window(idle)
-    attacked, attacked_text = window(HOSTILE)
-    after, after_text = window(idle)
-    print(f"deadline misses: quiet {before_text}, under attack {attacked_text}, quiet again "
-          f"{after_text} cycles")
-    # Stated: at most one percentage point above the worse of the quiet windows around it (the
-    # in-process emulator shares the CPU, and a loaded machine misses ~1 % of 2 ms periods
-    # anyway, varying over seconds: hence a window on either side).
-    assert attacked <= max(before, after) + 0.01
+    quiet, attacked = [window(idle)], []
+    for _ in range(5):  # interleaved: quiet, attacked, quiet, ... quiet
+        attacked.append(window(HOSTILE))
+        quiet.append(window(idle))
+    print("deadline misses in 2 s windows: quiet " + " ".join(f"{q:.2%}" for q in quiet)
+          + ", under attack " + " ".join(f"{a:.2%}" for a in attacked))
+    # Stated: the attacked windows' median at most one percentage point above the quiet ones'.
+    # Medians because this VM's host takes bursts of 1-40 % of a window's 2 ms periods at random
+    # moments, quiet or not (measured); a client that stalled the loop would shift every attacked
+    # window, and so the median.
+    assert np.median(attacked) <= np.median(quiet) + 0.01
     s = request(sock, "status")
     assert s["state"] == "enabled" and s["fault"] is None
     d.proc.send_signal(signal.SIGTERM)
