@@ -14,8 +14,13 @@ solver shows.
 
 What a Python user would otherwise pick (do-mpc with IPOPT, cvxpy) is not installed here: their
 figures are printed from the platform notes as references, not measured, beside the paper's.
-Medians of microsecond timings vary run to run by up to 2x on the shared VMs: compare within
-one run, as ratios.
+Every timing is the best of PASSES passes per step: the closed loop is deterministic (seeded
+noise, deterministic solvers; checked), so each pass repeats exactly the same steps, and the
+per-step minimum keeps what each step costs (its iteration count) while dropping the
+preemptions and host stalls that hit a step in one pass and not another (the shared VMs take
+bursts of them; see README "Benchmark"). The first pass alone, as it ran, is printed beside.
+Medians of microsecond timings still vary run to run by up to 2x on the shared VMs: compare
+within one run, as ratios.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ CONTROLLER = "sdc_mpc"
 TARGET_N = 10
 TARGET_STEP_P99_US = 100.0
 TARGET_RATIO = 3.0  # step p99 over bare PIQP p99
+PASSES = 5  # timed passes per step; the per-step best is reported (module docstring)
 PAPER_MS = {5: 3.1, 10: 6.7, 20: 14.2}  # the paper's reported time per MPC step
 PEERS_SOURCE = ("the project's platform notes (reference/platform-notes.md), 'Peer figures for "
                 "one MPC step', measured on the same VM type")
@@ -190,12 +196,12 @@ def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
 
 
 # -- the solvers, each set up once and updated per step ----------------------------------------
-# A runner returns the per-step time (ns) of update + solve, the solutions and the count of
-# steps the solver reported as solved.
-Runner = Callable[[QpSequence], tuple[np.ndarray, np.ndarray, int]]
+# A runner, given the QPs and a wall-time budget (s) for its timed steps, returns the per-step
+# time (ns) of update + solve, the solutions and the count of steps the solver reported solved.
+Runner = Callable[[QpSequence, float], tuple[np.ndarray, np.ndarray, int]]
 
 
-def _run_piqp(qp: QpSequence) -> tuple[np.ndarray, np.ndarray, int]:
+def _run_piqp(qp: QpSequence, budget_s: float) -> tuple[np.ndarray, np.ndarray, int]:
     """PIQP as the controller uses it: its settings, its scaling of the QP (undone on the
     solution), set up once, c and h_u updated per step."""
     solver = new_solver(qp.settings)
@@ -223,11 +229,11 @@ def _run_piqp(qp: QpSequence) -> tuple[np.ndarray, np.ndarray, int]:
 
     # PIQP carries state from one solve to the next: given the controller's whole history it
     # returns bit-identical solutions, which checks that the bench solves the same QPs.
-    ns, v, ok = _drive(qp, step, full_warmup=True)
+    ns, v, ok = _drive(qp, step, budget_s, full_warmup=True)
     return ns, v * S, ok  # unscaled outside the timed steps
 
 
-def _run_daqp(qp: QpSequence) -> tuple[np.ndarray, np.ndarray, int]:
+def _run_daqp(qp: QpSequence, budget_s: float) -> tuple[np.ndarray, np.ndarray, int]:
     import daqp
 
     model = daqp.Model()
@@ -244,11 +250,11 @@ def _run_daqp(qp: QpSequence) -> tuple[np.ndarray, np.ndarray, int]:
         x, _, exitflag, _ = model.solve()
         return x, exitflag == 1
 
-    return _drive(qp, step)
+    return _drive(qp, step, budget_s)
 
 
 def _osqp_runner(eps: float | None) -> Runner:
-    def run(qp: QpSequence) -> tuple[np.ndarray, np.ndarray, int]:
+    def run(qp: QpSequence, budget_s: float) -> tuple[np.ndarray, np.ndarray, int]:
         import osqp
         from scipy import sparse
 
@@ -270,7 +276,7 @@ def _osqp_runner(eps: float | None) -> Runner:
             res = solver.solve(raise_error=False)
             return res.x, res.info.status_val == solved
 
-        return _drive(qp, step)
+        return _drive(qp, step, budget_s)
 
     return run
 
@@ -283,7 +289,7 @@ def _quadprog_runner(slack_scale: float) -> Runner:
     row is active; scaling the slack column by 1e-2 removes that (measured).
     """
 
-    def run(qp: QpSequence) -> tuple[np.ndarray, np.ndarray, int]:
+    def run(qp: QpSequence, budget_s: float) -> tuple[np.ndarray, np.ndarray, int]:
         import quadprog
 
         scale = np.ones(qp.nv)
@@ -310,34 +316,35 @@ def _quadprog_runner(slack_scale: float) -> Runner:
                 return failed, False
             return w * scale, True
 
-        return _drive(qp, step)
+        return _drive(qp, step, budget_s)
 
     return run
 
 
 SOLVER_BUDGET_S = 4.0  # wall time per solver and horizon: slow solvers cover fewer steps
+# (and fewer passes: a pass starts only while this is not spent)
 SOLVER_WARMUP = 50  # untimed QPs before the timed ones: enough for warm starts and caches
 
 
-def _drive(qp: QpSequence, step: Callable[[int], tuple[np.ndarray, bool]],
+def _drive(qp: QpSequence, step: Callable[[int], tuple[np.ndarray, bool]], budget_s: float,
            full_warmup: bool = False) -> tuple[np.ndarray, np.ndarray, int]:
     """Feed the last warm-up QPs (all with full_warmup) untimed, then time each update + solve.
 
-    Stops early once SOLVER_BUDGET_S is spent on the timed steps; the solutions of the steps
+    Stops early once budget_s is spent on the timed steps; the solutions of the steps
     not reached are NaN, so they are left out of the agreement, and the returned times cover
     fewer steps.
     """
     first = 0 if full_warmup else max(qp.warmup - SOLVER_WARMUP, 0)
-    for k in range(first, qp.warmup):
-        step(k)
     n = qp.timed
     ns = np.zeros(n, dtype=np.int64)
     v = np.full((n, qp.nv), np.nan)
     ok = 0
     clock = time.perf_counter_ns
-    deadline = clock() + int(SOLVER_BUDGET_S * 1e9)
     done = n
-    with _quiet():
+    with _quiet():  # the warm-up inside too: its gc.collect() would leave the first step cold
+        for k in range(first, qp.warmup):
+            step(k)
+        deadline = clock() + int(budget_s * 1e9)
         for j in range(n):
             t0 = clock()
             x, solved = step(qp.warmup + j)
@@ -481,35 +488,70 @@ def _write_json(path: str | Path, data: dict[str, Any]) -> None:
 
 
 # -- the bench ---------------------------------------------------------------------------------
+def _best(passes: Sequence[np.ndarray]) -> np.ndarray:
+    """Per-step minimum over the passes that reached each step (budgets may cut a pass short)."""
+    n = max(len(p) for p in passes)
+    padded = np.full((len(passes), n), np.iinfo(np.int64).max, dtype=np.int64)
+    for i, p in enumerate(passes):
+        padded[i, : len(p)] = p
+    return padded.min(axis=0)
+
+
+def _record_passes(scenario: Scenario, warmup: int, steps: int,
+                   passes: int) -> tuple[LoopRecord, np.ndarray, np.ndarray]:
+    """The closed loop `passes` times: (first pass, best step ns, best solve ns per step)."""
+    recs = [record_loop(scenario, warmup, steps) for _ in range(passes)]
+    first = recs[0]
+    for rec in recs[1:]:  # the per-step best is only meaningful if every pass is the same loop
+        if not np.array_equal(rec.v, first.v):
+            raise RuntimeError("bench: the closed loop differed between passes (not "
+                               "deterministic), so per-step best times would mix steps")
+    return (first, _best([r.step_ns for r in recs]), _best([r.solve_ns for r in recs]))
+
+
+def _solver_passes(spec: SolverSpec, qp: QpSequence,
+                   passes: int) -> tuple[np.ndarray, np.ndarray, int, int, float]:
+    """Up to `passes` runs within SOLVER_BUDGET_S: (best ns, v and solved of the first, passes
+    run, wall s)."""
+    times: list[np.ndarray] = []
+    v, ok, spent, wall = np.empty(0), 0, 0.0, 0.0
+    while len(times) < passes and spent < SOLVER_BUDGET_S:
+        t0 = time.perf_counter()
+        ns, v_k, ok_k = spec.run(qp, SOLVER_BUDGET_S - spent)
+        wall += time.perf_counter() - t0
+        spent += ns.sum() / 1e9
+        if not times:
+            v, ok = v_k, ok_k
+        times.append(ns)
+    return _best(times), v, ok, len(times), wall
+
+
 def bench_horizon(scenario: Scenario, horizon: int, warmup: int, steps: int,
-                  solvers: Sequence[SolverSpec]) -> dict[str, Any]:
+                  solvers: Sequence[SolverSpec], passes: int = PASSES) -> dict[str, Any]:
     s = replace(scenario, controller=replace(scenario.controller, horizon=horizon))
-    rec = record_loop(s, warmup, steps)
+    rec, step_ns, solve_ns = _record_passes(s, warmup, steps, passes)
     qp = rec.qp
     results: dict[str, Any] = {}
     v_ref: np.ndarray | None = None
     for spec in solvers:
-        t0 = time.perf_counter()
-        ns, v, ok = spec.run(qp)
-        wall = time.perf_counter() - t0
+        ns, v, ok, runs, wall = _solver_passes(spec, qp, passes)
         if spec.key == "piqp":
             v_ref = v
         results[spec.key] = {"label": spec.label, **_stats(ns), "solved": ok,
-                             "timed_steps": len(ns), "wall_s": wall, "v": v}
+                             "timed_steps": len(ns), "passes": runs, "wall_s": wall, "v": v}
     if v_ref is None:  # pragma: no cover - piqp is a dependency
         v_ref = rec.v
     for r in results.values():
         r.update(_agreement(qp, r.pop("v"), v_ref))
-    step = {**_stats(rec.step_ns), "solved": steps - rec.fallbacks, "timed_steps": steps,
-            **_agreement(qp, rec.v, v_ref)}
-    in_loop = _stats(rec.solve_ns)
+    step = {**_stats(step_ns), "solved": steps - rec.fallbacks, "timed_steps": steps,
+            "passes": passes, **_agreement(qp, rec.v, v_ref)}
     piqp_p99 = results["piqp"]["p99_us"]
     return {
         "horizon": horizon, "nv": qp.nv, "rows": qp.rows, "steps": steps, "warmup": warmup,
         "fallbacks": rec.fallbacks, "slack_steps": rec.slack_steps,
         "cbf_active_steps": rec.cbf_active,
-        "step": step, "in_loop_solve": in_loop, "solvers": results,
-        "step_p99_over_piqp_p99": step["p99_us"] / piqp_p99,
+        "step": step, "step_first_pass": _stats(rec.step_ns), "in_loop_solve": _stats(solve_ns),
+        "solvers": results, "step_p99_over_piqp_p99": step["p99_us"] / piqp_p99,
     }
 
 
@@ -535,6 +577,7 @@ def run_bench(
     warmup: int = 200,
     scenario: str | Path | None = None,
     pin_cpu: bool = True,
+    passes: int = PASSES,
 ) -> dict[str, Any]:
     """Run the bench, print the table to `out` (default stdout), optionally write JSON.
 
@@ -542,8 +585,9 @@ def run_bench(
     agreement, skipped solvers, the targets with pass flags, the paper's and peers' figures.
     """
     out = sys.stdout if out is None else out
-    if steps < 1 or warmup < 0:
-        raise ValueError(f"steps must be >= 1 and warmup >= 0, got {steps}, {warmup}")
+    if steps < 1 or warmup < 0 or passes < 1:
+        raise ValueError(f"steps and passes must be >= 1 and warmup >= 0, got {steps}, "
+                         f"{passes}, {warmup}")
     path = Path(scenario) if scenario is not None else default_scenario()
     sc = load_scenario(path)
     available = [s for s in SOLVERS if _importable(s.module)]
@@ -553,7 +597,7 @@ def run_bench(
     per_n: dict[int, dict[str, Any]] = {}
     with _pinned(pin_cpu) as pin_note:
         for n in horizons:
-            per_n[n] = bench_horizon(sc, n, warmup, steps, available)
+            per_n[n] = bench_horizon(sc, n, warmup, steps, available, passes)
     elapsed = time.perf_counter() - started
     context = {
         "cpu": _cpu_model(), "cpus": os.cpu_count(), "affinity": pin_note,
@@ -563,7 +607,7 @@ def run_bench(
         "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"),
         "loadavg_1min": {"before": load_before, "after": _loadavg()},
         "scenario": str(path), "controller": CONTROLLER, "runtime_s": elapsed,
-        "solver_budget_s": SOLVER_BUDGET_S,
+        "solver_budget_s": SOLVER_BUDGET_S, "passes": passes,
     }
     report = {
         "context": context,
@@ -602,7 +646,7 @@ def _print(report: dict[str, Any], per_n: dict[int, dict[str, Any]], out: IO[str
         w(f"OPENBLAS_CORETYPE={ctx['OPENBLAS_CORETYPE']}\n")
     if report["skipped_solvers"]:
         w(f"not installed, skipped: {', '.join(report['skipped_solvers'])}\n")
-    head = (f"{'':38s}{'p50 us':>9s}{'p99 us':>9s}{'max us':>9s}{'solved':>12s}"
+    head = (f"{'':38s}{'p50 us':>9s}{'p99 us':>9s}{'max us':>9s}{'passes':>7s}{'solved':>12s}"
             f"{'obj rel':>10s}{'|du0| Nm':>10s}{'viol':>9s}\n")
     for n, r in per_n.items():
         w(f"\nN = {n}: {r['nv']} variables, {r['rows']} CBF rows; {r['steps']} steps after "
@@ -611,6 +655,7 @@ def _print(report: dict[str, Any], per_n: dict[int, dict[str, Any]], out: IO[str
         w(head)
         rows = [("controller step (whole)", r["step"])]
         rows.append(("  in-loop PIQP update+solve", {**r["in_loop_solve"], "solved": None}))
+        rows.append(("  step, first pass alone", {**r["step_first_pass"], "solved": None}))
         rows += [(s["label"], s) for s in r["solvers"].values()]
         for label, s in rows:
             solved = "" if s.get("solved") is None else f"{s['solved']}/{s['timed_steps']}"
@@ -618,11 +663,15 @@ def _print(report: dict[str, Any], per_n: dict[int, dict[str, Any]], out: IO[str
             if "obj_rel_max" in s:
                 agree = (f"{s['obj_rel_max']:10.1e}{s['du0_max']:10.1e}"
                          f"{s['violation_max']:9.1e}")
+            runs = f"{s['passes']:7d}" if "passes" in s else " " * 7
             line = (f"{label:38s}{s['p50_us']:9.1f}{s['p99_us']:9.1f}{s['max_us']:9.1f}"
-                    f"{solved:>12s}{agree}")
+                    f"{runs}{solved:>12s}{agree}")
             w(line.rstrip() + "\n")
         w(f"step p99 / bare PIQP p99 = {r['step_p99_over_piqp_p99']:.2f}\n")
-    w("\nsolved: steps the solver reported solved / steps timed (fewer where the "
+    w("\nTimes: per step the best of the passes (each pass the same steps), then p50/p99/max "
+      "over the steps;\n'first pass alone' is the step time as it ran once, preemptions and "
+      "host stalls included.\n")
+    w("solved: steps the solver reported solved / steps timed (fewer where the "
       f"{SOLVER_BUDGET_S:g} s budget per\nsolver and horizon ran out). obj rel, |du0|, viol: "
       "worst over the steps with a returned solution,\nsolved or not, of the objective "
       "difference to bare PIQP relative to max(|f|, 1), of the first\ninput's difference "

@@ -76,9 +76,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         run_loop_bench(seconds=args.seconds, json_path=args.json, out=sys.stdout)
         return 0
-    from .bench import run_bench
+    from .bench import PASSES, run_bench
 
-    run_bench(horizons=tuple(args.horizons), json_path=args.json, out=sys.stdout)
+    run_bench(horizons=tuple(args.horizons), json_path=args.json, out=sys.stdout,
+              passes=args.passes or PASSES)
     return 0
 
 
@@ -235,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     b.add_argument("--horizons", type=positive_int, nargs="+", default=[5, 10, 20, 40],
                    metavar="N", help="horizons to measure (default 5 10 20 40)")
+    b.add_argument("--passes", type=positive_int, default=None, metavar="K",
+                   help="timed passes over the same steps; each step's best is kept (default 5)")
     b.add_argument("--loop", action="store_true",
                    help="instead: the 1 kHz loop in real time against the emulator")
     b.add_argument("--seconds", type=positive_float, default=10.0,

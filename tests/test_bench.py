@@ -1,0 +1,76 @@
+"""`sdc-hil bench`: what it measures and reports, not how fast (the figures are the bench's).
+
+Short runs (tens of steps): the report's structure, the per-step best over passes, the check
+that the passes repeat the same loop, and the CLI.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sdc_hil import bench
+from sdc_hil.experiments.scenario import load_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_best_keeps_each_steps_minimum_over_the_passes_that_reached_it() -> None:
+    passes = [np.array([50, 9000, 60]), np.array([55, 52, 4100]), np.array([70, 58])]
+    np.testing.assert_array_equal(bench._best(passes), [50, 52, 60])
+
+
+def test_report_covers_every_solver_and_the_targets(tmp_path: Path) -> None:
+    out = io.StringIO()
+    report = bench.run_bench(horizons=(10,), steps=40, warmup=20, passes=2,
+                             json_path=tmp_path / "b.json", out=out, pin_cpu=False)
+    r = report["horizons"]["10"]
+    assert r["nv"] == 11 and r["rows"] == 20 and r["step"]["timed_steps"] == 40
+    assert r["step"]["passes"] == 2 and r["fallbacks"] == 0
+    # The bare PIQP run re-solves the controller's QPs: bit-identical solutions.
+    piqp = r["solvers"]["piqp"]
+    assert piqp["obj_rel_max"] == 0.0 and piqp["du0_max"] == 0.0 and piqp["passes"] == 2
+    # The best of two passes is at most the first pass alone, step by step, so in every figure.
+    for key in ("p50_us", "p99_us", "max_us"):
+        assert r["step"][key] <= r["step_first_pass"][key]
+    names = [t["name"] for t in report["targets"]]
+    assert names == ["N=10 step p99 <= 100 us", "N=10 step p99 <= 3x bare PIQP p99"]
+    assert report["targets"][0]["value"] == r["step"]["p99_us"]
+    assert json.loads((tmp_path / "b.json").read_text())["context"]["passes"] == 2
+    text = out.getvalue()
+    assert "step, first pass alone" in text and "Targets:" in text
+
+
+def test_targets_are_not_claimed_without_n10() -> None:
+    out = io.StringIO()
+    report = bench.run_bench(horizons=(5,), steps=10, warmup=5, passes=1, out=out,
+                             pin_cpu=False)
+    assert report["targets"] == []
+    assert "N=10 not in the horizons: targets not evaluated" in out.getvalue()
+
+
+def test_passes_that_ran_different_loops_are_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = bench.record_loop
+    calls = []
+
+    def drifting(scenario, warmup, steps):  # the second pass sees another seed
+        calls.append(1)
+        return real(replace(scenario, seed=scenario.seed + len(calls)), warmup, steps)
+
+    monkeypatch.setattr(bench, "record_loop", drifting)
+    s = load_scenario(bench.default_scenario())
+    with pytest.raises(RuntimeError, match="differed between passes"):
+        bench._record_passes(s, 5, 20, 2)
+
+
+def test_cli_rejects_a_bad_pass_count() -> None:
+    run = subprocess.run([sys.executable, "-m", "sdc_hil.cli", "bench", "--passes", "0"],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "--passes" in run.stderr and "Traceback" not in run.stderr
