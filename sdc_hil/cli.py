@@ -125,8 +125,8 @@ def _service_config(args: argparse.Namespace) -> ServiceConfig:
 
     from .service_config import ServiceConfig, SocketSettings, Start, load_service_config
 
-    def given(**kw: Any) -> dict[str, Any]:
-        return {k: v for k, v in kw.items() if v is not None and v is not False}
+    def given(**kw: Any) -> dict[str, Any]:  # None: not on the command line
+        return {k: v for k, v in kw.items() if v is not None}
 
     if args.config is not None:
         cfg = load_service_config(args.config)
@@ -294,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "duration)")
     u.add_argument("--period-ms", type=positive_float, default=None,
                    help="loop period (default: the scenario's ts)")
-    u.add_argument("--lockstep", action="store_true",
+    u.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
                    help="unpaced, for an emulator in lockstep: next cycle when the last is done")
     u.add_argument("--feedback-timeout-ms", type=positive_float, default=None,
                    help="with --lockstep: how long one feedback may take (1000)")
@@ -322,9 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="SCHED_FIFO at this priority (1..99)")
     rt.add_argument("--cpu", type=_cpus, default=None, metavar="N[,M]",
                     help="pin the loop to these CPUs")
-    rt.add_argument("--mlockall", action="store_true",
+    rt.add_argument("--mlockall", action=argparse.BooleanOptionalAction, default=None,
                     help="lock all current and future memory (no page faults in the loop)")
-    rt.add_argument("--freeze-gc", action="store_true",
+    rt.add_argument("--freeze-gc", action=argparse.BooleanOptionalAction, default=None,
                     help="gc.freeze() after setup, no garbage collection during the loop (a "
                     "full collection took ~55 ms on the development VM: longer than the "
                     "emulated drive's 50 ms command watchdog)")

@@ -357,3 +357,16 @@ def test_enabling_away_from_zero_holds_without_a_kick():
     np.testing.assert_allclose(rec.reference[21], 0.3, atol=1e-3)
     assert np.max(np.abs(rec.u[21:120])) < 1.0
     np.testing.assert_allclose(rec.x[21:120, 0], 0.3, atol=2e-3)
+
+
+def test_a_flag_turns_off_what_the_config_file_turns_on(tmp_path):
+    from sdc_hil.cli import _service_config, build_parser
+
+    cfg = tmp_path / "daemon.yaml"
+    cfg.write_text("scenario: table2_group1\nstart: scenario\n"
+                   "realtime: {mlockall: true, freeze_gc: true}\n")
+    parse = build_parser().parse_args
+    kept = _service_config(parse(["run", "--config", str(cfg)])).realtime
+    assert kept.mlockall and kept.freeze_gc
+    off = _service_config(parse(["run", "--config", str(cfg), "--no-mlockall"])).realtime
+    assert not off.mlockall and off.freeze_gc

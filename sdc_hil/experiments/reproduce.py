@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 from ..controllers import SHORT
 from ..model import Discretization
@@ -34,7 +34,8 @@ FIGURES = {"table1_limit_0.50": ("fig3", "fig5a"), "table1_limit_0.45": ("fig4",
 TABLE4 = ("mpc_dob", "mpc_cbf", "robust_mpc", "sdc_mpc")
 # Worst-case disturbance bound of the robust-MPC row: |d1| from a 30 % inertia error at full
 # torque, |d2| the 6.66 N m load step over the nominal link inertia (rad/s^2).
-ROBUST_D = {"robust_d1_max": 0.3 * 12.0 / 0.70e-3, "robust_d2_max": 6.66 / 1.0e-3}
+ROBUST_D1_MAX = 0.3 * 12.0 / 0.70e-3
+ROBUST_D2_MAX = 6.66 / 1.0e-3
 
 
 def load_named(name: str, trials: int | None) -> Scenario:
@@ -96,17 +97,18 @@ def reproduce(out: TextIO, plots: Path | None = None, trials: int | None = None)
     out.write(f"{'setting':<12}{'RMSE rad':>18}{'MVF rad/s':>18}{'step p50 us (paper ms)':>26}\n")
     base = load_named(TABLE1[0], trials)
     t3: dict[str, object] = {}
-    for label, changes, paper in (
+    t3_rows: list[tuple[str, dict[str, Any], tuple[float, float, float]]] = [
         *((f"N = {n}", {"horizon": n}, PAPER_T3_N[n]) for n in (5, 10, 20)),
         *((f"p = {p:g}", {"pole": p}, PAPER_T3_P[p]) for p in (-50.0, -100.0, -200.0)),
-    ):
+    ]
+    for label, changes, pt in t3_rows:
         s = replace(base, controller=replace(base.controller, **changes))
         m = run_experiment(s, ("sdc_mpc",))[0].summary
         t3[label] = m
         st = m["step_time_us"]
         assert isinstance(st, dict)
-        timing = f"{st['p50']:.0f} ({paper[2]} ms)"
-        out.write(f"{label:<12}{_pair(m['rmse'], paper[0]):>18}{_pair(m['mvf'], paper[1]):>18}"
+        timing = f"{st['p50']:.0f} ({pt[2]} ms)"
+        out.write(f"{label:<12}{_pair(m['rmse'], pt[0]):>18}{_pair(m['mvf'], pt[1]):>18}"
                   f"{timing:>26}\n")
     report["table3"] = t3
 
@@ -114,7 +116,8 @@ def reproduce(out: TextIO, plots: Path | None = None, trials: int | None = None)
     abl: dict[str, object] = {}
     for name in TABLE1 + TABLE2:
         s = load_named(name, trials)
-        s = replace(s, controller=replace(s.controller, **ROBUST_D))
+        s = replace(s, controller=replace(s.controller, robust_d1_max=ROBUST_D1_MAX,
+                                          robust_d2_max=ROBUST_D2_MAX))
         res = run_experiment(s, TABLE4 + ("sdc_mpc_nomargin",))
         euler = replace(s, discretization=Discretization.EULER)
         res_e = run_experiment(euler, ("sdc_mpc", "mpc"))

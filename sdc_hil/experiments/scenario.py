@@ -104,7 +104,7 @@ class ReferenceSpec:
         if not self.rise_time > 0:
             raise ValueError(f"rise_time must be positive, got {self.rise_time}")
 
-    def __call__(self, t: np.ndarray) -> np.ndarray:
+    def __call__(self, t: np.ndarray | float) -> np.ndarray:
         t = np.asarray(t, dtype=float)
         if self.kind is ReferenceKind.SINE:
             phase = 2 * math.pi * self.frequency * t + self.phase
