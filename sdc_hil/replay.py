@@ -87,8 +87,12 @@ def read_messages(path: str | Path) -> list[can.Message]:
             messages = list(reader)
     except (BLFParseError, can.CanError, struct.error, zlib.error, UnicodeDecodeError,
             ValueError, OSError, IndexError) as exc:
+        why = f"{type(exc).__name__}: {exc}"
+        if _asc_cut_short(path):  # cut mid-line: python-can fails on the partial last line
+            raise CaptureError(f"{path}: truncated capture: no 'End TriggerBlock' line and "
+                               f"the last line is cut ({why})") from exc
         raise CaptureError(f"{path}: not a readable {path.suffix[1:].upper()} capture "
-                           f"({type(exc).__name__}: {exc})") from exc
+                           f"({why})") from exc
     _check_complete(path, reader, len(messages))
     if not messages:
         raise CaptureError(f"{path}: no CAN frames in the capture")
@@ -106,15 +110,26 @@ def _check_complete(path: Path, reader: Any, frames: int) -> None:
         if frames < declared:
             raise CaptureError(f"{path}: truncated capture: its header counts {declared} "
                                f"frames, {frames} are readable")
-    elif frames:
+    elif frames and not _asc_ended(path):
         # ASC ends with this line when the writer stops; python-can reads a cut file silently.
-        with open(path, "rb") as f:
-            f.seek(0, 2)
-            f.seek(max(0, f.tell() - 256))
-            tail = f.read()
-        if b"end triggerblock" not in tail.lower():
-            raise CaptureError(f"{path}: truncated capture: no 'End TriggerBlock' line "
-                               f"({frames} frames readable)")
+        raise CaptureError(f"{path}: truncated capture: no 'End TriggerBlock' line "
+                           f"({frames} frames readable)")
+
+
+def _asc_ended(path: Path) -> bool:
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        f.seek(max(0, f.tell() - 256))
+        return b"end triggerblock" in f.read().lower()
+
+
+def _asc_cut_short(path: Path) -> bool:
+    """An ASC file that starts as python-can writes one (a `date` line) but has no end."""
+    if path.suffix.lower() != ".asc":
+        return False
+    with open(path, "rb") as f:
+        started = f.read(5).lower() == b"date "
+    return started and not _asc_ended(path)
 
 
 # --- the control cycles of a capture -------------------------------------------------------
