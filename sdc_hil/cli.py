@@ -357,8 +357,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .logs import setup_logging
 
         setup_logging(verbose=args.verbose)
+    from .interrupt import Interrupted
+
     try:
         return int(args.func(args))
+    except Interrupted as exc:
+        print(f"sdc-hil: {exc}", file=sys.stderr)
+        return 130
     except SdcError as exc:
         print(f"sdc-hil: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import os
+import signal
 import uuid
 
 import can
@@ -18,14 +20,17 @@ import pytest
 
 from firmware_sim.emulator import Emulator
 from firmware_sim.faults import FaultInjection
+from sdc_hil.experiments import bus_runner
 from sdc_hil.experiments.bus_runner import run_on_bus
 from sdc_hil.experiments.metrics import compute
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.rigs import rig_of
 from sdc_hil.experiments.runner import controller_of, run
+from sdc_hil.interrupt import Interrupted
 from sdc_hil.link import ControllerLink
 from sdc_hil.loop import ControlLoop, LoopSettings
-from sdc_hil.protocol import FaultCode
+from sdc_hil.protocol import ControlWord, FaultCode, decode_message
+from sdc_hil.replay import read_messages
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -140,3 +145,33 @@ def test_malformed_and_unknown_frames_are_counted_and_ignored() -> None:
     assert sum(loop.rejects.values()) >= 2 * 0.1 * 500  # two junk frames per junk cycle
     assert not np.isnan(loop.record.x[: loop.cycles]).any()  # none reached the controller
     assert loop.jitter["feedback_misses"] == 0
+
+
+def test_ctrl_c_stops_the_loop_with_the_fade_and_is_never_lost(
+        tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """SIGINT is a stop event read every cycle, not a cancellation of the loop's task (which
+    Python 3.11's asyncio.timeout swallowed in about one demo in five). Sent from inside the
+    controller's step, as a real Ctrl-C mostly lands: while the loop's code runs."""
+    s = load_named("table2_group1", trials=None)
+    ctrl = controller_of(s, "sdc_mpc")
+    step, steps = ctrl.step, []
+
+    def step_then_interrupt(x, reference):
+        steps.append(reference)
+        if len(steps) == 2000:  # holding the 6.66 N m load of t = 1.6 s
+            os.kill(os.getpid(), signal.SIGINT)
+        return step(x, reference)
+
+    monkeypatch.setattr(ctrl, "step", step_then_interrupt)
+    monkeypatch.setattr(bus_runner, "controller_of", lambda *_: ctrl)
+    capture = tmp_path / "stopped.blf"
+    settings = LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05)
+    with pytest.raises(Interrupted, match="torque faded to zero"):
+        run_on_bus(s, "sdc_mpc", s.seed, settings=settings, capture=capture)
+    assert 2000 + 45 <= len(steps) <= 2000 + 55  # the 50 ms fade, then the end (not 4000)
+    ids = rig_of(s, s.seed).ids
+    sent = [decode_message(m, ids) for m in read_messages(capture)
+            if m.arbitration_id == ids.torque_cmd]
+    assert sent[-1].control_word is ControlWord.DISABLE and sent[-1].torque == 0.0
+    enabled = [f.torque for f in sent if f.control_word is ControlWord.ENABLE]
+    assert abs(enabled[-50]) > 5.0 and abs(enabled[-1]) < 0.2  # the fade to zero

@@ -265,6 +265,9 @@ def _bad_files(short: dict[str, Path], d: Path) -> dict[str, tuple[Path, str]]:
     files = {
         "truncated blf": ("cut.blf", blf[: len(blf) // 2], "truncated capture"),
         "truncated asc": ("cut.asc", asc[: len(asc) // 2], "truncated capture"),
+        # Cut inside a frame line, right after its direction: python-can cannot parse it.
+        "asc cut mid-line": ("mid.asc", asc[: asc.index(b"Rx", len(asc) // 2) + 2],
+                             "truncated capture"),
         "blf cut after its header": ("head.blf", blf[:100], "truncated capture"),
         "blf cut in its header": ("head2.blf", blf[:50], "not a readable BLF capture"),
         "garbage blf": ("junk.blf", os.urandom(4096), "not a readable BLF capture"),
@@ -281,8 +284,9 @@ def _bad_files(short: dict[str, Path], d: Path) -> dict[str, tuple[Path, str]]:
     return out
 
 
-BAD = ["truncated blf", "truncated asc", "blf cut after its header", "blf cut in its header",
-       "garbage blf", "garbage asc", "text asc", "empty blf", "missing", "wrong suffix"]
+BAD = ["truncated blf", "truncated asc", "asc cut mid-line", "blf cut after its header",
+       "blf cut in its header", "garbage blf", "garbage asc", "text asc", "empty blf", "missing",
+       "wrong suffix"]
 
 
 @pytest.mark.parametrize("kind", BAD)
@@ -369,6 +373,7 @@ def test_an_interrupted_demo_leaves_a_complete_capture(tmp_path: Path) -> None:
             proc.wait()
         log.close()
     assert proc.returncode == 130, (proc.returncode, (tmp_path / "demo.log").read_text())
+    assert "torque faded to zero and the drive was disabled" in (tmp_path / "demo.log").read_text()
     messages = read_messages(path)  # complete: the header's frame count is all there
     assert len(messages) > 1000
 

@@ -31,6 +31,7 @@ from firmware_sim.faults import FaultInjection
 from firmware_sim.trace import RigTrace
 
 from ..errors import BusError
+from ..interrupt import run_until_interrupted
 from ..link import ControllerLink, open_bus
 from ..loop import ControlLoop, LoopResult, LoopSettings
 from .rigs import rig_of, write_rig
@@ -85,8 +86,8 @@ async def _run_in_process(s: Scenario, name: str, seed: int, clock: Clock,
         await emu_task
         raise
     try:
-        result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings,
-                                   cycles).run()
+        result = await run_until_interrupted(
+            ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
         await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
     finally:
         link.close()
@@ -158,8 +159,8 @@ def run_paced_in_process(s: Scenario, name: str, seed: int, *, settings: LoopSet
             ctrl_bus.shutdown()
             raise
         try:
-            result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings,
-                                       cycles).run()
+            result = await run_until_interrupted(
+                ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
             await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
             return result
         finally:
@@ -246,8 +247,8 @@ async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, 
             link = ControllerLink(ctrl_bus, rig_of(s, seed).ids, asyncio.get_running_loop(),
                                   capture=capture)
             try:
-                result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)),
-                                           settings, cycles).run()
+                result = await run_until_interrupted(
+                    ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
             finally:
                 link.close()
         finally:

@@ -1,0 +1,45 @@
+"""Ctrl-C in the foreground commands (demo, bench --loop, calibrate identify): a stop, as SIGTERM
+is for the daemon, not a cancellation of the loop's task.
+
+Why not asyncio.run's own SIGINT handling: it cancels the main task, and in Python 3.11 a
+cancel requested while the loop's code runs between awaits (the common case: the loop spends
+most of a cycle in the controller) is taken by the next asyncio.timeout() that expires as its
+own (link.feedback's deadline) and swallowed. Measured: the demo ignored about one Ctrl-C in
+five and ran to its end. An event the loop reads every cycle cannot be lost, and the joint is
+stopped as the daemon stops it: the torque fades to zero, then the drive is disabled. A second
+Ctrl-C disables at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import threading
+
+from .loop import ControlLoop, LoopResult
+
+
+class Interrupted(Exception):
+    """The run was stopped by Ctrl-C; raised after the loop ended and the drive was disabled."""
+
+
+async def run_until_interrupted(control: ControlLoop) -> LoopResult:
+    """control.run(), with SIGINT as its stop (then abort); Interrupted if it came."""
+    loop = asyncio.get_running_loop()
+    stop, abort = asyncio.Event(), asyncio.Event()
+
+    def on_sigint() -> None:
+        (abort if stop.is_set() else stop).set()
+
+    handled = threading.current_thread() is threading.main_thread()  # signals go there only
+    if handled:
+        loop.add_signal_handler(signal.SIGINT, on_sigint)
+    try:
+        result = await control.run(stop, abort)
+    finally:
+        if handled:
+            loop.remove_signal_handler(signal.SIGINT)
+    if stop.is_set():
+        raise Interrupted(f"interrupted at cycle {result.cycles}: the torque faded to zero and "
+                          f"the drive was disabled")
+    return result
