@@ -26,7 +26,7 @@ realtime:
   fifo_priority: 80
   cpus: [1]
   mlockall: true
-  freeze_gc: false        # a full collection took ~55 ms on the development VM
+  freeze_gc: false        # true: no collection in the loop (setup is frozen out of it anyway)
 
 socket:
   path: /run/sdc-hil/sdc-hil.sock

@@ -325,9 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--mlockall", action=argparse.BooleanOptionalAction, default=None,
                     help="lock all current and future memory (no page faults in the loop)")
     rt.add_argument("--freeze-gc", action=argparse.BooleanOptionalAction, default=None,
-                    help="gc.freeze() after setup, no garbage collection during the loop (a "
-                    "full collection took ~55 ms on the development VM: longer than the "
-                    "emulated drive's 50 ms command watchdog)")
+                    help="no garbage collection at all during the loop (setup's objects "
+                    "are frozen out of it in any case: a full collection over them took "
+                    "36-55 ms, past the drive's 50 ms command watchdog)")
     em = u.add_argument_group("without a drive")
     em.add_argument("--emulate", action="store_true",
                     help="run firmware_sim's drive emulator in this process on a virtual bus "
@@ -357,7 +357,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .logs import setup_logging
 
         setup_logging(verbose=args.verbose)
-    from .interrupt import Interrupted
+    from .foreground import Interrupted
 
     try:
         return int(args.func(args))

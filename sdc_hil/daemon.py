@@ -298,7 +298,7 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, options: ServiceOpti
             server = await start_command_server(cfg, p, control, bus, rt.summary())
         events.notify.status(f"starting: waiting for the drive on {bus.interface}:"
                              f"{bus.channel} (node {bus.node_id})")
-        with gc_frozen(cfg.realtime.freeze_gc):
+        with gc_frozen(disable=cfg.realtime.freeze_gc):
             result = await control.run(stop, abort)
         drive: dict[str, object] | None = None
         if emulator is not None:

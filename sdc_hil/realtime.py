@@ -10,9 +10,9 @@ Scheduler and affinity are per thread on Linux: apply them before the threads th
 inherit them are started (python-can's receive thread on a `virtual` bus), after those that
 should not (an emulated drive).
 
-With the collector frozen (:func:`gc_frozen`) every object made during setup is left out of
-collections, and none run during the loop; reference cycles made in the loop (a feedback
-timeout's exception and traceback, for one) wait until it ends.
+Around the loop every object made during setup is frozen out of collections
+(:func:`gc_frozen`); with `freeze_gc` none run during the loop at all, and reference cycles
+made in the loop (a feedback timeout's exception and traceback, for one) wait until it ends.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ class RealtimeSettings:
     fifo_priority: int | None = None  # SCHED_FIFO at this priority (1..99)
     cpus: tuple[int, ...] = ()  # pin to these CPUs (empty: leave the affinity alone)
     mlockall: bool = False  # lock current and future pages in RAM (no page faults in the loop)
-    freeze_gc: bool = False  # gc.freeze() after setup, gc.disable() during the loop
+    freeze_gc: bool = False  # no collection during the loop (setup is frozen anyway)
 
     def __post_init__(self) -> None:
         if self.fifo_priority is not None:
@@ -174,18 +174,22 @@ def apply(settings: RealtimeSettings) -> RealtimeReport:
 
 
 @contextmanager
-def gc_frozen(enabled: bool = True) -> Iterator[None]:
-    """Setup's objects out of the collector's way, and no collection inside the block."""
-    if not enabled:
-        yield
-        return
+def gc_frozen(disable: bool = False) -> Iterator[None]:
+    """Setup's objects out of the collector's way; with `disable`, no collection in the block.
+
+    Always frozen: a full collection over setup's ~90 000 tracked objects took 36-55 ms on the
+    development VM, past the drive's 50 ms command watchdog (a 30 s demo ended in a safe stop
+    at 17.6 s); once they are frozen, no collection in a 25 s demo took over 5 ms (measured
+    with gc.callbacks). Collection stays on unless asked: an open-ended run must not grow.
+    """
     gc.collect()
     gc.freeze()
     was_enabled = gc.isenabled()
-    gc.disable()
+    if disable:
+        gc.disable()
     try:
         yield
     finally:
-        if was_enabled:
+        if disable and was_enabled:
             gc.enable()
         gc.unfreeze()

@@ -26,7 +26,7 @@ from sdc_hil.experiments.metrics import compute
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.rigs import rig_of
 from sdc_hil.experiments.runner import controller_of, run
-from sdc_hil.interrupt import Interrupted
+from sdc_hil.foreground import Interrupted
 from sdc_hil.link import ControllerLink
 from sdc_hil.loop import ControlLoop, LoopSettings
 from sdc_hil.protocol import ControlWord, FaultCode, decode_message

@@ -664,11 +664,12 @@ def test_realtime_settings_are_validated() -> None:
 
 def test_gc_frozen_during_the_block_and_restored_after() -> None:
     assert gc.isenabled()
-    with realtime.gc_frozen():
+    with realtime.gc_frozen(disable=True):
         assert not gc.isenabled() and gc.get_freeze_count() > 0
     assert gc.isenabled() and gc.get_freeze_count() == 0
-    with realtime.gc_frozen(enabled=False):
-        assert gc.isenabled()
+    with realtime.gc_frozen():  # setup frozen, collection left on
+        assert gc.isenabled() and gc.get_freeze_count() > 0
+    assert gc.get_freeze_count() == 0
 
 
 # --- logs ------------------------------------------------------------------------------------

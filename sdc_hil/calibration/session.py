@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..experiments.scenario import Scenario
-from ..interrupt import run_until_interrupted
+from ..foreground import run_in_foreground
 from ..link import ControllerLink, open_bus
 from ..loop import ControlLoop, LoopResult, LoopSettings
 from ..model import discretize
@@ -198,7 +198,7 @@ def run_identify(target: Target, s: Scenario, base: Calibration, seconds: float 
 
     async def excite() -> tuple[LoopResult, np.ndarray | None]:
         async with _drive(target) as drive:
-            result = await run_until_interrupted(
+            result = await run_in_foreground(
                 ControlLoop(drive.link, ctrl, reference, settings, cycles))
         emulated = drive.emulator
         return result, (emulated.emulator.trace().x if emulated is not None else None)

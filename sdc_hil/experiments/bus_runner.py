@@ -31,7 +31,7 @@ from firmware_sim.faults import FaultInjection
 from firmware_sim.trace import RigTrace
 
 from ..errors import BusError
-from ..interrupt import run_until_interrupted
+from ..foreground import run_in_foreground
 from ..link import ControllerLink, open_bus
 from ..loop import ControlLoop, LoopResult, LoopSettings
 from .rigs import rig_of, write_rig
@@ -86,7 +86,7 @@ async def _run_in_process(s: Scenario, name: str, seed: int, clock: Clock,
         await emu_task
         raise
     try:
-        result = await run_until_interrupted(
+        result = await run_in_foreground(
             ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
         await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
     finally:
@@ -159,7 +159,7 @@ def run_paced_in_process(s: Scenario, name: str, seed: int, *, settings: LoopSet
             ctrl_bus.shutdown()
             raise
         try:
-            result = await run_until_interrupted(
+            result = await run_in_foreground(
                 ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
             await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
             return result
@@ -247,7 +247,7 @@ async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, 
             link = ControllerLink(ctrl_bus, rig_of(s, seed).ids, asyncio.get_running_loop(),
                                   capture=capture)
             try:
-                result = await run_until_interrupted(
+                result = await run_in_foreground(
                     ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
             finally:
                 link.close()

@@ -1,5 +1,6 @@
-"""Ctrl-C in the foreground commands (demo, bench --loop, calibrate identify): a stop, as SIGTERM
-is for the daemon, not a cancellation of the loop's task.
+"""How the foreground commands (demo, bench --loop, calibrate identify) run a control loop: with
+Ctrl-C as a stop, and setup's objects frozen out of the garbage collector's way, as the daemon
+runs its loop (daemon.py: SIGTERM, realtime.gc_frozen).
 
 Why not asyncio.run's own SIGINT handling: it cancels the main task, and in Python 3.11 a
 cancel requested while the loop's code runs between awaits (the common case: the loop spends
@@ -17,14 +18,15 @@ import signal
 import threading
 
 from .loop import ControlLoop, LoopResult
+from .realtime import gc_frozen
 
 
 class Interrupted(Exception):
     """The run was stopped by Ctrl-C; raised after the loop ended and the drive was disabled."""
 
 
-async def run_until_interrupted(control: ControlLoop) -> LoopResult:
-    """control.run(), with SIGINT as its stop (then abort); Interrupted if it came."""
+async def run_in_foreground(control: ControlLoop) -> LoopResult:
+    """control.run() with SIGINT as its stop (then abort); Interrupted if it came."""
     loop = asyncio.get_running_loop()
     stop, abort = asyncio.Event(), asyncio.Event()
 
@@ -35,7 +37,8 @@ async def run_until_interrupted(control: ControlLoop) -> LoopResult:
     if handled:
         loop.add_signal_handler(signal.SIGINT, on_sigint)
     try:
-        result = await control.run(stop, abort)
+        with gc_frozen():
+            result = await control.run(stop, abort)
     finally:
         if handled:
             loop.remove_signal_handler(signal.SIGINT)
