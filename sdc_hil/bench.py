@@ -321,8 +321,8 @@ def _quadprog_runner(slack_scale: float) -> Runner:
     return run
 
 
-SOLVER_BUDGET_S = 4.0  # wall time per solver and horizon: slow solvers cover fewer steps
-# (and fewer passes: a pass starts only while this is not spent)
+SOLVER_BUDGET_S = 4.0  # timed steps' time per solver and horizon: slow solvers cover fewer
+# steps, and fewer passes (another starts only if a whole one fits)
 SOLVER_WARMUP = 50  # untimed QPs before the timed ones: enough for warm starts and caches
 
 
@@ -502,28 +502,34 @@ def _record_passes(scenario: Scenario, warmup: int, steps: int,
     """The closed loop `passes` times: (first pass, best step ns, best solve ns per step)."""
     recs = [record_loop(scenario, warmup, steps) for _ in range(passes)]
     first = recs[0]
-    for rec in recs[1:]:  # the per-step best is only meaningful if every pass is the same loop
-        if not np.array_equal(rec.v, first.v):
-            raise RuntimeError("bench: the closed loop differed between passes (not "
-                               "deterministic), so per-step best times would mix steps")
+    for rec in recs[1:]:
+        _same_steps(rec.v, first.v, "the closed loop")
     return (first, _best([r.step_ns for r in recs]), _best([r.solve_ns for r in recs]))
+
+
+def _same_steps(v: np.ndarray, first: np.ndarray, what: str) -> None:
+    """The per-step best is only meaningful if every pass solved the same steps alike."""
+    n = min(len(v), len(first))
+    if not np.array_equal(v[:n], first[:n], equal_nan=True):
+        raise RuntimeError(f"bench: {what} differed between passes (not deterministic), so "
+                           f"per-step best times would mix different steps")
 
 
 def _solver_passes(spec: SolverSpec, qp: QpSequence,
                    passes: int) -> tuple[np.ndarray, np.ndarray, int, int, float]:
-    """Up to `passes` runs within SOLVER_BUDGET_S: (best ns, v and solved of the first, passes
-    run, wall s)."""
-    times: list[np.ndarray] = []
-    v, ok, spent, wall = np.empty(0), 0, 0.0, 0.0
-    while len(times) < passes and spent < SOLVER_BUDGET_S:
-        t0 = time.perf_counter()
-        ns, v_k, ok_k = spec.run(qp, SOLVER_BUDGET_S - spent)
-        wall += time.perf_counter() - t0
+    """Up to `passes` runs within SOLVER_BUDGET_S of timed steps: (best ns, v and solved of
+    the first, passes run, wall s). A pass after the first runs only if a whole one still fits,
+    so every step timed is the best of the same number of passes."""
+    t0 = time.perf_counter()
+    ns, v, ok = spec.run(qp, SOLVER_BUDGET_S)
+    times, spent = [ns], ns.sum() / 1e9
+    while (len(times) < passes and len(ns) == qp.timed
+           and SOLVER_BUDGET_S - spent >= times[0].sum() / 1e9):
+        ns, v_k, _ = spec.run(qp, SOLVER_BUDGET_S)  # not cut short: it fits (by its steps)
+        _same_steps(v_k, v, spec.label)
         spent += ns.sum() / 1e9
-        if not times:
-            v, ok = v_k, ok_k
         times.append(ns)
-    return _best(times), v, ok, len(times), wall
+    return _best(times), v, ok, len(times), time.perf_counter() - t0
 
 
 def bench_horizon(scenario: Scenario, horizon: int, warmup: int, steps: int,
@@ -560,11 +566,13 @@ def _targets(per_n: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
     if r is None:
         return []
     p99, ratio = r["step"]["p99_us"], r["step_p99_over_piqp_p99"]
+    best = f"best of {r['step']['passes']} per step"
     return [
-        {"name": f"N={TARGET_N} step p99 <= {TARGET_STEP_P99_US:g} us", "value": p99,
-         "pass": p99 <= TARGET_STEP_P99_US},
-        {"name": f"N={TARGET_N} step p99 <= {TARGET_RATIO:g}x bare PIQP p99", "value": ratio,
-         "pass": ratio <= TARGET_RATIO},
+        {"name": f"N={TARGET_N} step p99 <= {TARGET_STEP_P99_US:g} us ({best})", "value": p99,
+         "pass": p99 <= TARGET_STEP_P99_US,
+         "first_pass_alone": r["step_first_pass"]["p99_us"]},
+        {"name": f"N={TARGET_N} step p99 <= {TARGET_RATIO:g}x bare PIQP p99 ({best})",
+         "value": ratio, "pass": ratio <= TARGET_RATIO},
     ]
 
 
@@ -688,7 +696,10 @@ def _print(report: dict[str, Any], per_n: dict[int, dict[str, Any]], out: IO[str
         w("This controller (median step): " + ", ".join(mine) + "\n")
     w("\nTargets:\n")
     for t in report["targets"]:
-        w(f"  {'PASS' if t['pass'] else 'MISS'}  {t['name']}  (measured {t['value']:.2f})\n")
+        alone = (f"; first pass alone {t['first_pass_alone']:.2f}" if "first_pass_alone" in t
+                 else "")
+        w(f"  {'PASS' if t['pass'] else 'MISS'}  {t['name']}  (measured {t['value']:.2f}"
+          f"{alone})\n")
     if not report["targets"]:
         w(f"  N={TARGET_N} not in the horizons: targets not evaluated\n")
     w(f"runtime {ctx['runtime_s']:.1f} s\n")

@@ -71,6 +71,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.loop and args.passes is not None:
+        raise SdcError("bench: --passes is for the solver bench, not --loop (one real-time run)")
     if args.loop:
         from .experiments.loop_bench import run_loop_bench
 

@@ -26,7 +26,10 @@ class Interrupted(Exception):
 
 
 async def run_in_foreground(control: ControlLoop) -> LoopResult:
-    """control.run() with SIGINT as its stop (then abort); Interrupted if it came."""
+    """control.run() with SIGINT as its stop (then abort); Interrupted if that ended it.
+
+    A run that ended in a safe stop is returned as such, Ctrl-C or not: its cause matters more.
+    """
     loop = asyncio.get_running_loop()
     stop, abort = asyncio.Event(), asyncio.Event()
 
@@ -35,14 +38,17 @@ async def run_in_foreground(control: ControlLoop) -> LoopResult:
 
     handled = threading.current_thread() is threading.main_thread()  # signals go there only
     if handled:
+        before = signal.getsignal(signal.SIGINT)
         loop.add_signal_handler(signal.SIGINT, on_sigint)
     try:
-        with gc_frozen():
+        with gc_frozen():  # not nested in another gc_frozen: its exit would unfreeze the outer
             result = await control.run(stop, abort)
     finally:
         if handled:
             loop.remove_signal_handler(signal.SIGINT)
-    if stop.is_set():
-        raise Interrupted(f"interrupted at cycle {result.cycles}: the torque faded to zero and "
-                          f"the drive was disabled")
+            signal.signal(signal.SIGINT, before)  # asyncio.run's, for the teardown after this
+    if result.fault is None and result.stopped is not None:
+        how = ("the torque faded to zero and the drive was disabled" if result.stopped == "ramp"
+               else "the drive was disabled at once")
+        raise Interrupted(f"interrupted at cycle {result.cycles}: {how}")
     return result

@@ -63,7 +63,7 @@ class RealtimeReport:
     refused: list[str] = field(default_factory=list)  # one line each: what, and why not
 
     def summary(self) -> str:
-        """One line: the effective state, e.g. 'SCHED_FIFO 80, CPU 1, mlockall, gc frozen'."""
+        """One line: the effective state, e.g. 'SCHED_FIFO 80, CPU 1, mlockall, gc off'."""
         parts = ", ".join(self.applied) or "none"
         if self.refused:
             parts += "; not applied: " + "; ".join(self.refused)
@@ -169,7 +169,7 @@ def apply(settings: RealtimeSettings) -> RealtimeReport:
         else:
             refuse("mlockall", why)
     if settings.freeze_gc:
-        report.applied.append("gc frozen")
+        report.applied.append("gc off")
     return report
 
 

@@ -89,8 +89,8 @@ def read_messages(path: str | Path) -> list[can.Message]:
             ValueError, OSError, IndexError) as exc:
         why = f"{type(exc).__name__}: {exc}"
         if _asc_cut_short(path):  # cut mid-line: python-can fails on the partial last line
-            raise CaptureError(f"{path}: truncated capture: no 'End TriggerBlock' line and "
-                               f"the last line is cut ({why})") from exc
+            raise CaptureError(f"{path}: truncated capture: no 'End TriggerBlock' line, and "
+                               f"its last line does not parse ({why})") from exc
         raise CaptureError(f"{path}: not a readable {path.suffix[1:].upper()} capture "
                            f"({why})") from exc
     _check_complete(path, reader, len(messages))
@@ -127,9 +127,12 @@ def _asc_cut_short(path: Path) -> bool:
     """An ASC file that starts as python-can writes one (a `date` line) but has no end."""
     if path.suffix.lower() != ".asc":
         return False
-    with open(path, "rb") as f:
-        started = f.read(5).lower() == b"date "
-    return started and not _asc_ended(path)
+    try:
+        with open(path, "rb") as f:
+            started = f.read(5).lower() == b"date "
+        return started and not _asc_ended(path)
+    except OSError:  # unreadable: the caller reports the parse error it has
+        return False
 
 
 # --- the control cycles of a capture -------------------------------------------------------

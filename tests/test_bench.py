@@ -41,8 +41,10 @@ def test_report_covers_every_solver_and_the_targets(tmp_path: Path) -> None:
     for key in ("p50_us", "p99_us", "max_us"):
         assert r["step"][key] <= r["step_first_pass"][key]
     names = [t["name"] for t in report["targets"]]
-    assert names == ["N=10 step p99 <= 100 us", "N=10 step p99 <= 3x bare PIQP p99"]
+    assert names == ["N=10 step p99 <= 100 us (best of 2 per step)",
+                     "N=10 step p99 <= 3x bare PIQP p99 (best of 2 per step)"]
     assert report["targets"][0]["value"] == r["step"]["p99_us"]
+    assert report["targets"][0]["first_pass_alone"] == r["step_first_pass"]["p99_us"]
     assert json.loads((tmp_path / "b.json").read_text())["context"]["passes"] == 2
     text = out.getvalue()
     assert "step, first pass alone" in text and "Targets:" in text

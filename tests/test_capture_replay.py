@@ -365,7 +365,7 @@ def test_an_interrupted_demo_leaves_a_complete_capture(tmp_path: Path) -> None:
             assert proc.poll() is None, (tmp_path / "demo.log").read_text()
             assert time.monotonic() < deadline, "no frames on disk after 120 s"
             time.sleep(0.2)
-        proc.send_signal(signal.SIGINT)  # KeyboardInterrupt: the link closes on the way out
+        proc.send_signal(signal.SIGINT)  # Ctrl-C: the loop's stop, then the link closes
         proc.wait(timeout=120)
     finally:
         if proc.poll() is None:

@@ -19,6 +19,7 @@ import logging
 import math
 import multiprocessing
 import os
+import shutil
 import socket
 import stat
 import subprocess
@@ -596,9 +597,7 @@ def public_dir() -> Iterator[Path]:
     d = Path(tempfile.mkdtemp(prefix="sdc-hil-cmd-"))
     d.chmod(0o755)
     yield d
-    for p in d.iterdir():
-        p.unlink()
-    d.rmdir()
+    shutil.rmtree(d)
 
 
 CLIENT_AS_USER = """
@@ -613,13 +612,22 @@ except ClientError as exc:
 
 def as_nobody(path: Path, **ids: Any) -> str:
     # The venv's interpreter may live where nobody may not go (pyenv under /root): use the
-    # system's, which needs only the standard library for the client.
+    # system's, which needs only the standard library for the client. The package is copied
+    # beside the socket: the checkout may be where nobody may not go either (a mktemp dir).
     python = Path("/usr/bin/python3")
     if not os.access(python, os.X_OK):
         pytest.skip(f"needs {python} to run a client as nobody")
+    lib = path.parent / "lib"
+    if not lib.exists():
+        shutil.copytree(REPO / "sdc_hil", lib / "sdc_hil",
+                        ignore=shutil.ignore_patterns("__pycache__"))
+        for d in (lib, *(p for p in lib.rglob("*") if p.is_dir())):
+            d.chmod(0o755)
+        for f in (p for p in lib.rglob("*") if p.is_file()):
+            f.chmod(0o644)
     out = subprocess.run([str(python), "-c", CLIENT_AS_USER, str(path)], user=NOBODY,
                          capture_output=True, text=True, cwd="/", timeout=30,
-                         env={"PYTHONPATH": str(REPO)}, **ids)
+                         env={"PYTHONPATH": str(lib)}, **ids)
     assert out.returncode == 0, out.stderr
     return out.stdout.strip()
 

@@ -369,12 +369,12 @@ def test_realtime_knobs_applied_or_refused_with_a_warning(
     running = next(s for s in systemd.statuses() if s.startswith("running:"))
     rt = d.result()["realtime"]
     if privileged:
-        assert running.endswith("real time: SCHED_FIFO 10, CPU 0, mlockall, gc frozen")
-        assert rt == {"applied": ["SCHED_FIFO 10", "CPU 0", "mlockall", "gc frozen"],
+        assert running.endswith("real time: SCHED_FIFO 10, CPU 0, mlockall, gc off")
+        assert rt == {"applied": ["SCHED_FIFO 10", "CPU 0", "mlockall", "gc off"],
                       "refused": []}
         assert "not applied" not in d.stderr
     else:
-        assert rt["applied"] == ["CPU 0", "gc frozen"]
+        assert rt["applied"] == ["CPU 0", "gc off"]
         assert [r.split(":")[0] for r in rt["refused"]] == ["SCHED_FIFO 10", "mlockall"]
         assert "not applied: SCHED_FIFO 10: operation not permitted" in running
         warnings = [line for line in d.stderr.splitlines() if " WARNING " in line]
@@ -621,14 +621,14 @@ def test_each_refused_knob_is_one_warning_and_listed(
     caplog.set_level(logging.WARNING, "sdc_hil.realtime")
     report = realtime.apply(realtime.RealtimeSettings(fifo_priority=80, cpus=(7,),
                                                       mlockall=True, freeze_gc=True))
-    assert report.applied == ["gc frozen"]
+    assert report.applied == ["gc off"]
     assert report.refused[0] == ("SCHED_FIFO 80: operation not permitted (needs CAP_SYS_NICE "
                                  "or an RLIMIT_RTPRIO of 80: LimitRTPRIO=80 in the unit)")
     assert report.refused[1].startswith("CPU affinity 7: no such CPU among")
     assert report.refused[2].startswith("mlockall: cannot allocate memory (needs CAP_IPC_LOCK")
     assert [r.levelno for r in caplog.records] == [logging.WARNING] * 3
     assert all("\n" not in r.getMessage() for r in caplog.records)
-    assert report.summary().startswith("gc frozen; not applied: SCHED_FIFO 80: operation")
+    assert report.summary().startswith("gc off; not applied: SCHED_FIFO 80: operation")
 
 
 def test_applied_knobs_are_reported(monkeypatch: pytest.MonkeyPatch) -> None:

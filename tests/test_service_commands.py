@@ -184,7 +184,8 @@ def test_hostile_clients_leave_the_deadline_misses_unchanged(tmp_path: Path,
     for _ in range(5):  # interleaved: quiet, attacked, quiet, ... quiet
         attacked.append(window(HOSTILE))
         quiet.append(window(idle))
-    print("deadline misses in 2 s windows: quiet " + " ".join(f"{q:.2%}" for q in quiet)
+    print(f"real time: {request(sock, 'status')['realtime']}; deadline misses in 2 s windows: "
+          "quiet " + " ".join(f"{q:.2%}" for q in quiet)
           + ", under attack " + " ".join(f"{a:.2%}" for a in attacked))
     # Stated: the attacked windows' median at most one percentage point above the quiet ones'.
     # Medians because this VM's host takes bursts of 1-40 % of a window's 2 ms periods at random
