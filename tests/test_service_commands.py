@@ -134,10 +134,15 @@ def test_the_verbs_move_and_stop_the_emulated_joint(tmp_path: Path,
 
 HOSTILE = textwrap.dedent("""\
     import socket, sys, time
-    path, seconds = sys.argv[1], float(sys.argv[2])
+    path, seconds, decoy = sys.argv[1], float(sys.argv[2]), sys.argv[3] == "decoy"
+    peers = []
     def connect():
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        s.connect(path)
+        if decoy:  # the same work on this side, against socket pairs nobody serves or reads
+            s, peer = socket.socketpair()
+            peers.append(peer)
+        else:
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.connect(path)
         s.setblocking(False)
         return s
     half = connect(); half.send(b'{"cmd": "sta')               # never finished
@@ -171,27 +176,30 @@ def test_hostile_clients_leave_the_deadline_misses_unchanged(tmp_path: Path,
     wait_for(sock, lambda s: s["state"] == "enabled")
     seconds = 2.0
 
-    def window(code: str) -> float:
+    def window(code: str, target: str) -> float:
         m0, c0 = misses(sock)
-        run = subprocess.run([sys.executable, "-c", code, str(sock), str(seconds)],
+        run = subprocess.run([sys.executable, "-c", code, str(sock), str(seconds), target],
                              capture_output=True, text=True, timeout=60)
         assert run.returncode == 0, run.stderr
         m1, c1 = misses(sock)
         return (m1 - m0) / (c1 - c0)
 
-    idle = "import sys, time; time.sleep(float(sys.argv[2]))"
-    quiet, attacked = [window(idle)], []
-    for _ in range(5):  # interleaved: quiet, attacked, quiet, ... quiet
-        attacked.append(window(HOSTILE))
-        quiet.append(window(idle))
+    idle = window("import sys, time; time.sleep(float(sys.argv[2]))", "")
+    decoy, attacked = [window(HOSTILE, "decoy")], []
+    for _ in range(5):  # interleaved: decoy, attacked, decoy, ... decoy
+        attacked.append(window(HOSTILE, "daemon"))
+        decoy.append(window(HOSTILE, "decoy"))
     print(f"real time: {request(sock, 'status')['realtime']}; deadline misses in 2 s windows: "
-          "quiet " + " ".join(f"{q:.2%}" for q in quiet)
-          + ", under attack " + " ".join(f"{a:.2%}" for a in attacked))
-    # Stated: the attacked windows' median at most one percentage point above the quiet ones'.
-    # Medians because this VM's host takes bursts of 1-40 % of a window's 2 ms periods at random
-    # moments, quiet or not (measured); a client that stalled the loop would shift every attacked
-    # window, and so the median.
-    assert np.median(attacked) <= np.median(quiet) + 0.01
+          f"idle {idle:.2%}; the same clients against socket pairs "
+          + " ".join(f"{q:.2%}" for q in decoy)
+          + "; against the daemon " + " ".join(f"{a:.2%}" for a in attacked))
+    # Stated: the attacked windows' median at most one percentage point above the decoy ones'.
+    # The decoy runs the same client process against socket pairs of its own: on this 2-vCPU
+    # VM any CPU-bound process slows the loop's vCPU too (README "Benchmark"), so the control
+    # carries the clients' own load and the comparison isolates what serving them costs the
+    # loop. Medians because the host takes bursts of 1-40 % of a window's periods at random
+    # moments (measured); a client that stalled the loop would shift every attacked window.
+    assert np.median(attacked) <= np.median(decoy) + 0.01
     s = request(sock, "status")
     assert s["state"] == "enabled" and s["fault"] is None
     d.proc.send_signal(signal.SIGTERM)
