@@ -42,7 +42,7 @@ import piqp
 from .errors import ConfigError
 from .experiments.runner import controller_of, drive_plant, encoders_of, plant_of
 from .experiments.scenario import Scenario, load_scenario
-from .fileio import write_json_atomic
+from .fileio import finite_or_null, write_json_atomic
 from .mpc import MpcController, new_solver
 from .settings import ControllerSettings
 
@@ -472,19 +472,8 @@ def _pinned(pin: bool) -> Iterator[str]:
         setter(0, before)
 
 
-def _strict(value: Any) -> Any:
-    """NaN and infinities as null, so the file is strict JSON."""
-    if isinstance(value, float):
-        return value if np.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _strict(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_strict(v) for v in value]
-    return value
-
-
 def _write_json(path: str | Path, data: dict[str, Any]) -> None:
-    write_json_atomic(path, _strict(data))
+    write_json_atomic(path, finite_or_null(data))
 
 
 # -- the bench ---------------------------------------------------------------------------------

@@ -49,6 +49,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..errors import SdcError
+from ..fileio import finite_or_null
 
 MAX_LINE = 4096
 VERBS = ("status", "enable", "disable", "stop", "reset", "jog", "limits", "reference")
@@ -252,20 +253,8 @@ def request_from(obj: object) -> Request:
     return Request(verb, _PARSERS[verb](args), rid)
 
 
-def _finite_or_null(value: Any) -> Any:
-    if hasattr(value, "tolist"):  # numpy scalars and arrays, as the daemon's figures are
-        value = value.tolist()
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {k: _finite_or_null(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite_or_null(v) for v in value]
-    return value
-
-
 def _line(obj: Mapping[str, Any]) -> bytes:
-    return json.dumps(_finite_or_null(obj), separators=(",", ":"), allow_nan=False).encode() \
+    return json.dumps(finite_or_null(obj), separators=(",", ":"), allow_nan=False).encode() \
         + b"\n"
 
 
