@@ -244,7 +244,7 @@ async def start_command_server(cfg: ServiceConfig, p: Plan, control: ControlLoop
     operator = Operator(control, p.hard, soft_file, cfg.jog,
                         ServiceInfo(cfg.controller, f"{bus.interface}:{bus.channel}", realtime))
     server = CommandServer(cfg.socket.path, operator.handle, mode=cfg.socket.mode,
-                           owner=cfg.socket.owner, group=cfg.socket.group)
+                           owner=cfg.socket.owner, group=cfg.socket.group, loop_idle=control.idle)
     await server.start()
     log.info("commands on %s", cfg.socket.path)
     return server

@@ -36,6 +36,7 @@ from typing import Protocol
 import numpy as np
 
 from .controller import Controller
+from .idle import IdleTime
 from .jitter import JitterLog, format_summary
 from .link import ControllerLink, Feedback
 from .protocol import COUNTER_FIRST, ControlWord, StatusBits, next_counter
@@ -46,6 +47,10 @@ from .timer import PeriodicTimer
 
 log = logging.getLogger(__name__)
 RESET_GRACE_CYCLES = 10  # after FAULT_RESET, cycles the drive may still report the fault
+# The idle time (idle.py) ends this fraction of a period before the next wake: a margin for what
+# runs on the event loop unasked (asyncio's socket reads, the timer's wake) and for a command that
+# takes longer than the longest lately.
+IDLE_RESERVE = 0.25
 
 
 def predict(controller: Controller, x_last: np.ndarray | None, u_last: float) -> np.ndarray:
@@ -231,6 +236,8 @@ class ControlLoop:
                                                    Scripted(reference, "reference"))
         self.recorder = recorder
         self.zero = zero
+        # Where the daemon's commands wait so as not to delay a cycle.
+        self.idle = IdleTime(int(settings.period_s * 1e9 * IDLE_RESERVE))
         period_us = settings.period_s * 1e6
         kept = (None if settings.record_s is None and cycles is not None
                 else int(math.ceil((settings.record_s or 60.0) / settings.period_s)))
@@ -288,10 +295,11 @@ class ControlLoop:
                 self._pending = first
             else:
                 counter = next_counter(counter)
-                timer.start()
+                self.idle.open_until(timer.start())
             while answered and self._go_on(i):
                 if timer is not None:
                     n = await timer.wait()
+                    self.idle.close()
                     self.jitter.skipped_periods += n - 1
                     expirations += n
                     deadline = timer.deadline(expirations - 1)
@@ -304,6 +312,8 @@ class ControlLoop:
                 t = (expirations - 1) * s.period_s
                 await self._cycle(i, t, counter, deadline, wake, feedback_deadline)
                 self.events.cycle(time.monotonic_ns())
+                if timer is not None:
+                    self.idle.open_until(timer.deadline(expirations))
                 counter = next_counter(counter)
                 i += 1
                 self.cycle = i
@@ -311,6 +321,7 @@ class ControlLoop:
                     log.info("loop timing:\n%s", format_summary(self.jitter.summary()))
                     next_summary += s.summary_every_s
         finally:
+            self.idle.release()
             if timer is not None:
                 timer.close()
             self._disable(counter)

@@ -142,7 +142,8 @@ class Operator:
             "loop": {"cycles": loop.cycle, "deadline_misses": jitter.deadline_misses,
                      "deadline_miss_ratio": jitter.deadline_misses / max(
                          loop.cycle + jitter.skipped_periods, 1),
-                     "feedback_misses": jitter.feedback_misses},
+                     "feedback_misses": jitter.feedback_misses,
+                     "commands_without_idle": loop.idle.starved},
             "realtime": self.info.realtime,
         }
 

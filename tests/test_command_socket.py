@@ -720,6 +720,14 @@ def test_cli_status(server: CommandServer, capsys: pytest.CaptureFixture[str]) -
     assert reply["ok"] is True and reply["loop"]["deadline_misses"] == 12
 
 
+def test_cli_status_names_commands_that_ran_without_idle_time() -> None:
+    loop = {**STATUS["loop"], "commands_without_idle": 4}  # type: ignore[dict-item]
+    text = verbs.format_status({"ok": True, **STATUS, "loop": loop})
+    assert text.splitlines()[-1] == ("      Loop: 123456 cycles, deadline misses 12 (0.010 %), "
+                                     "feedback misses 3, 4 commands ran without idle time")
+    assert "idle" not in verbs.format_status({"ok": True, **STATUS})  # none: not shown
+
+
 def test_cli_status_with_unknowns() -> None:
     text = verbs.format_status({"ok": True, "service": "starting", "joint": {"link": None},
                                 "drive": {"state": "fault", "fault": "OVERCURRENT"}})

@@ -174,8 +174,12 @@ class Daemon:
 
 
 def start_daemon(tmp: Path, systemd: FakeSystemd | None, *args: str, emulate: bool = True,
-                 journal: bool = False, preexec_fn: Callable[[], None] | None = None) -> Daemon:
-    cmd = [sys.executable, "-m", "sdc_hil.cli", "run", "--scenario", "table2_group1",
+                 journal: bool = False, preexec_fn: Callable[[], None] | None = None,
+                 census: Path | None = None) -> Daemon:
+    """`census`: run it under tests/loop_census.py, which saves its event loop's record there."""
+    run = (["-m", "sdc_hil.cli"] if census is None
+           else [str(REPO / "tests" / "loop_census.py"), str(census)])
+    cmd = [sys.executable, *run, "run", "--scenario", "table2_group1",
            "--seconds", "60", "--period-ms", str(PERIOD_MS), "--watchdog-cycles", "250",
            "--json", str(tmp / "run.json")]
     if emulate:

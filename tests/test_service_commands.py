@@ -49,9 +49,10 @@ def write_config(tmp: Path, extra: str = "") -> Path:
     return cfg
 
 
-def start(tmp: Path, daemons: list[Daemon]) -> tuple[Daemon, Path]:
+def start(tmp: Path, daemons: list[Daemon], census: Path | None = None) -> tuple[Daemon, Path]:
     cfg = tmp / "daemon.yaml"
-    d = start_daemon(tmp, None, "--config", str(cfg if cfg.exists() else write_config(tmp)))
+    d = start_daemon(tmp, None, "--config", str(cfg if cfg.exists() else write_config(tmp)),
+                     census=census)
     daemons.append(d)
     sock = tmp / "sdc-hil.sock"
     deadline = time.monotonic() + 60
@@ -170,48 +171,73 @@ def misses(sock: Path) -> tuple[int, int]:
 
 def test_hostile_clients_leave_the_deadline_misses_unchanged(tmp_path: Path,
                                                              daemons: list[Daemon]) -> None:
+    """The hostile clients' requests are answered only in the loop's idle time: none starts
+    inside a control cycle or runs into the next cycle's deadline, so none can add a deadline
+    miss. Checked on the daemon's own record of its event loop (tests/loop_census.py): its miss
+    counts alone swing with this VM's host by more than the clients could change them (the
+    figures below are printed for that comparison, not asserted)."""
     write_config(tmp_path, "realtime: {fifo_priority: 80}\n")  # as deployed, where permitted
-    d, sock = start(tmp_path, daemons)
+    census = tmp_path / "census.npz"
+    d, sock = start(tmp_path, daemons, census)
     assert request(sock, "enable")["ok"]
     wait_for(sock, lambda s: s["state"] == "enabled")
     seconds = 2.0
 
-    def window(code: str, target: str) -> tuple[float, float]:
-        """(deadline-miss ratio, cycles run per period of wall time) over one client run."""
+    def window(code: str, target: str) -> tuple[float, float, int, int]:
+        """(deadline-miss ratio, cycles run per period of wall time, start, end) of one client
+        run; the times in time.monotonic_ns()."""
         m0, c0 = misses(sock)
-        t0 = time.monotonic()
+        t0 = time.monotonic_ns()
         run = subprocess.run([sys.executable, "-c", code, str(sock), str(seconds), target],
                              capture_output=True, text=True, timeout=60)
+        t1 = time.monotonic_ns()
         assert run.returncode == 0, run.stderr
         m1, c1 = misses(sock)
-        periods = (time.monotonic() - t0) / (PERIOD_MS / 1e3)
-        return (m1 - m0) / (c1 - c0), (c1 - c0) / periods
+        periods = (t1 - t0) / 1e6 / PERIOD_MS
+        return (m1 - m0) / (c1 - c0), (c1 - c0) / periods, t0, t1
 
-    idle, _ = window("import sys, time; time.sleep(float(sys.argv[2]))", "")
+    idle = window("import sys, time; time.sleep(float(sys.argv[2]))", "")
     decoy, attacked = [window(HOSTILE, "decoy")], []
-    for _ in range(9):  # interleaved: decoy, attacked, decoy, ... decoy
+    for _ in range(5):  # interleaved: decoy, attacked, decoy, ... decoy
         attacked.append(window(HOSTILE, "daemon"))
         decoy.append(window(HOSTILE, "decoy"))
-    text = (f"real time: {request(sock, 'status')['realtime']}; deadline misses in 2 s windows: "
-            f"idle {idle:.2%}; the same clients against socket pairs "
-            + " ".join(f"{q:.2%}" for q, _ in decoy)
-            + "; against the daemon " + " ".join(f"{a:.2%}" for a, _ in attacked))
-    print(text)
-    # The loop is not stalled: it ran its cycles through every attack (a client holding it for
-    # 0.4 s of a window would fail this), and it is still enabled without a fault.
-    assert min(ran for _, ran in attacked) >= 0.8, text
     s = request(sock, "status")
     assert s["state"] == "enabled" and s["fault"] is None
+    # The loop is not stalled: it ran its cycles through every attack (a client holding it
+    # for 0.4 s of a window would fail this).
+    assert min(w[1] for w in attacked) >= 0.8, attacked
     d.proc.send_signal(signal.SIGTERM)
     assert d.wait() == 0, d.stderr
-    # Stated: the attacked windows' median at most one percentage point above the decoy ones'.
-    # The decoy runs the same client process against socket pairs of its own: on this 2-vCPU
-    # VM any CPU-bound process slows the loop's vCPU too (README "Benchmark"), so the control
-    # carries the clients' own load. Not asserted: on this VM's host a window's miss rate
-    # swings from 0.2 to 48 % at random moments (measured), and medians of nine windows still
-    # moved by more than a point between runs of unchanged code, both ways. Reported instead.
-    if np.median([a for a, _ in attacked]) > np.median([q for q, _ in decoy]) + 0.01:
-        pytest.xfail(f"attacked median more than 1 point above the decoys': {text}")
+
+    with np.load(census) as record:
+        cycles, requests = record["cycles"], record["requests"]
+    during = np.zeros(len(requests), bool)
+    for _, _, t0, t1 in attacked:
+        during |= (requests[:, 0] >= t0) & (requests[:, 0] < t1)
+    cpu_us = requests[during, 1] / 1e3
+    late = late_requests(cycles, requests[during])
+    starved = s["loop"]["commands_without_idle"]
+    text = (f"real time: {s['realtime']}; {during.sum()} requests in the attacks, CPU p50 "
+            f"{np.median(cpu_us):.0f} us, max {cpu_us.max():.0f} us; {late} not done by the "
+            f"next cycle's deadline; {starved} found no idle time. Deadline misses in 2 s "
+            f"windows: idle {idle[0]:.2%}; the same clients against socket pairs "
+            + " ".join(f"{w[0]:.2%}" for w in decoy)
+            + "; against the daemon " + " ".join(f"{w[0]:.2%}" for w in attacked))
+    print(text)
+    assert during.sum() >= 20 * len(attacked), text  # served: at least 10 bad ones each
+    # Only a request that waited in vain for idle time (max_wait_s) may run into a cycle.
+    assert late <= starved, text
+
+
+def late_requests(cycles: np.ndarray, requests: np.ndarray) -> int:
+    """How many requests ran into a control cycle: their work (start + CPU time) not done by
+    the deadline of the cycle after the last one that had ended when they began. A request
+    begun inside a cycle is late by this rule too; one after the last cycle meets none."""
+    deadline, end = cycles[:, 0], cycles[:, 1]
+    start, cpu = requests[:, 0], requests[:, 1]
+    following = np.searchsorted(end, start, side="right")  # index of the next cycle
+    due = np.append(deadline, np.iinfo(np.int64).max)[following]
+    return int(np.sum(start + cpu > due))
 
 
 def test_a_second_daemon_on_the_same_socket_is_refused(tmp_path: Path,

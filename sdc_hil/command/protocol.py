@@ -37,7 +37,9 @@ not known, e.g. before the first feedback):
     torque      N m    the last commanded motor torque
     disturbance {"motor": rad/s^2, "link": rad/s^2}   the DOB's estimate d_hat = [d1, d2]
     loop        {"cycles": int, "deadline_misses": int, "deadline_miss_ratio": float,
-                 "feedback_misses": int}            as in jitter.JitterLog.summary()
+                 "feedback_misses": int,            as in jitter.JitterLog.summary()
+                 "commands_without_idle": int}      pieces of command work that found no idle
+                                                    time in the loop (idle.py) and ran anyway
 """
 
 from __future__ import annotations

@@ -1,10 +1,13 @@
 """The daemon's command socket: JSON lines over a Unix socket, on the control loop's event loop.
 
-The 1 kHz loop shares this event loop, so no client may hold it: requests are read in chunks
-into a buffer bounded by max_line, one request is answered per event-loop iteration and at
-most rate_per_s a second per client, a connection is closed after max_bad malformed ones, replies
-are written without awaiting drain, and a client whose unread replies pass
-write_buffer_limit is dropped rather than waited for. A line without its newline for
+The 1 kHz loop shares this event loop, so no client may hold it: every piece of a client's
+work (a request answered, a hang-up) waits for the loop's idle time (idle.py), between a
+cycle's torque write and shortly before the next wake, and for enough of it to fit the longest
+piece lately, so it delays no cycle. Requests are read in chunks into a buffer bounded by
+max_line, one request is answered per event-loop iteration and at most rate_per_s a second per
+client, a connection is closed after max_bad malformed ones, replies are written without
+awaiting drain, and a client whose unread replies pass write_buffer_limit is dropped rather
+than waited for. A line without its newline for
 idle_timeout_s is taken as abandoned. The socket file is chmod/chowned between bind() and
 listen(): until listen() every connect() is refused, so nobody connects while the file still
 has the umask's mode and our group (os.umask would do it too, but it is process-wide and
@@ -34,6 +37,7 @@ from types import TracebackType
 from typing import Any
 
 from ..errors import SdcError
+from ..idle import IdleTime
 from .protocol import (
     MAX_LINE,
     Peer,
@@ -132,8 +136,11 @@ class CommandServer:
                  owner: str | int | None = None, group: str | int | None = None,
                  max_line: int = MAX_LINE, idle_timeout_s: float = 2.0, max_clients: int = 8,
                  write_buffer_limit: int = 64 * 1024, rate_per_s: float = 100.0,
-                 burst: int = 20, max_bad: int = 10) -> None:
+                 burst: int = 20, max_bad: int = 10,
+                 loop_idle: IdleTime | None = None) -> None:
         self.path = Path(path)
+        self.loop_idle = loop_idle or IdleTime()  # the default: no loop to wait for
+        self._cost_ns = 0  # the most thread CPU time a piece of work took lately
         self.handler = handler
         self.mode, self.owner, self.group = mode, owner, group
         self.max_line = max_line
@@ -205,9 +212,8 @@ class CommandServer:
         client = _Client(_peer(writer.get_extra_info("socket")), tokens=self.burst,
                          stamp=time.monotonic())
         if len(self._clients) >= self.max_clients:
-            log.warning("refused %s: already %d clients", client.who, self.max_clients)
-            self._hang_up(writer, error_reply(
-                None, f"too many clients ({self.max_clients}): try again later"))
+            await self._refuse(writer, client, f"is one too many ({self.max_clients} clients)",
+                               f"too many clients ({self.max_clients}): try again later")
             return
         task = asyncio.current_task()
         assert task is not None  # start_unix_server runs us as a task
@@ -240,32 +246,55 @@ class CommandServer:
                     async with asyncio.timeout(self.idle_timeout_s if buf else None):
                         chunk = await reader.read(self.max_line)
                 except TimeoutError:
-                    log.warning("%s left a request unfinished for %g s: closing", client.who,
-                                self.idle_timeout_s)
-                    self._hang_up(writer, error_reply(
-                        None, f"request not finished by a newline within "
-                        f"{self.idle_timeout_s:g} s"))
+                    await self._refuse(
+                        writer, client, f"left a request unfinished for {self.idle_timeout_s:g} "
+                        "s", f"request not finished by a newline within "
+                        f"{self.idle_timeout_s:g} s")
                     return
                 if not chunk:
                     return
                 buf += chunk
                 continue
             if end < 0 or end + 1 > self.max_line:
-                log.warning("%s sent a request larger than %d bytes: closing", client.who,
-                            self.max_line)
-                self._hang_up(writer, error_reply(
-                    None, f"request larger than {self.max_line} bytes"))
+                await self._refuse(writer, client,
+                                   f"sent a request larger than {self.max_line} bytes",
+                                   f"request larger than {self.max_line} bytes")
                 return
             line = bytes(buf[:end + 1])
             del buf[:end + 1]
             await self._pace(client)
-            if not self._send(writer, await self._answer(line, client), client):
+            began = await self._turn()
+            sent = self._send(writer, await self._answer(line, client), client)
+            self._took(began)
+            if not sent:
                 return
             if client.bad >= self.max_bad:
-                log.warning("%s sent %d bad requests: closing", client.who, client.bad)
-                self._hang_up(writer, error_reply(None, f"{client.bad} bad requests: closing"))
+                await self._refuse(writer, client, f"sent {client.bad} bad requests",
+                                   f"{client.bad} bad requests: closing")
                 return
             await asyncio.sleep(0)  # one request per iteration: a flood cannot hold the loop
+
+    async def _turn(self) -> tuple[int, int]:
+        """Wait for idle time in the control loop that fits a piece of work like the last ones
+        (idle.py); the start of the piece, for _took()."""
+        await self.loop_idle.wait(self._cost_ns)
+        return self.loop_idle.opened, time.thread_time_ns()
+
+    def _took(self, began: tuple[int, int]) -> None:
+        """Learn a piece's cost: a new longest at once, an old one forgotten over ~100 pieces.
+        Not from a piece that spanned a cycle (its handler waited for the loop): that thread
+        time was the loop's."""
+        opened, cpu = began
+        if opened == self.loop_idle.opened:
+            self._cost_ns = max(time.thread_time_ns() - cpu, self._cost_ns * 99 // 100)
+
+    async def _refuse(self, writer: asyncio.StreamWriter, client: _Client, what: str,
+                      reason: str) -> None:
+        """Hang up on a client that did `what`, telling it `reason`."""
+        began = await self._turn()
+        log.warning("%s %s: closing", client.who, what)
+        self._hang_up(writer, error_reply(None, reason))
+        self._took(began)
 
     async def _pace(self, client: _Client) -> None:
         """At most rate_per_s requests a second per client (bursts of `burst`): a flood waits

@@ -1,0 +1,150 @@
+"""The control loop's idle time (sdc_hil/idle.py) and the work that waits for it."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from sdc_hil.command.client import request
+from sdc_hil.command.server import CommandServer
+from sdc_hil.idle import IdleTime
+from sdc_hil.link import ControllerLink
+from sdc_hil.loop import ControlLoop, LoopSettings
+from tests.test_command_socket import FakeHandler
+from tests.test_loop_link import IDS, Constant, Responder, bus_pair
+
+pytestmark = pytest.mark.timeout(60)
+MS = 1_000_000
+
+
+def test_without_a_loop_work_goes_at_once() -> None:
+    idle = IdleTime(reserve_ns=MS)
+    asyncio.run(asyncio.wait_for(idle.wait(need_ns=10 * MS), 0.01))
+    assert idle.is_open() and idle.starved == 0
+
+
+def test_work_waits_for_the_end_of_a_cycle_and_for_enough_time_left() -> None:
+    async def main() -> tuple[float, bool, bool]:
+        idle = IdleTime(reserve_ns=MS)
+        idle.close()  # a cycle running
+        waiter = asyncio.create_task(idle.wait(need_ns=2 * MS))
+        await asyncio.sleep(0.01)
+        assert not waiter.done()
+        idle.open_until(time.monotonic_ns() + 2 * MS)  # 1 ms left after the reserve: too little
+        await asyncio.sleep(0.01)
+        assert not waiter.done()
+        opened = time.monotonic()
+        idle.open_until(time.monotonic_ns() + 50 * MS)
+        await waiter
+        after = time.monotonic() - opened
+        return after, idle.is_open(need_ns=2 * MS), idle.is_open(need_ns=60 * MS)
+
+    after, fits, too_long = asyncio.run(main())
+    assert after < 0.005 and fits and not too_long
+
+
+def test_work_that_finds_no_idle_time_runs_after_max_wait_and_is_counted() -> None:
+    async def main() -> tuple[float, int]:
+        idle = IdleTime(reserve_ns=MS, max_wait_s=0.05)
+        idle.close()
+        t0 = time.monotonic()
+        for _ in range(20):  # every cycle overruns: each ends past the next wake's reserve
+            idle.open_until(time.monotonic_ns())
+            idle.close()
+            await asyncio.sleep(0)
+        await idle.wait()
+        return time.monotonic() - t0, idle.starved
+
+    waited, starved = asyncio.run(main())
+    assert 0.05 <= waited < 0.5 and starved == 1
+
+
+def test_a_request_is_answered_only_in_idle_time(tmp_path: Path) -> None:
+    async def main() -> tuple[float, int]:
+        idle = IdleTime()
+        idle.close()
+        async with CommandServer(tmp_path / "s.sock", FakeHandler(), loop_idle=idle) as server:
+            asked = asyncio.create_task(asyncio.to_thread(request, server.path, "status"))
+            await asyncio.sleep(0.02)  # still closed: not answered
+            assert not asked.done()
+            opened = time.monotonic()
+            idle.open_until(time.monotonic_ns() + 1_000 * MS)
+            assert (await asked)["ok"]
+            return time.monotonic() - opened, server._cost_ns
+
+    after, cost_ns = asyncio.run(main())
+    assert after < 1.0 and cost_ns > 0  # its cost learnt from the request's thread time
+
+
+class _Watched(ControllerLink):
+    """Says whether a cycle is under way: from its SYNC to its torque write."""
+
+    busy = False
+
+    def send_sync(self, counter: int) -> None:
+        self.busy = True
+        super().send_sync(counter)
+
+    def send_torque(self, torque: float, word: object, counter: int) -> None:
+        super().send_torque(torque, word, counter)  # type: ignore[arg-type]
+        self.busy = False
+
+
+class _Probe(Constant):
+    """Records whether the loop's idle time is open while its controller steps."""
+
+    def __init__(self) -> None:
+        super().__init__(0.1)
+        self.loop: ControlLoop | None = None
+        self.open_in_step: list[bool] = []
+
+    def _compute(self, x: np.ndarray, reference: float, info: object) -> float:
+        assert self.loop is not None
+        self.open_in_step.append(self.loop.idle.is_open())
+        return super()._compute(x, reference, info)  # type: ignore[arg-type]
+
+
+def test_the_paced_loop_opens_its_idle_time_between_cycles_only() -> None:
+    async def main() -> tuple[list[bool], list[bool], int, bool]:
+        ctrl_bus, drive_bus = bus_pair()
+        loop = asyncio.get_running_loop()
+        responder = Responder(drive_bus)
+        notifier = can.Notifier(drive_bus, [responder.on_message], loop=loop)
+        link = _Watched(ctrl_bus, IDS, loop)
+        probe = _Probe()
+        control = ControlLoop(link, probe, lambda t: 0.0, LoopSettings(period_s=0.002), 300)
+        probe.loop = control
+        turns: list[bool] = []  # per turn of the worker: was a cycle under way?
+        done = asyncio.Event()
+
+        async def worker() -> None:
+            while control.cycle < 1:  # the startup probe's SYNCs are not cycles
+                await asyncio.sleep(0.001)
+            while not done.is_set():
+                await control.idle.wait()
+                turns.append(link.busy)
+                await asyncio.sleep(0)
+
+        work = asyncio.create_task(worker())
+        try:
+            await control.run()
+        finally:
+            done.set()
+            await work
+            link.close()
+            notifier.stop()
+            ctrl_bus.shutdown()
+            drive_bus.shutdown()
+        return probe.open_in_step, turns, control.idle.starved, control.idle.is_open()
+
+    open_in_step, turns, starved, open_after = asyncio.run(main())
+    assert len(open_in_step) >= 250 and not any(open_in_step)
+    # The worker had its turns, and none of them while a cycle was under way (the starved
+    # ones excepted: none on an idle machine, but this VM's host takes whole milliseconds).
+    assert len(turns) > 100 and sum(turns) <= starved, (sum(turns), starved)
+    assert open_after  # released at the end
