@@ -8,14 +8,16 @@ its idle time at the end of every cycle, until `reserve_ns` before its next wake
 waits for it one piece at a time (`await idle.wait(need_ns)`), starting only if its expected
 cost fits in what is left.
 
-A piece that finds no idle time for `max_wait_s` runs anyway, and is counted: with every cycle
-overrunning, the loop misses its deadlines already, and an operator's stop must still get
-through. Before a paced loop starts and after it ends, the event loop is free.
+A piece that finds no idle time for `max_wait_s` is counted and runs at the next end of a cycle
+anyway: with every cycle overrunning, the loop misses its deadlines already, and an operator's
+stop must still get through. Before a paced loop starts and after it ends (and in lockstep,
+where no cycle has a deadline), the event loop is free.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 
 
@@ -26,7 +28,7 @@ class IdleTime:
                              f"and {max_wait_s}")
         self.reserve_ns = reserve_ns
         self.max_wait_s = max_wait_s
-        self.starved = 0  # pieces of work that ran without idle time, after max_wait_s
+        self.starved = 0  # pieces of work that found no idle time in max_wait_s
         self.opened = 0  # idle times opened: work that saw it change spanned a cycle
         self._until: int | None = None  # None: no paced loop running, always free
         self._opened = asyncio.Event()
@@ -50,18 +52,25 @@ class IdleTime:
         """Is there idle time, need_ns of it at least?"""
         return self._until is None or time.monotonic_ns() + need_ns < self._until
 
-    async def wait(self, need_ns: int = 0) -> None:
-        """Return when work that takes need_ns may start without delaying a cycle (or after
-        max_wait_s without)."""
+    async def wait(self, need_ns: int = 0) -> bool:
+        """Return when work that takes need_ns may start without delaying a cycle: True.
+
+        After max_wait_s without, the work is counted as starved and takes the next idle time
+        that opens, however short: right after a cycle, where it delays the next one least (or,
+        with no cycle in another max_wait_s either, it goes then): False."""
         if self.is_open(need_ns):
-            return
-        loop = asyncio.get_running_loop()
-        give_up = loop.time() + self.max_wait_s
-        while not self.is_open(need_ns):
-            self._opened.clear()
-            try:
-                async with asyncio.timeout_at(give_up):
+            return True
+        try:
+            async with asyncio.timeout(self.max_wait_s):
+                while not self.is_open(need_ns):
+                    self._opened.clear()
                     await self._opened.wait()
-            except TimeoutError:
-                self.starved += 1
-                return
+            return True
+        except TimeoutError:
+            self.starved += 1
+        if not self.is_open():
+            self._opened.clear()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(self.max_wait_s):
+                    await self._opened.wait()
+        return False

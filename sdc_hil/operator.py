@@ -16,11 +16,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
 from .command import protocol as proto
-from .command.trajectory import load_trajectory
+from .command.trajectory import load_elsewhere
 from .config import build, load_yaml
 from .errors import ConfigError, SdcError
 from .fileio import write_text_atomic
@@ -92,6 +91,7 @@ class Operator:
         self.info = info
         self._limits_lock = asyncio.Lock()  # one persist-then-apply at a time
         self._limits_pending = False
+        self._loading: str | None = None  # the trajectory file being loaded
 
     # -- state ------------------------------------------------------------------------------
     @property
@@ -268,12 +268,17 @@ class Operator:
             ref = Sine(args.amplitude, args.frequency, args.offset, t0)
         else:
             self._require_enabled("a new reference")  # before reading a file for nothing
-            try:  # off the loop's thread: a large file takes a while to parse
-                traj = await asyncio.to_thread(load_trajectory, args.path)
+            if self._loading:
+                raise CommandRefused(f"still loading {self._loading}: try again")
+            self._loading = args.path
+            try:  # in a process of its own: a large file takes a while to parse
+                traj, fastest = await load_elsewhere(args.path)
             except ConfigError as exc:
                 raise CommandRefused(str(exc)) from None
-            slopes = np.abs(np.diff(traj.angle)) / np.diff(traj.t) if len(traj.t) > 1 else [0.0]
-            self._check_rate("the trajectory", float(np.max(slopes)))
+            finally:
+                self._loading = None
+            self._require_enabled("a new reference")  # still, after the load
+            self._check_rate("the trajectory", fastest)
             self._check_start("the trajectory", float(traj.angle[0]))
             ref = replace(traj, t0=self._now(), source=f"file {args.path}")
         return self.set_reference(ref)

@@ -6,10 +6,12 @@ inside the daemon's event loop (test_service_commands.py).
 Saved in OUT.npz at exit:
 - cycles:   (deadline, end) of every control cycle in time.monotonic_ns(): its timer's
             expiration, and the cycle's end (after its torque write);
-- requests: (start, cpu) of every command-server request, from its parsing to its reply
-            queued, and of every hang-up on a client: the start in time.monotonic_ns(), and
-            the thread CPU time it took (not wall time: a preemption by this VM's host is not
-            work the daemon did).
+- pieces:   (start, cpu, starved) of every piece of the command server's work that waits
+            for idle time (a request answered, a client hung up on): its start once the wait
+            is over, in time.monotonic_ns(); the thread CPU time it took (not wall time: a
+            preemption by this VM's host is not work the daemon did); 1 if it had found no
+            idle time in max_wait_s;
+- full:     True if a table filled up (rows past it were not kept).
 
 Rows go into arrays allocated up front: a growing list of tuples would itself make the
 collector pause the loop.
@@ -17,6 +19,7 @@ collector pause the loop.
 
 from __future__ import annotations
 
+import asyncio
 import atexit
 import runpy
 import sys
@@ -28,6 +31,7 @@ sys.path[0] = str(Path(__file__).resolve().parents[1])  # this checkout's sdc_hi
 import numpy as np  # noqa: E402
 
 from sdc_hil.command.server import CommandServer  # noqa: E402
+from sdc_hil.idle import IdleTime  # noqa: E402
 from sdc_hil.loop import ControlLoop  # noqa: E402
 
 OUT = sys.argv.pop(1)
@@ -47,35 +51,37 @@ class _Rows:
         return self.a[:self.n]
 
 
-cycles, requests = _Rows(2), _Rows(2)
+cycles, pieces = _Rows(2), _Rows(3)
 
 
-_answer, _send, _hang_up = CommandServer._answer, CommandServer._send, CommandServer._hang_up
-_begun: dict[int, tuple[int, int]] = {}  # id(client) -> when its request's answer began
+_wait, _turn, _took = IdleTime.wait, CommandServer._turn, CommandServer._took
+_found: dict[int, bool] = {}  # id(task) -> did its last wait find idle time?
+_begun: dict[int, tuple[int, int, int]] = {}  # id(task) -> (start, CPU, starved) of its piece
 
 
-async def _answered(self, line, client):  # noqa: ANN001, ANN202
-    _begun[id(client)] = time.monotonic_ns(), time.thread_time_ns()
-    return await _answer(self, line, client)
+async def _waited(self, need_ns=0):  # noqa: ANN001, ANN202
+    found = await _wait(self, need_ns)
+    _found[id(asyncio.current_task())] = found
+    return found
 
 
-def _sent(self, writer, data, client):  # noqa: ANN001, ANN202
-    """The end of a request: its reply queued (or its client dropped)."""
-    queued = _send(self, writer, data, client)
-    w0, c0 = _begun.pop(id(client))
-    requests.add(w0, time.thread_time_ns() - c0)
-    return queued
+async def _turned(self):  # noqa: ANN001, ANN202
+    began = await _turn(self)
+    task = id(asyncio.current_task())
+    _begun[task] = time.monotonic_ns(), time.thread_time_ns(), int(not _found.pop(task, True))
+    return began
 
 
-def _hung_up(self, writer, reason):  # noqa: ANN001, ANN202
-    w0, c0 = time.monotonic_ns(), time.thread_time_ns()
-    _hang_up(self, writer, reason)
-    requests.add(w0, time.thread_time_ns() - c0)
+def _counted(self, began):  # noqa: ANN001, ANN202
+    """The end of a piece of work (a request answered, a client hung up on)."""
+    _took(self, began)
+    w0, c0, starved = _begun.pop(id(asyncio.current_task()))
+    pieces.add(w0, time.thread_time_ns() - c0, starved)
 
 
-CommandServer._answer = _answered  # type: ignore[method-assign]
-CommandServer._send = _sent  # type: ignore[method-assign]
-CommandServer._hang_up = _hung_up  # type: ignore[method-assign]
+IdleTime.wait = _waited  # type: ignore[method-assign]
+CommandServer._turn = _turned  # type: ignore[method-assign]
+CommandServer._took = _counted  # type: ignore[method-assign]
 _cycle = ControlLoop._cycle
 
 
@@ -89,7 +95,8 @@ ControlLoop._cycle = _counted_cycle  # type: ignore[method-assign]
 
 @atexit.register
 def _save() -> None:
-    np.savez(OUT, cycles=cycles.rows(), requests=requests.rows())
+    full = cycles.n == len(cycles.a) or pieces.n == len(pieces.a)
+    np.savez(OUT, cycles=cycles.rows(), pieces=pieces.rows(), full=full)
 
 
 sys.argv[0] = "sdc-hil"

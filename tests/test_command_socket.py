@@ -52,9 +52,10 @@ from sdc_hil.command.protocol import (
     parse_reply,
     parse_request,
 )
-from sdc_hil.command.server import CommandServer, CommandSocketError
+from sdc_hil.command.server import COST_HALF_LIFE_S, CommandServer, CommandSocketError
 from sdc_hil.command.trajectory import load_trajectory, parse_trajectory
 from sdc_hil.errors import ConfigError, SdcError
+from sdc_hil.idle import IdleTime
 
 pytestmark = pytest.mark.timeout(60)
 REPO = Path(__file__).resolve().parents[1]
@@ -377,11 +378,82 @@ def test_half_written_request_times_out(server: CommandServer, handler: FakeHand
     assert handler.calls == []
 
 
+def test_a_trickled_request_has_one_deadline_from_its_first_byte(sock_path: Path) -> None:
+    """A byte now and then does not keep a line open: the deadline runs from its start."""
+    with serving(sock_path, idle_timeout_s=0.3) as server, connect(server.path) as s:
+        t0 = time.monotonic()
+        with contextlib.suppress(OSError):
+            for byte in b'{"cmd": "status"':
+                s.sendall(bytes([byte]))
+                time.sleep(0.05)
+                if time.monotonic() - t0 > 3:
+                    break
+        waited = time.monotonic() - t0
+        assert read_lines(s, 1) == [{"id": None, "ok": False,
+                                     "error": "request not finished by a newline within 0.3 s"}]
+    assert waited < 2.0  # 16 bytes 50 ms apart would have taken 0.8 s; the cut came at 0.3
+
+
 def test_idle_connection_without_a_started_line_stays_open(server: CommandServer) -> None:
     with connect(server.path) as s:
         time.sleep(0.4)  # twice the idle timeout
         s.sendall(b'{"cmd": "status"}\n')
         assert read_lines(s, 1)[0]["ok"] is True
+
+
+def test_when_full_the_client_idle_longest_makes_room(sock_path: Path) -> None:
+    with serving(sock_path, max_clients=2, evict_after_s=0.3) as server:
+        old, recent = connect(server.path), connect(server.path)
+        try:
+            time.sleep(0.5)
+            recent.sendall(b'{"cmd": "status"}\n')
+            assert read_lines(recent, 1)[0]["ok"] is True
+            assert request(server.path, "status")["ok"]  # a third: room made
+            assert read_lines(old, 1) == [{"id": None, "ok": False, "error":
+                                           "closed after 0.3 s idle to make room (2 clients "
+                                           "at most)"}]
+            assert closed_by_server(old)
+            recent.sendall(b'{"cmd": "status"}\n')  # the active one was kept
+            assert read_lines(recent, 1)[0]["ok"] is True
+        finally:
+            old.close()
+            recent.close()
+
+
+def test_a_flood_of_refused_connections_logs_one_warning_a_second(
+        server: CommandServer, caplog: pytest.LogCaptureFixture) -> None:
+    held = [connect(server.path) for _ in range(3)]
+    try:
+        for s in held:
+            s.sendall(b'{"cmd": "status"}\n')
+            assert read_lines(s, 1)[0]["ok"] is True
+        with caplog.at_level(logging.WARNING, logger="sdc_hil.command.server"):
+            for _ in range(20):
+                with connect(server.path) as extra:
+                    assert "too many clients" in read_lines(extra, 1)[0]["error"]
+        refusals = [r for r in caplog.records if "refused" in r.getMessage()]
+        assert 1 <= len(refusals) <= 3, [r.getMessage() for r in refusals]
+    finally:
+        for s in held:
+            s.close()
+
+
+def test_a_request_still_waiting_for_idle_time_at_close_is_not_executed(
+        sock_path: Path, handler: FakeHandler) -> None:
+    idle = IdleTime(max_wait_s=0.05)  # its waits all end within close()'s second
+    idle.close()  # a loop whose cycles never end in time
+    with serving(sock_path, handler, loop_idle=idle) as server:
+        s = connect(server.path)
+        s.sendall(b'{"cmd": "enable"}\n')
+        time.sleep(0.05)
+    s.close()
+    assert handler.calls == []
+
+
+def test_the_learnt_cost_of_a_piece_of_work_halves_every_half_life() -> None:
+    server = CommandServer("/nonexistent/s.sock", FakeHandler())
+    server._cost_ns, server._cost_at = 1_000_000, time.monotonic() - COST_HALF_LIFE_S
+    assert server._need() == pytest.approx(500_000, rel=0.05)
 
 
 def test_too_many_clients_are_refused_politely(server: CommandServer) -> None:

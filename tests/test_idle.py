@@ -30,7 +30,7 @@ def test_without_a_loop_work_goes_at_once() -> None:
 
 def test_work_waits_for_the_end_of_a_cycle_and_for_enough_time_left() -> None:
     async def main() -> tuple[float, bool, bool]:
-        idle = IdleTime(reserve_ns=MS)
+        idle = IdleTime(reserve_ns=MS, max_wait_s=30.0)  # no give-up in this test
         idle.close()  # a cycle running
         waiter = asyncio.create_task(idle.wait(need_ns=2 * MS))
         await asyncio.sleep(0.01)
@@ -40,7 +40,7 @@ def test_work_waits_for_the_end_of_a_cycle_and_for_enough_time_left() -> None:
         assert not waiter.done()
         opened = time.monotonic()
         idle.open_until(time.monotonic_ns() + 50 * MS)
-        await waiter
+        assert await waiter is True  # found, not given up on
         after = time.monotonic() - opened
         return after, idle.is_open(need_ns=2 * MS), idle.is_open(need_ns=60 * MS)
 
@@ -48,25 +48,49 @@ def test_work_waits_for_the_end_of_a_cycle_and_for_enough_time_left() -> None:
     assert after < 0.005 and fits and not too_long
 
 
-def test_work_that_finds_no_idle_time_runs_after_max_wait_and_is_counted() -> None:
-    async def main() -> tuple[float, int]:
+def test_work_that_finds_no_idle_time_is_counted_and_goes_right_after_a_cycle() -> None:
+    async def main() -> tuple[bool, str, float, int]:
         idle = IdleTime(reserve_ns=MS, max_wait_s=0.05)
         idle.close()
-        t0 = time.monotonic()
-        for _ in range(20):  # every cycle overruns: each ends past the next wake's reserve
-            idle.open_until(time.monotonic_ns())
-            idle.close()
-            await asyncio.sleep(0)
-        await idle.wait()
-        return time.monotonic() - t0, idle.starved
+        phase = ["cycle"]
 
-    waited, starved = asyncio.run(main())
-    assert 0.05 <= waited < 0.5 and starved == 1
+        async def work() -> tuple[bool, str]:
+            found = await idle.wait(need_ns=10 * MS)  # more than any cycle leaves
+            return found, phase[0]
+
+        t0 = time.monotonic()
+        waiter = asyncio.create_task(work())
+        while not waiter.done():  # cycles that end with 0.5 ms to go, less than 10 ms needed
+            idle.close()
+            phase[0] = "cycle"
+            await asyncio.sleep(0.002)
+            idle.open_until(time.monotonic_ns() + MS // 2 + MS)
+            phase[0] = "idle"
+            await asyncio.sleep(0)  # the waiter's turn comes first
+        found, seen = await waiter
+        return found, seen, time.monotonic() - t0, idle.starved
+
+    found, seen, waited, starved = asyncio.run(main())
+    assert not found and starved == 1
+    assert seen == "idle"  # it went right after a cycle, not at its give-up time
+    assert 0.05 <= waited < 0.5
+
+
+def test_with_no_cycle_at_all_starved_work_goes_after_twice_max_wait() -> None:
+    async def main() -> tuple[bool, float]:
+        idle = IdleTime(max_wait_s=0.05)
+        idle.close()  # a cycle that never ends
+        t0 = time.monotonic()
+        found = await idle.wait()
+        return found, time.monotonic() - t0
+
+    found, waited = asyncio.run(main())
+    assert not found and 0.1 <= waited < 0.5
 
 
 def test_a_request_is_answered_only_in_idle_time(tmp_path: Path) -> None:
     async def main() -> tuple[float, int]:
-        idle = IdleTime()
+        idle = IdleTime(max_wait_s=30.0)  # it waits for the idle time, not the give-up
         idle.close()
         async with CommandServer(tmp_path / "s.sock", FakeHandler(), loop_idle=idle) as server:
             asked = asyncio.create_task(asyncio.to_thread(request, server.path, "status"))

@@ -50,13 +50,17 @@ HARD = JointLimits(-0.6, 0.6)
 class Script(LoopEvents):
     """Calls `actions[i](operator)` after cycle i; keeps what each returned or raised."""
 
-    def __init__(self, actions: dict[int, Callable[[Operator], object]]) -> None:
+    def __init__(self, actions: dict[int, Callable[[Operator], object]],
+                 until: Callable[[], bool] | None = None) -> None:
         self.actions = actions
         self.results: dict[int, object] = {}
         self.operator: Operator | None = None
         self.cycle_no = 0
+        self.until, self.stop = until, asyncio.Event()  # the daemon's SIGTERM once until()
 
     def cycle(self, now_ns: int) -> None:
+        if self.until is not None and self.until():
+            self.stop.set()
         action = self.actions.get(self.cycle_no)
         self.cycle_no += 1
         if action is None or self.operator is None:
@@ -69,7 +73,8 @@ class Script(LoopEvents):
 
 def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
         limits_file: Path | None = None, words: list[int] | None = None,
-        load: LoadProfile | None = None, stop_at: int | None = None, start_at: float = 0.0):
+        load: LoadProfile | None = None, stop_at: int | None = None, start_at: float = 0.0,
+        until: Callable[[], bool] | None = None):
     s = load_named("table2_group1", None)
     rig = rig_of(s, 1)
     rig = replace(rig, load=load or LoadProfile(), drive=replace(rig.drive, watchdog_s=1.0),
@@ -87,10 +92,10 @@ def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
         task = asyncio.create_task(emulator.run(stop))
         await emulator.ready.wait()
         link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
-        stop_event = asyncio.Event()
+        script = Script(actions, until)
+        stop_event = script.stop
         if stop_at is not None:  # the daemon's first SIGTERM, after cycle stop_at
             actions[stop_at] = lambda op: stop_event.set()
-        script = Script(actions)
         sup = Supervisor(SoftLimits(s.limits.lower, s.limits.upper))
         loop = ControlLoop(link, scenario_controller(s, "sdc_mpc"), sup.reference,
                            LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05),
@@ -320,13 +325,34 @@ def test_references_are_held_to_the_jog_speed_and_must_start_where_the_joint_is(
         10: lambda op: op.enable(),
         20: ask(0, proto.SineReference(0.3, 40.0, 0.0)),  # 75 rad/s peak
         21: ask(1, proto.SineReference(0.05, 0.5, 0.3)),  # starts 0.3 rad away
-        22: ask(2, proto.FileReference(str(fast))),  # 30 rad/s
-        23: ask(3, proto.SineReference(0.05, 0.5, 0.0)),  # 0.16 rad/s from here: taken
-    }, cycles=60)
+        22: ask(2, proto.FileReference(str(fast))),  # 30 rad/s, loaded in a process
+        23: ask(3, proto.FileReference(str(fast))),  # while the first is loading
+        24: ask(4, proto.SineReference(0.05, 0.5, 0.0)),  # 0.16 rad/s from here: taken
+    }, cycles=30_000, until=lambda: len(replies) == 5 and all(r.done() for r in replies.values()))
     assert "faster than jog.max_speed" in str(replies[0].exception())
     assert "jog --to 0.3000" in str(replies[1].exception())
     assert "faster than jog.max_speed" in str(replies[2].exception())
-    assert replies[3].result().startswith("sine 0.0500 rad")
+    assert f"still loading {fast}: try again" in str(replies[3].exception())
+    assert replies[4].result().startswith("sine 0.0500 rad")
+
+
+def test_a_trajectory_file_is_taken_from_the_loader_process(tmp_path):
+    slow, bad = tmp_path / "slow.csv", tmp_path / "bad.csv"
+    slow.write_text("t,angle\n0, 0\n1, 0.05\n2, 0.05\n")
+    bad.write_text("0, 0\n1, oops\n")
+    paths = [bad, tmp_path / "missing.csv", slow]
+    replies: list[asyncio.Task] = []
+
+    def next_one(op):  # one at a time: the operator loads one file at a time
+        if len(replies) < len(paths) and (not replies or replies[-1].done()):
+            replies.append(asyncio.ensure_future(
+                op.reference(proto.FileReference(str(paths[len(replies)])))))
+
+    run({10: lambda op: op.enable()} | dict.fromkeys(range(20, 30_000), next_one),
+        cycles=30_000, until=lambda: len(replies) == 3 and replies[-1].done())
+    assert str(replies[0].exception()) == f"{bad}: line 2: expected two numbers"
+    assert str(replies[1].exception()) == f"{tmp_path / 'missing.csv'}: file not found"
+    assert replies[2].result() == f"file {slow} (3 points over 2 s)"  # what the reply says
 
 
 def test_start_disabled_without_a_socket_is_a_config_error(tmp_path):

@@ -169,13 +169,13 @@ def misses(sock: Path) -> tuple[int, int]:
     return loop["deadline_misses"], loop["cycles"]
 
 
-def test_hostile_clients_leave_the_deadline_misses_unchanged(tmp_path: Path,
-                                                             daemons: list[Daemon]) -> None:
-    """The hostile clients' requests are answered only in the loop's idle time: none starts
-    inside a control cycle or runs into the next cycle's deadline, so none can add a deadline
-    miss. Checked on the daemon's own record of its event loop (tests/loop_census.py): its miss
-    counts alone swing with this VM's host by more than the clients could change them (the
-    figures below are printed for that comparison, not asserted)."""
+def test_hostile_clients_work_runs_in_the_loops_idle_time_only(tmp_path: Path,
+                                                               daemons: list[Daemon]) -> None:
+    """The server's work for hostile clients (their requests answered, their hang-ups) runs
+    in the loop's idle time only: no piece starts inside a control cycle or runs into the next
+    cycle's deadline, but one that found no idle time in max_wait_s. Checked on the daemon's own
+    record of its event loop (tests/loop_census.py), since its deadline misses alone swing with
+    this VM's host more than the clients could move them: they are printed, not asserted."""
     write_config(tmp_path, "realtime: {fifo_priority: 80}\n")  # as deployed, where permitted
     census = tmp_path / "census.npz"
     d, sock = start(tmp_path, daemons, census)
@@ -210,34 +210,35 @@ def test_hostile_clients_leave_the_deadline_misses_unchanged(tmp_path: Path,
     assert d.wait() == 0, d.stderr
 
     with np.load(census) as record:
-        cycles, requests = record["cycles"], record["requests"]
-    during = np.zeros(len(requests), bool)
+        cycles, pieces, full = record["cycles"], record["pieces"], bool(record["full"])
+    assert not full, "the census filled up: raise its capacity"
+    during = np.zeros(len(pieces), bool)
     for _, _, t0, t1 in attacked:
-        during |= (requests[:, 0] >= t0) & (requests[:, 0] < t1)
-    cpu_us = requests[during, 1] / 1e3
-    late = late_requests(cycles, requests[during])
-    starved = s["loop"]["commands_without_idle"]
-    text = (f"real time: {s['realtime']}; {during.sum()} requests in the attacks, CPU p50 "
-            f"{np.median(cpu_us):.0f} us, max {cpu_us.max():.0f} us; {late} not done by the "
-            f"next cycle's deadline; {starved} found no idle time. Deadline misses in 2 s "
-            f"windows: idle {idle[0]:.2%}; the same clients against socket pairs "
-            + " ".join(f"{w[0]:.2%}" for w in decoy)
+        during |= (pieces[:, 0] >= t0) & (pieces[:, 0] < t1)
+    attack = pieces[during]
+    assert len(attack) >= 20 * len(attacked), len(attack)  # served: at least 10 bad ones each
+    late, starved = late_pieces(cycles, attack), attack[:, 2] == 1
+    cpu_us = attack[:, 1] / 1e3
+    text = (f"real time: {s['realtime']}; {len(attack)} pieces of work in the attacks (CPU "
+            f"p50 {np.median(cpu_us):.0f} us, max {cpu_us.max():.0f} us): {late.sum()} ran into "
+            f"a cycle, {starved.sum()} had found no idle time, {(late & starved).sum()} both. "
+            f"Deadline misses in 2 s windows: idle {idle[0]:.2%}; the same clients against "
+            "socket pairs " + " ".join(f"{w[0]:.2%}" for w in decoy)
             + "; against the daemon " + " ".join(f"{w[0]:.2%}" for w in attacked))
     print(text)
-    assert during.sum() >= 20 * len(attacked), text  # served: at least 10 bad ones each
-    # Only a request that waited in vain for idle time (max_wait_s) may run into a cycle.
-    assert late <= starved, text
+    assert not np.any(late & ~starved), text  # only a piece that had waited in vain
+    assert not np.all(starved), text  # the idle time is found at all
 
 
-def late_requests(cycles: np.ndarray, requests: np.ndarray) -> int:
-    """How many requests ran into a control cycle: their work (start + CPU time) not done by
-    the deadline of the cycle after the last one that had ended when they began. A request
-    begun inside a cycle is late by this rule too; one after the last cycle meets none."""
+def late_pieces(cycles: np.ndarray, pieces: np.ndarray) -> np.ndarray:
+    """Which pieces ran into a control cycle: their work (start + CPU time) not done by the
+    deadline of the cycle after the last one that had ended when they began. One begun inside
+    a cycle is late by this rule too; one after the last cycle meets none."""
     deadline, end = cycles[:, 0], cycles[:, 1]
-    start, cpu = requests[:, 0], requests[:, 1]
+    start, cpu = pieces[:, 0], pieces[:, 1]
     following = np.searchsorted(end, start, side="right")  # index of the next cycle
     due = np.append(deadline, np.iinfo(np.int64).max)[following]
-    return int(np.sum(start + cpu > due))
+    return start + cpu > due
 
 
 def test_a_second_daemon_on_the_same_socket_is_refused(tmp_path: Path,

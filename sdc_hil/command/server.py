@@ -7,11 +7,14 @@ piece lately, so it delays no cycle. Requests are read in chunks into a buffer b
 max_line, one request is answered per event-loop iteration and at most rate_per_s a second per
 client, a connection is closed after max_bad malformed ones, replies are written without
 awaiting drain, and a client whose unread replies pass write_buffer_limit is dropped rather
-than waited for. A line without its newline for
-idle_timeout_s is taken as abandoned. The socket file is chmod/chowned between bind() and
-listen(): until listen() every connect() is refused, so nobody connects while the file still
-has the umask's mode and our group (os.umask would do it too, but it is process-wide and
-would race with files the CAN and emulator threads create).
+than waited for. A line without its newline idle_timeout_s after its first byte is taken as
+abandoned. Past max_clients a connection is refused at once (no waiting: a flood of connects
+would pile up), unless a client has sent nothing for evict_after_s: that one makes room.
+
+The socket file is chmod/chowned between bind() and listen(): until listen() every connect() is
+refused, so nobody connects while the file still has the umask's mode and our group (os.umask
+would do it too, but it is process-wide and would race with files the CAN and emulator
+threads create).
 
 The handler executes a valid Request and returns the reply's fields. To refuse, it returns
 {"ok": False, "error": reason} or raises SdcError (logged as a warning); any other exception
@@ -51,6 +54,7 @@ from .protocol import (
 )
 
 log = logging.getLogger(__name__)
+COST_HALF_LIFE_S = 0.5  # how fast the learnt cost of a piece of work is forgotten
 Handler = Callable[[Request], Awaitable[dict[str, Any]]]
 _UCRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
 
@@ -87,6 +91,7 @@ class _Client:
     bad: int = 0  # malformed requests so far
     tokens: float = 0.0  # requests it may make now (a token bucket, refilled at the rate)
     stamp: float = 0.0  # when tokens was last refilled, time.monotonic()
+    active: float = 0.0  # when it connected or last sent a byte, time.monotonic()
 
     @property
     def who(self) -> str:
@@ -136,11 +141,12 @@ class CommandServer:
                  owner: str | int | None = None, group: str | int | None = None,
                  max_line: int = MAX_LINE, idle_timeout_s: float = 2.0, max_clients: int = 8,
                  write_buffer_limit: int = 64 * 1024, rate_per_s: float = 100.0,
-                 burst: int = 20, max_bad: int = 10,
+                 burst: int = 20, max_bad: int = 10, evict_after_s: float = 10.0,
                  loop_idle: IdleTime | None = None) -> None:
         self.path = Path(path)
         self.loop_idle = loop_idle or IdleTime()  # the default: no loop to wait for
-        self._cost_ns = 0  # the most thread CPU time a piece of work took lately
+        self._cost_ns, self._cost_at = 0, 0.0  # the longest piece of work lately, and when
+        self._refused, self._refused_logged = 0, 0.0  # over max_clients, and the last warning
         self.handler = handler
         self.mode, self.owner, self.group = mode, owner, group
         self.max_line = max_line
@@ -148,9 +154,10 @@ class CommandServer:
         self.max_clients = max_clients
         self.write_buffer_limit = write_buffer_limit
         self.rate_per_s, self.burst, self.max_bad = rate_per_s, burst, max_bad
+        self.evict_after_s = evict_after_s
         self._server: asyncio.Server | None = None
         self._inode: int | None = None
-        self._clients: dict[asyncio.StreamWriter, asyncio.Task[Any]] = {}
+        self._clients: dict[asyncio.StreamWriter, tuple[asyncio.Task[Any], _Client]] = {}
 
     async def __aenter__(self) -> CommandServer:
         await self.start()
@@ -172,8 +179,9 @@ class CommandServer:
                     os.chown(self.path, uid, gid)
                 sock.listen()
                 sock.setblocking(False)
-                self._server = await asyncio.start_unix_server(self._client, sock=sock,
-                                                               limit=self.max_line)
+                # backlog: asyncio accepts up to this many per wakeup, on the loop's time.
+                self._server = await asyncio.start_unix_server(
+                    self._client, sock=sock, limit=self.max_line, backlog=self.max_clients)
             except OSError as exc:
                 raise CommandSocketError(f"command socket {self.path}: {exc}") from exc
         except BaseException:
@@ -187,7 +195,7 @@ class CommandServer:
     async def close(self) -> None:
         if self._server is not None:
             self._server.close()
-        tasks = list(self._clients.values())
+        tasks = [task for task, _ in self._clients.values()]
         for writer in list(self._clients):
             writer.transport.abort()  # its task sees end of file and returns
         if tasks:
@@ -209,18 +217,19 @@ class CommandServer:
         self._inode = None
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        client = _Client(_peer(writer.get_extra_info("socket")), tokens=self.burst,
-                         stamp=time.monotonic())
-        if len(self._clients) >= self.max_clients:
-            await self._refuse(writer, client, f"is one too many ({self.max_clients} clients)",
-                               f"too many clients ({self.max_clients}): try again later")
+        now = time.monotonic()
+        client = _Client(_peer(writer.get_extra_info("socket")), tokens=self.burst, stamp=now,
+                         active=now)
+        if len(self._clients) >= self.max_clients and not self._evict_idle(now):
+            self._refuse_at_once(writer, client)
             return
         task = asyncio.current_task()
         assert task is not None  # start_unix_server runs us as a task
-        self._clients[writer] = task
+        self._clients[writer] = task, client
         log.debug("client connected: %s", client.who)
         try:
             await self._serve(reader, writer, client)
+            await self.loop_idle.wait(self._need())  # the hang-up below is work too
         except ConnectionError as exc:
             log.debug("client %s: %s", client.who, exc)
         except asyncio.CancelledError:
@@ -228,22 +237,50 @@ class CommandServer:
             # would log the connection's cancelled task as an error.
             log.warning("%s: its request was cancelled at close", client.who)
         finally:
-            del self._clients[writer]
+            del self._clients[writer]  # (an evicted one is still there until now)
             if not writer.transport.is_closing():
                 self._close(writer)
             if client.bad > 1:
                 log.warning("%s sent %d bad requests in all", client.who, client.bad)
             log.debug("client disconnected: %s", client.who)
 
+    def _evict_idle(self, now: float) -> bool:
+        """Make room by closing the client idle longest, if for evict_after_s: connections
+        that only sit there cannot lock the operator's `stop` out."""
+        writer, (_, client) = min(self._clients.items(), key=lambda item: item[1][1].active)
+        if now - client.active < self.evict_after_s:
+            return False
+        log.warning("%s: closed after %.1f s without a request, to make room for another "
+                    "client", client.who, now - client.active)
+        self._hang_up(writer, error_reply(None, f"closed after {self.evict_after_s:g} s idle "
+                                          f"to make room ({self.max_clients} clients at most)"))
+        writer.transport.abort()  # its task sees end of file and leaves _clients
+        return True
+
+    def _refuse_at_once(self, writer: asyncio.StreamWriter, client: _Client) -> None:
+        """Over max_clients: no waiting for idle time (a flood of connects would pile up), a
+        canned reply, and one warning a second at most."""
+        self._refused += 1
+        now = time.monotonic()
+        if now - self._refused_logged >= 1.0:
+            log.warning("refused %s and %d more since the last warning: already %d clients",
+                        client.who, self._refused - 1, self.max_clients)
+            self._refused, self._refused_logged = 0, now
+        self._hang_up(writer, error_reply(
+            None, f"too many clients ({self.max_clients}): try again later"))
+
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
                      client: _Client) -> None:
+        loop = asyncio.get_running_loop()
         buf = bytearray()
+        due: float | None = None  # when the line begun in buf must be complete (loop.time())
         while True:
+            await self.loop_idle.wait(self._need())
             end = buf.find(b"\n")
             if end < 0 and len(buf) < self.max_line:
                 try:
                     # Only a started line has a deadline: an idle connection may stay open.
-                    async with asyncio.timeout(self.idle_timeout_s if buf else None):
+                    async with asyncio.timeout_at(due):
                         chunk = await reader.read(self.max_line)
                 except TimeoutError:
                     await self._refuse(
@@ -253,6 +290,9 @@ class CommandServer:
                     return
                 if not chunk:
                     return
+                client.active = time.monotonic()
+                if not buf:
+                    due = loop.time() + self.idle_timeout_s
                 buf += chunk
                 continue
             if end < 0 or end + 1 > self.max_line:
@@ -262,8 +302,11 @@ class CommandServer:
                 return
             line = bytes(buf[:end + 1])
             del buf[:end + 1]
+            due = loop.time() + self.idle_timeout_s if buf else None  # the next line's
             await self._pace(client)
             began = await self._turn()
+            if writer.transport.is_closing():  # gone while it waited: its request is void
+                return
             sent = self._send(writer, await self._answer(line, client), client)
             self._took(began)
             if not sent:
@@ -274,19 +317,25 @@ class CommandServer:
                 return
             await asyncio.sleep(0)  # one request per iteration: a flood cannot hold the loop
 
+    def _need(self) -> int:
+        """The idle time a piece of work asks for: the longest piece lately, halved for every
+        COST_HALF_LIFE_S since, so one slow piece (a garbage collection in it) is forgotten."""
+        age = time.monotonic() - self._cost_at
+        return int(self._cost_ns * 0.5 ** (age / COST_HALF_LIFE_S))
+
     async def _turn(self) -> tuple[int, int]:
-        """Wait for idle time in the control loop that fits a piece of work like the last ones
-        (idle.py); the start of the piece, for _took()."""
-        await self.loop_idle.wait(self._cost_ns)
+        """Wait for idle time in the control loop that fits a piece of work (idle.py); the
+        start of the piece, for _took()."""
+        await self.loop_idle.wait(self._need())
         return self.loop_idle.opened, time.thread_time_ns()
 
     def _took(self, began: tuple[int, int]) -> None:
-        """Learn a piece's cost: a new longest at once, an old one forgotten over ~100 pieces.
-        Not from a piece that spanned a cycle (its handler waited for the loop): that thread
-        time was the loop's."""
+        """Learn a piece's cost (thread CPU time; a preemption is not the piece's). Not from a
+        piece that spanned a cycle (its handler waited for the loop): that was the loop's."""
         opened, cpu = began
-        if opened == self.loop_idle.opened:
-            self._cost_ns = max(time.thread_time_ns() - cpu, self._cost_ns * 99 // 100)
+        took = time.thread_time_ns() - cpu
+        if opened == self.loop_idle.opened and took >= self._need():
+            self._cost_ns, self._cost_at = took, time.monotonic()
 
     async def _refuse(self, writer: asyncio.StreamWriter, client: _Client, what: str,
                       reason: str) -> None:
@@ -320,8 +369,11 @@ class CommandServer:
             return error_reply(request_id(obj), str(exc))
         log.log(logging.DEBUG if request.verb == "status" else logging.INFO,
                 "%s from %s: %s", request.verb, client.who, request.args)
+        opened = self.loop_idle.opened
         try:
             result = await self.handler(request)
+            if self.loop_idle.opened != opened:  # it waited across a cycle: wait for idle again
+                await self.loop_idle.wait(self._need())
             return encode_reply({"id": request.id, "ok": True, **result})
         except SdcError as exc:
             log.warning("%s from %s refused: %s", request.verb, client.who, exc)

@@ -15,7 +15,12 @@ point it is the first angle, after the last it holds the last one.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import io
 import math
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -63,8 +68,8 @@ def parse_trajectory(text: str, source: str = "<trajectory>") -> Trajectory:
 
 
 def load_trajectory(path: str | Path) -> Trajectory:
-    """Reads and parses up to a second's worth for a large file: in the daemon, call it off
-    the event loop (asyncio.to_thread), not from the loop's thread."""
+    """Reads and parses up to a few seconds' worth for a large file: the daemon has it done
+    in a process of its own (load_elsewhere)."""
     try:
         with open(path, "rb") as f:
             data = f.read(MAX_BYTES + 1)
@@ -76,3 +81,57 @@ def load_trajectory(path: str | Path) -> Trajectory:
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(str(path), "", f"cannot read: {exc}") from exc
     return parse_trajectory(text, str(path))
+
+
+def steepest(traj: Trajectory) -> float:
+    """The fastest the reference moves between two points, rad/s."""
+    if len(traj.t) < 2:
+        return 0.0
+    return float(np.max(np.abs(np.diff(traj.angle)) / np.diff(traj.t)))
+
+
+_PACKAGE_ROOT = Path(__file__).resolve().parents[2]  # where this sdc_hil is imported from
+
+
+async def load_elsewhere(path: str | Path) -> tuple[Trajectory, float]:
+    """load_trajectory and steepest in a child process (`python -m sdc_hil.command.trajectory`):
+    in a thread of the daemon the Python parse would hold the GIL from the control loop for
+    up to sys.getswitchinterval() (5 ms) at a time. The child leaves the daemon's real-time
+    scheduling first. Raises ConfigError as load_trajectory does."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(_PACKAGE_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]),
+        "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}  # no threads made at import
+    child = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "sdc_hil.command.trajectory", str(path), env=env,
+        stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE)
+    out, err = await child.communicate()
+    if child.returncode != 0:
+        reason = err.decode("utf-8", "replace").strip().splitlines()
+        raise ConfigError(str(path), "", reason[-1] if reason and child.returncode == 2
+                          else f"the trajectory loader failed (exit {child.returncode})")
+    with np.load(io.BytesIO(out)) as data:
+        traj = Trajectory(data["t"], data["angle"], source=str(path))
+        return traj, float(data["steepest"])
+
+
+def _child(argv: list[str]) -> int:
+    """The loader process: the trajectory as .npz on stdout, or exit 2 with the reason."""
+    from ..realtime import background_thread
+
+    background_thread()  # SCHED_OTHER at nice 10: the daemon may run SCHED_FIFO
+    with contextlib.suppress(OSError):  # off the loop's CPU, if the daemon is pinned to it
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    try:
+        traj = load_trajectory(argv[0])
+    except ConfigError as exc:
+        print(f"{exc.key}: {exc.reason}" if exc.key else exc.reason, file=sys.stderr)
+        return 2
+    buf = io.BytesIO()
+    np.savez(buf, t=traj.t, angle=traj.angle, steepest=steepest(traj))
+    sys.stdout.buffer.write(buf.getvalue())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_child(sys.argv[1:]))
