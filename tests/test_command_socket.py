@@ -35,7 +35,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from sdc_hil.command import verbs
+from sdc_hil.command import trajectory, verbs
 from sdc_hil.command.client import BadReply, DaemonTimeout, DaemonUnavailable, request
 from sdc_hil.command.protocol import (
     FileReference,
@@ -56,6 +56,7 @@ from sdc_hil.command.server import COST_HALF_LIFE_S, CommandServer, CommandSocke
 from sdc_hil.command.trajectory import load_trajectory, parse_trajectory
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.idle import IdleTime
+from sdc_hil.realtime import BACKGROUND_NICE
 
 pytestmark = pytest.mark.timeout(60)
 REPO = Path(__file__).resolve().parents[1]
@@ -391,7 +392,8 @@ def test_a_trickled_request_has_one_deadline_from_its_first_byte(sock_path: Path
         waited = time.monotonic() - t0
         assert read_lines(s, 1) == [{"id": None, "ok": False,
                                      "error": "request not finished by a newline within 0.3 s"}]
-    assert waited < 2.0  # 16 bytes 50 ms apart would have taken 0.8 s; the cut came at 0.3
+    # 16 bytes 50 ms apart take 0.8 s, and a deadline per byte would cut 0.3 s after the last.
+    assert waited < 0.7
 
 
 def test_idle_connection_without_a_started_line_stays_open(server: CommandServer) -> None:
@@ -418,6 +420,26 @@ def test_when_full_the_client_idle_longest_makes_room(sock_path: Path) -> None:
         finally:
             old.close()
             recent.close()
+
+
+def test_an_evicted_client_makes_room_once(sock_path: Path) -> None:
+    with serving(sock_path, max_clients=2, evict_after_s=0.2) as server:
+        idle = [connect(server.path), connect(server.path)]
+        time.sleep(0.4)
+        burst = [connect(server.path) for _ in range(3)]  # at once: in the same accept
+        try:
+            for s in burst:
+                s.sendall(b'{"cmd": "status"}\n')
+            replies = [read_lines(s, 1)[0] for s in burst]
+            # Two take the idle ones' places; the third finds no idle one left to close.
+            assert sorted(r["ok"] for r in replies) == [False, True, True], replies
+            assert sum("too many clients (2)" in r.get("error", "") for r in replies) == 1
+            for s in idle:
+                assert "closed after 0.2 s idle" in read_lines(s, 1)[0]["error"]
+                assert closed_by_server(s)
+        finally:
+            for s in idle + burst:
+                s.close()
 
 
 def test_a_flood_of_refused_connections_logs_one_warning_a_second(
@@ -620,6 +642,35 @@ def test_a_connection_is_closed_after_max_bad_requests(sock_path: Path) -> None:
 
 
 # --- the socket file --------------------------------------------------------------------------
+
+def test_a_fifo_is_not_read_as_a_trajectory(tmp_path: Path) -> None:
+    fifo = tmp_path / "t.csv"
+    os.mkfifo(fifo)  # opening it to read would wait for a writer forever
+    with pytest.raises(ConfigError, match="not a regular file"):
+        asyncio.run(asyncio.wait_for(trajectory.load_elsewhere(fifo), 30))
+
+
+@root_only
+def test_the_trajectory_loader_leaves_the_loops_real_time_priority(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Forked from a SCHED_FIFO thread, as the daemon's loop thread is: the child is not."""
+    monkeypatch.setattr(trajectory, "_LOADER", "import os, sys; print(os.sched_getscheduler(0), "
+                        "os.getpriority(os.PRIO_PROCESS, 0), file=sys.stderr); sys.exit(2)")
+    said: list[BaseException] = []
+
+    def from_a_real_time_thread() -> None:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        try:
+            trajectory._load_in_child(str(tmp_path / "t.csv"))
+        except ConfigError as exc:
+            said.append(exc)
+
+    worker = threading.Thread(target=from_a_real_time_thread)
+    worker.start()
+    worker.join(60)
+    assert len(said) == 1
+    assert str(said[0]).endswith(f": {os.SCHED_OTHER} {BACKGROUND_NICE}"), said
+
 
 def test_socket_mode_and_removal(sock_path: Path) -> None:
     with serving(sock_path):

@@ -55,6 +55,7 @@ from .protocol import (
 
 log = logging.getLogger(__name__)
 COST_HALF_LIFE_S = 0.5  # how fast the learnt cost of a piece of work is forgotten
+LISTEN_QUEUE = 128  # connections the kernel holds for us before refusing more
 Handler = Callable[[Request], Awaitable[dict[str, Any]]]
 _UCRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
 
@@ -179,9 +180,12 @@ class CommandServer:
                     os.chown(self.path, uid, gid)
                 sock.listen()
                 sock.setblocking(False)
-                # backlog: asyncio accepts up to this many per wakeup, on the loop's time.
+                # backlog: asyncio accepts up to this many per wakeup, on the loop's time. It
+                # also listen()s with it; the kernel's queue is set back to the usual length
+                # after, so a connect flood does not make the operator's CLI fail at once.
                 self._server = await asyncio.start_unix_server(
                     self._client, sock=sock, limit=self.max_line, backlog=self.max_clients)
+                sock.listen(LISTEN_QUEUE)
             except OSError as exc:
                 raise CommandSocketError(f"command socket {self.path}: {exc}") from exc
         except BaseException:
@@ -220,7 +224,8 @@ class CommandServer:
         now = time.monotonic()
         client = _Client(_peer(writer.get_extra_info("socket")), tokens=self.burst, stamp=now,
                          active=now)
-        if len(self._clients) >= self.max_clients and not self._evict_idle(now):
+        live = {w: c for w, (_, c) in self._clients.items() if not w.transport.is_closing()}
+        if len(live) >= self.max_clients and not self._evict_idle(live, now):
             self._refuse_at_once(writer, client)
             return
         task = asyncio.current_task()
@@ -229,7 +234,6 @@ class CommandServer:
         log.debug("client connected: %s", client.who)
         try:
             await self._serve(reader, writer, client)
-            await self.loop_idle.wait(self._need())  # the hang-up below is work too
         except ConnectionError as exc:
             log.debug("client %s: %s", client.who, exc)
         except asyncio.CancelledError:
@@ -244,10 +248,11 @@ class CommandServer:
                 log.warning("%s sent %d bad requests in all", client.who, client.bad)
             log.debug("client disconnected: %s", client.who)
 
-    def _evict_idle(self, now: float) -> bool:
+    def _evict_idle(self, live: dict[asyncio.StreamWriter, _Client], now: float) -> bool:
         """Make room by closing the client idle longest, if for evict_after_s: connections
-        that only sit there cannot lock the operator's `stop` out."""
-        writer, (_, client) = min(self._clients.items(), key=lambda item: item[1][1].active)
+        that only sit there cannot lock the operator's `stop` out. (An evicted one stays in
+        _clients until its task ends; its transport is closing meanwhile, so it is not live.)"""
+        writer, client = min(live.items(), key=lambda item: item[1].active)
         if now - client.active < self.evict_after_s:
             return False
         log.warning("%s: closed after %.1f s without a request, to make room for another "
@@ -275,7 +280,8 @@ class CommandServer:
         buf = bytearray()
         due: float | None = None  # when the line begun in buf must be complete (loop.time())
         while True:
-            await self.loop_idle.wait(self._need())
+            # Reading is not gated: a chunk costs little, and a flood waits in the socket
+            # buffer once the stream's is full, since requests are taken at their pace.
             end = buf.find(b"\n")
             if end < 0 and len(buf) < self.max_line:
                 try:
@@ -302,7 +308,7 @@ class CommandServer:
                 return
             line = bytes(buf[:end + 1])
             del buf[:end + 1]
-            due = loop.time() + self.idle_timeout_s if buf else None  # the next line's
+            due = None
             await self._pace(client)
             began = await self._turn()
             if writer.transport.is_closing():  # gone while it waited: its request is void
@@ -311,6 +317,9 @@ class CommandServer:
             self._took(began)
             if not sent:
                 return
+            client.active = time.monotonic()  # answered: not idle (for _evict_idle)
+            if buf:  # the next line's deadline runs from now, not from before this one
+                due = loop.time() + self.idle_timeout_s
             if client.bad >= self.max_bad:
                 await self._refuse(writer, client, f"sent {client.bad} bad requests",
                                    f"{client.bad} bad requests: closing")
@@ -370,18 +379,21 @@ class CommandServer:
         log.log(logging.DEBUG if request.verb == "status" else logging.INFO,
                 "%s from %s: %s", request.verb, client.who, request.args)
         opened = self.loop_idle.opened
+        outcome: dict[str, Any] | BaseException
         try:
-            result = await self.handler(request)
-            if self.loop_idle.opened != opened:  # it waited across a cycle: wait for idle again
-                await self.loop_idle.wait(self._need())
-            return encode_reply({"id": request.id, "ok": True, **result})
-        except SdcError as exc:
-            log.warning("%s from %s refused: %s", request.verb, client.who, exc)
-            return error_reply(request.id, str(exc))
-        except Exception as exc:
-            log.exception("%s from %s failed", request.verb, client.who)
+            outcome = await self.handler(request)
+        except Exception as exc:  # noqa: BLE001 - replied and logged below
+            outcome = exc
+        if self.loop_idle.opened != opened:  # it waited across a cycle: wait for idle again
+            await self.loop_idle.wait(self._need())
+        if isinstance(outcome, SdcError):
+            log.warning("%s from %s refused: %s", request.verb, client.who, outcome)
+            return error_reply(request.id, str(outcome))
+        if isinstance(outcome, BaseException):
+            log.error("%s from %s failed", request.verb, client.who, exc_info=outcome)
             return error_reply(request.id, f"internal error in {request.verb}: "
-                               f"{type(exc).__name__}: {exc}")
+                               f"{type(outcome).__name__}: {outcome}")
+        return encode_reply({"id": request.id, "ok": True, **outcome})
 
     def _send(self, writer: asyncio.StreamWriter, data: bytes, client: _Client) -> bool:
         """Queue a reply; drop the client instead of waiting when it does not read them."""

@@ -17,16 +17,22 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import io
+import logging
 import math
 import os
+import stat
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import ConfigError
+from ..realtime import background_thread
 from ..references import Trajectory
+
+log = logging.getLogger(__name__)
 
 MAX_POINTS = 1_000_000  # far more than any test profile; bounds the daemon's memory and time
 MAX_BYTES = 32 * 1024 * 1024  # read at most this much: a path like /dev/zero never ends
@@ -71,7 +77,10 @@ def load_trajectory(path: str | Path) -> Trajectory:
     """Reads and parses up to a few seconds' worth for a large file: the daemon has it done
     in a process of its own (load_elsewhere)."""
     try:
-        with open(path, "rb") as f:
+        # O_NONBLOCK: a FIFO at the path must not hang the open (it is refused just below).
+        with open(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise ConfigError(str(path), "", "not a regular file")
             data = f.read(MAX_BYTES + 1)
         if len(data) > MAX_BYTES:
             raise ConfigError(str(path), "", f"larger than {MAX_BYTES} bytes")
@@ -90,48 +99,60 @@ def steepest(traj: Trajectory) -> float:
     return float(np.max(np.abs(np.diff(traj.angle)) / np.diff(traj.t)))
 
 
+LOAD_TIMEOUT_S = 20.0  # a 1e6-point file parses in a few seconds on the development VM
 _PACKAGE_ROOT = Path(__file__).resolve().parents[2]  # where this sdc_hil is imported from
+_LOADER = ("import sys; sys.path.append(sys.argv.pop(1)); "
+           "from sdc_hil.command.trajectory import _child; sys.exit(_child(sys.argv[1:]))")
 
 
 async def load_elsewhere(path: str | Path) -> tuple[Trajectory, float]:
-    """load_trajectory and steepest in a child process (`python -m sdc_hil.command.trajectory`):
-    in a thread of the daemon the Python parse would hold the GIL from the control loop for
-    up to sys.getswitchinterval() (5 ms) at a time. The child leaves the daemon's real-time
-    scheduling first. Raises ConfigError as load_trajectory does."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(_PACKAGE_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]),
-        "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}  # no threads made at import
-    child = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "sdc_hil.command.trajectory", str(path), env=env,
-        stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE)
-    out, err = await child.communicate()
-    if child.returncode != 0:
-        reason = err.decode("utf-8", "replace").strip().splitlines()
-        raise ConfigError(str(path), "", reason[-1] if reason and child.returncode == 2
-                          else f"the trajectory loader failed (exit {child.returncode})")
-    with np.load(io.BytesIO(out)) as data:
-        traj = Trajectory(data["t"], data["angle"], source=str(path))
-        return traj, float(data["steepest"])
+    """load_trajectory and steepest in a child process: in a thread of the daemon the Python
+    parse would hold the GIL from the control loop for up to sys.getswitchinterval() (5 ms) at
+    a time. Raises ConfigError as load_trajectory does."""
+    return await asyncio.to_thread(_load_in_child, str(path))
+
+
+def _load_in_child(path: str) -> tuple[Trajectory, float]:
+    """Run in a worker thread made ordinary first (SCHED_OTHER, nice 10, every CPU): the child
+    it forks inherits that, not the loop thread's SCHED_FIFO and CPU. Its output goes to a
+    file that numpy reads back without holding the GIL."""
+    background_thread()
+    with contextlib.suppress(OSError):
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "PYTHONPATH")}
+    env |= {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}  # no threads made at import
+    with tempfile.TemporaryFile() as out:
+        try:
+            child = subprocess.run(
+                [sys.executable, "-P", "-c", _LOADER, str(_PACKAGE_ROOT), path], env=env,
+                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.PIPE,
+                timeout=LOAD_TIMEOUT_S, check=False)
+        except subprocess.TimeoutExpired:
+            raise ConfigError(path, "", f"not loaded within {LOAD_TIMEOUT_S:g} s") from None
+        if child.returncode != 0:
+            said = child.stderr.decode("utf-8", "replace").strip().splitlines()
+            if child.returncode == 2 and said:
+                raise ConfigError(path, "", said[-1])
+            log.error("the trajectory loader for %s failed (exit %d):\n%s", path,
+                      child.returncode, "\n".join(said))
+            raise ConfigError(path, "", f"the trajectory loader failed (exit "
+                              f"{child.returncode}; the daemon's log has its output)")
+        out.seek(0)
+        data = np.fromfile(out, dtype="<f8")
+    n = int(data[1]) if len(data) >= 2 else -1
+    if n < 1 or len(data) != 2 + 2 * n:
+        raise ConfigError(path, "", "the trajectory loader's output is cut short")
+    return Trajectory(data[2:2 + n], data[2 + n:], source=path), float(data[0])
 
 
 def _child(argv: list[str]) -> int:
-    """The loader process: the trajectory as .npz on stdout, or exit 2 with the reason."""
-    from ..realtime import background_thread
-
-    background_thread()  # SCHED_OTHER at nice 10: the daemon may run SCHED_FIFO
-    with contextlib.suppress(OSError):  # off the loop's CPU, if the daemon is pinned to it
-        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    """The loader process: [steepest, n, t..., angle...] as float64 on stdout, or exit 2
+    with the reason on stderr."""
     try:
         traj = load_trajectory(argv[0])
     except ConfigError as exc:
         print(f"{exc.key}: {exc.reason}" if exc.key else exc.reason, file=sys.stderr)
         return 2
-    buf = io.BytesIO()
-    np.savez(buf, t=traj.t, angle=traj.angle, steepest=steepest(traj))
-    sys.stdout.buffer.write(buf.getvalue())
+    head = np.array([steepest(traj), len(traj.t)], dtype="<f8")
+    sys.stdout.buffer.write(np.concatenate([head, traj.t, traj.angle]).astype("<f8").tobytes())
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(_child(sys.argv[1:]))
