@@ -26,6 +26,7 @@ import signal
 import sys
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
@@ -43,7 +44,7 @@ from .loop import ControlLoop, LoopEvents, LoopResult, LoopSettings
 from .notify import SystemdNotify, WatchdogPinger, watchdog_interval
 from .operator import JointLimits, Operator, ServiceInfo, load_soft_limits
 from .protocol import FrameIds
-from .realtime import RealtimeReport, apply, gc_frozen
+from .realtime import RealtimeReport, apply, background_thread, gc_frozen
 from .references import Scripted
 from .service_config import BusSpec, RecordingSettings, ServiceConfig, Start
 from .supervisor import Mode, SoftLimits, Supervisor
@@ -253,6 +254,10 @@ async def start_command_server(cfg: ServiceConfig, p: Plan, control: ControlLoop
 async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, options: ServiceOptions,
                  events: ServiceEvents) -> ServeResult:
     loop = asyncio.get_running_loop()
+    # asyncio.to_thread's workers (saving the soft limits, the trajectory loader's waits) are
+    # started by the loop thread and would inherit its SCHED_FIFO: made ordinary instead.
+    loop.set_default_executor(ThreadPoolExecutor(max_workers=2, thread_name_prefix="worker",
+                                                 initializer=background_thread))
     stop, abort = asyncio.Event(), asyncio.Event()
     s, settings = p.scenario, p.settings
 

@@ -113,9 +113,10 @@ async def load_elsewhere(path: str | Path) -> tuple[Trajectory, float]:
 
 
 def _load_in_child(path: str) -> tuple[Trajectory, float]:
-    """Run in a worker thread made ordinary first (SCHED_OTHER, nice 10, every CPU): the child
-    it forks inherits that, not the loop thread's SCHED_FIFO and CPU. Its output goes to a
-    file that numpy reads back without holding the GIL."""
+    """Run in a worker thread made ordinary first (SCHED_OTHER, nice 10, every CPU; the
+    daemon's workers are so already, but not every caller's): the child it forks inherits
+    that, not the loop thread's SCHED_FIFO and CPU. Its output goes to a file that numpy reads
+    back without holding the GIL."""
     background_thread()
     with contextlib.suppress(OSError):
         os.sched_setaffinity(0, range(os.cpu_count() or 1))
