@@ -16,6 +16,9 @@ feedback checked every cycle), then disables the drive; `abort` (a second signal
 at the next command instead. An operator's disable fades the same way and leaves the drive
 disabled (supervisor.py has the operator's states).
 
+After each paced cycle the loop opens its idle time (idle.py) until shortly before the next
+wake: the daemon's command socket does its work there, so as not to delay a cycle.
+
 Its owner hears of the start, every cycle and a safe stop through LoopEvents (the daemon's
 systemd notifications and watchdog pings come from there, so a hung loop stops pinging).
 

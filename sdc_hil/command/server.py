@@ -92,7 +92,7 @@ class _Client:
     bad: int = 0  # malformed requests so far
     tokens: float = 0.0  # requests it may make now (a token bucket, refilled at the rate)
     stamp: float = 0.0  # when tokens was last refilled, time.monotonic()
-    active: float = 0.0  # when it connected or last sent a byte, time.monotonic()
+    active: float = 0.0  # when it connected, last sent a byte or was answered (monotonic)
 
     @property
     def who(self) -> str:
