@@ -15,6 +15,9 @@ plant:              # the true rig, firmware_sim.plant.PlantParams
   viscous_link: 1.0e-3
   friction_smoothing: 1.0e-2
   substeps: 10
+  end_stops: null            # [lower, upper] link angles, rad, of mechanical end stops (none here;
+  end_stop_stiffness: 1.0e3  # `sdc-hil run --emulate` puts them 0.1 rad beyond the hard limits)
+  end_stop_damping: 1.0      # N m/rad and N m s/rad: a contact that pushes, never pulls
   initial_state: [0.0, 0.0, 0.0, 0.0]   # theta, theta_dot, q, q_dot
 
 encoders:           # firmware_sim.plant.EncoderParams (here: as the built-in scenarios)

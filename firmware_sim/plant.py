@@ -6,6 +6,9 @@ State x = [theta, theta_dot, q, q_dot]: motor angle before the gear and link ang
     I_m q''     = Gamma_q + tau,             Gamma_q = load torque - (link friction)
     tau         = K_m (theta / N_m - q)      elastic torque on the link, eq. (3)
 
+With end_stops set, Gamma_q also has the link's mechanical end stops: beyond one, a stiff
+spring-damper pushes the link back (never pulls it: the contact force is clipped at zero).
+
 This module holds the *true* parameters and deliberately imports nothing from sdc_hil: the
 controller knows only its nominal model, and the two must not share code by accident.
 """
@@ -55,6 +58,9 @@ class PlantParams:
     # The smoothing must stay above what the step can integrate; Plant checks it.
     friction_smoothing: float = 1e-3  # rad/s
     substeps: int = 10  # RK4 substeps per sample period
+    end_stops: tuple[float, float] | None = None  # link angles of the end stops, rad
+    end_stop_stiffness: float = 1.0e3  # N m/rad: a 10 N m push goes 10 mrad into the stop
+    end_stop_damping: float = 1.0  # N m s/rad
 
     def __post_init__(self) -> None:
         for name in ("J_m", "I_m", "K_m", "N_m", "friction_smoothing"):
@@ -65,6 +71,12 @@ class PlantParams:
             isinstance(self.substeps, int) and self.substeps >= 1,
             f"substeps must be an int >= 1, got {self.substeps!r}",
         )
+        _finite_positive("end_stop_stiffness", self.end_stop_stiffness)
+        _finite_non_negative("end_stop_damping", self.end_stop_damping)
+        if self.end_stops is not None:
+            lo, hi = self.end_stops
+            _require(math.isfinite(lo) and math.isfinite(hi) and lo < hi,
+                     f"end_stops must be two finite angles, lower first, got {self.end_stops}")
 
 
 def _as_state(x: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
@@ -94,6 +106,14 @@ class Plant:
                 h * rate <= _RK4_REAL_LIMIT,
                 f"{side} friction too stiff for the integration step: h*rate = {h * rate:.3g} > "
                 f"{_RK4_REAL_LIMIT} (h = {h:g} s); raise friction_smoothing or substeps",
+            )
+        if p.end_stops is not None:  # the stop is an oscillator of rate sqrt(k/I), damped c/I
+            omega = math.sqrt(p.end_stop_stiffness / p.I_m)
+            _require(
+                h * omega <= 1.0 and h * p.end_stop_damping / p.I_m <= _RK4_REAL_LIMIT,
+                f"end stops too stiff for the integration step: h*sqrt(k/I_m) = {h * omega:.3g}"
+                f" (at most 1), h*c/I_m = {h * p.end_stop_damping / p.I_m:.3g} (h = {h:g} s); "
+                "lower end_stop_stiffness or end_stop_damping, or raise substeps",
             )
         self.params = params
         self.ts = float(ts)
@@ -134,11 +154,15 @@ class Plant:
         fcm, bm, fcl, bl = p.coulomb_motor, p.viscous_motor, p.coulomb_link, p.viscous_link
         inv_eps = 1.0 / p.friction_smoothing
         tanh = math.tanh
+        lo, hi = p.end_stops if p.end_stops is not None else (-math.inf, math.inf)
+        ks, cs = p.end_stop_stiffness, p.end_stop_damping
 
         def accel(th: float, thd: float, q: float, qd: float) -> tuple[float, float]:
             tau = K * (th / N - q)
             thdd = (u - tau / N - fcm * tanh(thd * inv_eps) - bm * thd) * inv_j
-            qdd = (w + tau - fcl * tanh(qd * inv_eps) - bl * qd) * inv_i
+            stop = (min(0.0, -ks * (q - hi) - cs * qd) if q > hi
+                    else max(0.0, ks * (lo - q) - cs * qd) if q < lo else 0.0)
+            qdd = (w + tau + stop - fcl * tanh(qd * inv_eps) - bl * qd) * inv_i
             return thdd, qdd
 
         h = self._h

@@ -38,6 +38,9 @@ class PlantConfig:
     viscous_link: float = 1.0e-3
     friction_smoothing: float = 1.0e-2
     substeps: int = 10
+    end_stops: tuple[float, float] | None = None
+    end_stop_stiffness: float = 1.0e3
+    end_stop_damping: float = 1.0
     initial_state: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:

@@ -57,6 +57,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 EXIT_SAFE_STOP = 3
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+END_STOP_MARGIN = 0.1  # rad: where the emulated rig's end stops sit beyond the hard limits
 
 
 @dataclass(frozen=True)
@@ -163,10 +164,12 @@ class ServeResult:
 
 
 def _start_emulator(s: Scenario, node_id: int, channel: str, watchdog_s: float | None,
-                    scripted: bool) -> EmulatorThread:
-    """The scenario's rig; its load profile only when the scenario runs from the start (the
-    profile's times count from the emulator's start, which an operator's enable is not tied
-    to: a load step on a disabled joint would only spin it into the end stop)."""
+                    scripted: bool, hard: JointLimits) -> EmulatorThread:
+    """The scenario's rig, with end stops END_STOP_MARGIN beyond the hard limits (a joint left
+    unpowered under load comes to rest there, as on a rig); its load profile only when the
+    scenario runs from the start (the profile's times count from the emulator's start, which
+    an operator's enable is not tied to: a load step on a disabled joint would only push it
+    into the end stop)."""
     from firmware_sim.emulator import Clock, Emulator
     from firmware_sim.rig import LoadProfile
 
@@ -174,6 +177,8 @@ def _start_emulator(s: Scenario, node_id: int, channel: str, watchdog_s: float |
     from .experiments.rigs import rig_of
 
     rig = rig_of(s, s.seed, node_id=node_id)
+    stops = (hard.lower - END_STOP_MARGIN, hard.upper + END_STOP_MARGIN)
+    rig = replace(rig, plant=replace(rig.plant, end_stops=stops))
     if not scripted:
         rig = replace(rig, load=LoadProfile())
     if watchdog_s is not None:
@@ -281,7 +286,7 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, options: ServiceOpti
         events.notify.status("starting: opening the bus")
         if options.emulate:  # before the real-time knobs: the drive's thread does not inherit
             emulator = _start_emulator(s, bus.node_id, bus.channel, options.emulate_watchdog_s,
-                                       cfg.start is Start.SCENARIO)
+                                       cfg.start is Start.SCENARIO, p.hard)
         rt = apply(cfg.realtime)  # before the bus: its receive thread inherits them
         can_bus = open_bus(bus.interface, bus.channel)
         capture = cfg.recording.capture

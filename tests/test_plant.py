@@ -244,6 +244,10 @@ GOOD = {"J_m": J_M, "I_m": I_M, "K_m": K_M, "N_m": 1.0}
         {"friction_smoothing": 0.0},
         {"substeps": 0},
         {"substeps": 2.5},
+        {"end_stops": (0.6, -0.6)},
+        {"end_stops": (-math.inf, 0.6)},
+        {"end_stop_stiffness": 0.0},
+        {"end_stop_damping": -1.0},
     ],
 )
 def test_bad_plant_params_raise(override: dict[str, float]) -> None:
@@ -279,3 +283,42 @@ def test_bad_plant_construction_and_inputs_raise() -> None:
         Plant(params, TS).step(math.nan)
     with pytest.raises(ValueError, match="ts"):
         Encoders(EncoderParams(), -1e-3)
+
+
+# --- end stops ---------------------------------------------------------------------------------
+
+STOPS = (-0.6, 0.6)
+
+
+def _pushed(end_stops: tuple[float, float] | None, load: float, seconds: float,
+            x0: tuple[float, float, float, float] = (0.55, 0.0, 0.55, 0.0)) -> np.ndarray:
+    """The link angle each step with the motor unpowered and `load` N m on the link."""
+    plant = Plant(PlantParams(J_M, I_M, K_M, 1.0, viscous_motor=1e-3, viscous_link=1e-3,
+                              end_stops=end_stops), TS, x0)
+    q = []
+    for _ in range(int(round(seconds / TS))):
+        plant.step(0.0, load)
+        q.append(plant.state[2])
+    return np.array(q)
+
+
+def test_a_loaded_link_comes_to_rest_against_its_end_stop() -> None:
+    k = PlantParams(J_M, I_M, K_M, 1.0).end_stop_stiffness
+    q = _pushed(STOPS, 2.0, 2.0)
+    assert q.max() < 0.6 + 0.02  # the impact at ~11 rad/s goes ~10 mrad in, then settles
+    assert_allclose(q[-100:], 0.6 + 2.0 / k, atol=1e-4)  # resting: the stop carries the load
+    free = _pushed(None, 2.0, 2.0)
+    assert free[-1] > 100.0  # without the stops the same push spins it away
+
+
+def test_an_end_stop_pushes_but_never_pulls() -> None:
+    # Resting in the upper stop, then the load reverses: the link leaves it at once.
+    q = _pushed(STOPS, -2.0, 0.05, x0=(0.6 + 2e-3, 0.0, 0.6 + 2e-3, 0.0))
+    assert q[0] < 0.6 + 2e-3 and q[-1] < 0.59
+    q_low = _pushed(STOPS, -2.0, 2.0, x0=(-0.55, 0.0, -0.55, 0.0))  # and the lower stop
+    assert q_low.min() > -0.62 and abs(q_low[-1] + 0.6) < 3e-3
+
+
+def test_end_stops_too_stiff_for_the_step_are_refused() -> None:
+    with pytest.raises(ValueError, match="end stops too stiff"):
+        Plant(PlantParams(J_M, I_M, K_M, 1.0, end_stops=STOPS, end_stop_stiffness=1e9), TS)

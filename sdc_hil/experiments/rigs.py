@@ -18,7 +18,9 @@ from .scenario import Scenario
 
 def rig_of(s: Scenario, seed: int, **overrides: Any) -> RigConfig:
     p, e, d = s.plant, s.encoders, s.disturbance
-    plant = PlantConfig(**{f.name: getattr(p, f.name) for f in fields(PlantConfig)})
+    # The scenario's plant has no end stops (the paper's runs stay inside their limits).
+    plant = PlantConfig(**{f.name: getattr(p, f.name) for f in fields(PlantConfig)
+                           if hasattr(p, f.name)})
     encoders = EncoderParams(
         motor_counts_per_rev=e.motor_counts_per_rev, link_counts_per_rev=e.link_counts_per_rev,
         noise_counts=e.noise_counts, velocity_filter_hz=e.velocity_filter_hz,
