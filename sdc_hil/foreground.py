@@ -1,4 +1,4 @@
-"""How the foreground commands (demo, bench --loop, calibrate identify) run a control loop: with
+"""How the foreground commands (demo, bench --loop, calibrate) run a control loop: with
 Ctrl-C as a stop, and setup's objects frozen out of the garbage collector's way, as the daemon
 runs its loop (daemon.py: SIGTERM, realtime.gc_frozen).
 
@@ -14,8 +14,10 @@ Ctrl-C disables at once.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import signal
 import threading
+from collections.abc import Iterator
 
 from .loop import ControlLoop, LoopResult
 from .realtime import gc_frozen
@@ -25,28 +27,36 @@ class Interrupted(Exception):
     """The run was stopped by Ctrl-C; raised after the loop ended and the drive was disabled."""
 
 
+@contextlib.contextmanager
+def ctrl_c_sets(first: asyncio.Event, second: asyncio.Event | None = None) -> Iterator[None]:
+    """SIGINT sets `first`, a second one `second`, for the duration (in the main thread, where
+    signals go; elsewhere nothing changes). asyncio.run's handler is put back after."""
+    loop = asyncio.get_running_loop()
+
+    def on_sigint() -> None:
+        (second if second is not None and first.is_set() else first).set()
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.getsignal(signal.SIGINT)
+    loop.add_signal_handler(signal.SIGINT, on_sigint)
+    try:
+        yield
+    finally:
+        loop.remove_signal_handler(signal.SIGINT)
+        signal.signal(signal.SIGINT, before)  # asyncio.run's, for the teardown after this
+
+
 async def run_in_foreground(control: ControlLoop) -> LoopResult:
     """control.run() with SIGINT as its stop (then abort); Interrupted if that ended it.
 
     A run that ended in a safe stop is returned as such, Ctrl-C or not: its cause matters more.
     """
-    loop = asyncio.get_running_loop()
     stop, abort = asyncio.Event(), asyncio.Event()
-
-    def on_sigint() -> None:
-        (abort if stop.is_set() else stop).set()
-
-    handled = threading.current_thread() is threading.main_thread()  # signals go there only
-    if handled:
-        before = signal.getsignal(signal.SIGINT)
-        loop.add_signal_handler(signal.SIGINT, on_sigint)
-    try:
-        with gc_frozen():  # not nested in another gc_frozen: its exit would unfreeze the outer
-            result = await control.run(stop, abort)
-    finally:
-        if handled:
-            loop.remove_signal_handler(signal.SIGINT)
-            signal.signal(signal.SIGINT, before)  # asyncio.run's, for the teardown after this
+    with ctrl_c_sets(stop, abort), gc_frozen():
+        # (gc_frozen not nested in another: its exit would unfreeze the outer)
+        result = await control.run(stop, abort)
     if result.fault is None and result.stopped is not None:
         how = ("the torque faded to zero and the drive was disabled" if result.stopped == "ramp"
                else "the drive was disabled at once")

@@ -12,6 +12,9 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
+import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -48,6 +51,7 @@ from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.rigs import rig_of
 from sdc_hil.experiments.runner import run
 from sdc_hil.experiments.scenario import Scenario
+from sdc_hil.foreground import Interrupted
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -137,6 +141,32 @@ def test_zero_refuses_noisy_readings() -> None:
     rig = replace(rig, encoders=replace(rig.encoders, noise_counts=20.0))
     with pytest.raises(CalibrationError, match="noisy"):
         measure_zero(Target(emulate=rig), s)
+
+
+def test_ctrl_c_during_zero_stops_the_reading_and_is_never_lost() -> None:
+    """SIGINT once the reading is under way (our handler in place): Interrupted at the next
+    sample, not a reading run to its end (120 s of lockstep samples here)."""
+    s = wrong_nominal()
+
+    def interrupt_once_reading() -> None:
+        deadline = time.monotonic() + 60
+        while getattr(signal.getsignal(signal.SIGINT), "__name__", "") != "_sighandler_noop":
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.01)
+        time.sleep(0.1)  # some samples in
+        os.kill(os.getpid(), signal.SIGINT)
+
+    sender = threading.Thread(target=interrupt_once_reading)
+    sender.start()
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(Interrupted, match="nothing written, the drive stayed disabled"):
+            measure_zero(Target(emulate=rig_with_zeros(s)), s, seconds=120.0)
+    finally:
+        sender.join()
+    assert time.monotonic() - t0 < 60
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
 
 
 def test_zero_refuses_without_feedback() -> None:

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..experiments.scenario import Scenario
-from ..foreground import run_in_foreground
+from ..foreground import Interrupted, ctrl_c_sets, run_in_foreground
 from ..link import ControllerLink, open_bus
 from ..loop import ControlLoop, LoopResult, LoopSettings
 from ..model import discretize
@@ -125,13 +125,18 @@ async def _drive(target: Target) -> AsyncIterator[_Drive]:
 
 
 async def _read_at_rest(link: ControllerLink, cycles: int, period_s: float,
-                        paced: bool) -> tuple[np.ndarray, np.ndarray]:
-    """`cycles` samples with the drive disabled: (x (n, 4), valid (n,))."""
+                        paced: bool, stop: asyncio.Event | None = None,
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """`cycles` samples with the drive disabled: (x (n, 4), valid (n,)). Interrupted if `stop`
+    is set meanwhile (checked every sample: a cancel could be lost, see foreground.py)."""
     x = np.full((cycles, 4), np.nan)
     valid = np.zeros(cycles, dtype=bool)
     counter = COUNTER_FIRST
     start = time.monotonic()
     for i in range(cycles):
+        if stop is not None and stop.is_set():
+            raise Interrupted(f"interrupted after {i} of {cycles} samples: nothing written, "
+                              "the drive stayed disabled")
         if paced:
             await asyncio.sleep(max(start + i * period_s - time.monotonic(), 0.0))
         link.send_sync(counter)
@@ -176,8 +181,10 @@ def measure_zero(target: Target, s: Scenario, seconds: float = 0.5, at: float = 
     cycles = max(int(round(seconds / s.ts)), 8)
 
     async def read() -> tuple[np.ndarray, np.ndarray]:
+        stop = asyncio.Event()
         async with _drive(target) as drive:
-            return await _read_at_rest(drive.link, cycles, s.ts, target.paced)
+            with ctrl_c_sets(stop):
+                return await _read_at_rest(drive.link, cycles, s.ts, target.paced, stop)
 
     x, valid = asyncio.run(read())
     return zero_from_readings(x, valid, s.nominal.N_m, at, limits)
