@@ -173,7 +173,7 @@ def test_hostile_clients_work_runs_in_the_loops_idle_time_only(tmp_path: Path,
                                                                daemons: list[Daemon]) -> None:
     """The server's work for hostile clients (their requests answered, their hang-ups) runs
     in the loop's idle time only: no piece starts inside a control cycle or runs into the next
-    cycle's deadline, but one that found no idle time in max_wait_s. Checked on the daemon's own
+    cycle's deadline, unless it found no idle time in max_wait_s. Checked on the daemon's own
     record of its event loop (tests/loop_census.py), since its deadline misses alone swing with
     this VM's host more than the clients could move them: they are printed, not asserted."""
     write_config(tmp_path, "realtime: {fifo_priority: 80}\n")  # as deployed, where permitted
