@@ -46,28 +46,19 @@ def write_json_atomic(path: str | Path, data: Any) -> Path:
     return write_text_atomic(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
-_AS_IS = frozenset({str, int, bool, type(None)})
-
-
 def finite_or_null(value: Any) -> Any:
     """`value` with NaN and infinities as None (strict JSON has neither), numpy as Python."""
-    # The plain types first, by exact type: every command-socket reply comes through here on
-    # the control loop's thread, and ABC isinstance checks were most of a status reply's cost.
-    kind = type(value)
-    if kind is float:
-        return value if math.isfinite(value) else None
-    if kind in _AS_IS:
+    # Concrete types before the Mapping ABC and hasattr: every command-socket reply comes
+    # through here on the control loop's thread, and those checks on every leaf were most of a
+    # status reply's cost.
+    if value is None or isinstance(value, (str, int)):
         return value
-    if kind is dict:
-        return {k: finite_or_null(v) for k, v in value.items()}
-    if kind is list or kind is tuple:
+    if isinstance(value, float):  # numpy's float64 too, made a Python float
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, (list, tuple)):
         return [finite_or_null(v) for v in value]
+    if isinstance(value, (dict, Mapping)):
+        return {k: finite_or_null(v) for k, v in value.items()}
     if hasattr(value, "tolist"):  # numpy scalars and arrays
         return finite_or_null(value.tolist())
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {k: finite_or_null(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [finite_or_null(v) for v in value]
     return value
