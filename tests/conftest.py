@@ -10,6 +10,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, settings
+
+# Hypothesis's timing checks (a slow example, slow input generation) measure this VM's host, not
+# the code: they failed a fresh-clone run while another process loaded the machine. The tests
+# check behaviour; speed is the benchmarks' (`sdc-hil bench`).
+settings.register_profile("sdc-hil", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("sdc-hil")
 
 RERUN = Path(sys.executable).parent / "rerun"  # rerun-sdk's command line
 

@@ -11,7 +11,7 @@ from importlib.resources import as_file, files
 import can
 import cantools
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from sdc_hil import protocol as p
@@ -92,7 +92,6 @@ def lsb(name: str) -> float:
 
 
 @pytest.mark.parametrize("frame_type", p.FRAME_TYPES, ids=lambda t: t.NAME)
-@settings(deadline=None)  # cantools is slow on first use
 @given(data=st.data())
 def test_encode_matches_cantools_byte_for_byte(frame_type: type[p.Frame], data: st.DataObject):
     frame = data.draw(FRAMES[frame_type])
@@ -105,7 +104,6 @@ def test_encode_matches_cantools_byte_for_byte(frame_type: type[p.Frame], data: 
 
 
 @pytest.mark.parametrize("frame_type", p.FRAME_TYPES, ids=lambda t: t.NAME)
-@settings(deadline=None)
 @given(data=st.data())
 def test_decode_matches_cantools(frame_type: type[p.Frame], data: st.DataObject):
     frame = data.draw(FRAMES[frame_type])
@@ -125,7 +123,6 @@ def test_decode_matches_cantools(frame_type: type[p.Frame], data: st.DataObject)
 
 
 @pytest.mark.parametrize("frame_type", p.FRAME_TYPES, ids=lambda t: t.NAME)
-@settings(deadline=None)
 @given(data=st.data())
 def test_decodes_what_cantools_encodes(frame_type: type[p.Frame], data: st.DataObject):
     frame = data.draw(FRAMES[frame_type])

@@ -266,7 +266,7 @@ def schema_dicts(cls: Any, depth: int = 0) -> st.SearchStrategy[dict[str, Any]]:
     return mostly(well_keyed, with_junk)
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=400)
 @given(data=mostly(schema_dicts(Scenario)))
 def test_build_raises_only_config_error(data: Any) -> None:
     try:
