@@ -22,12 +22,11 @@ from typing import NoReturn
 
 import can
 
-from sdc_hil.argtypes import fraction, non_negative_float, positive_float
+from firmware_sim.emulator import Clock, Emulator
+from firmware_sim.faults import FaultInjection
+from firmware_sim.rig import RigConfig
 from sdc_hil.errors import ConfigError
-
-from .emulator import Clock, Emulator
-from .faults import FaultInjection
-from .rig import RigConfig
+from sdc_hil.schema.argtypes import fraction, non_negative_float, positive_float
 
 PROG = "firmware_sim"
 log = logging.getLogger(PROG)

@@ -1,7 +1,7 @@
 """Drive firmware logic: the state machine a joint drive runs on its TORQUE_CMD stream.
 
 Pure logic, no I/O and no asyncio: every call takes the wall-clock time ``now`` (seconds, any
-monotonic origin) and returns the frame objects (:mod:`sdc_hil.protocol`) the drive would send.
+monotonic origin) and returns the frame objects (:mod:`sdc_hil.bus.frames`) the drive would send.
 The emulator puts this behind a bus; the unit tests drive it with hand-picked times.
 
 States (a reduced CiA 402 machine)::
@@ -36,8 +36,7 @@ import enum
 import math
 from dataclasses import dataclass, field
 
-from sdc_hil.errors import FrameError
-from sdc_hil.protocol import (
+from sdc_hil.bus.frames import (
     ControlWord,
     FaultCode,
     Frame,
@@ -50,6 +49,7 @@ from sdc_hil.protocol import (
     decode,
     emergency_for,
 )
+from sdc_hil.errors import FrameError
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,7 @@ class DriveConfig:
     heartbeat_s: float = 0.1  # s between heartbeats; 0 disables them
 
     def __post_init__(self) -> None:
-        # Messages start with the field name: sdc_hil.config.build maps them to the YAML key.
+        # Messages start with the field name: sdc_hil.schema.loader.build maps them to the YAML key.
         for name in ("torque_limit", "watchdog_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):

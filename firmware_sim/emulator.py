@@ -2,7 +2,7 @@
 
 Receiving goes through python-can's own machinery (``can.Notifier(bus, [reader], loop=...)``
 feeding a ``can.AsyncBufferedReader``); every frame is built and parsed by
-:mod:`sdc_hil.protocol`. Per SYNC the emulator answers with FEEDBACK_POS then FEEDBACK_VEL
+:mod:`sdc_hil.bus.frames`. Per SYNC the emulator answers with FEEDBACK_POS then FEEDBACK_VEL
 (echoing the SYNC counter, status and fault code); TORQUE_CMD goes to the drive logic and is
 applied on receipt, held until the next one; LOAD_CMD overrides the rig's load profile.
 
@@ -33,8 +33,11 @@ from typing import Any
 
 import can
 
-from sdc_hil.errors import FrameError
-from sdc_hil.protocol import (
+from firmware_sim.drive import DriveCounters, DriveFirmware
+from firmware_sim.faults import FaultInjection, FaultInjector
+from firmware_sim.rig import LoadChannel, RigConfig
+from firmware_sim.trace import RigTrace, TraceRecorder
+from sdc_hil.bus.frames import (
     POSITION,
     VELOCITY,
     FeedbackPos,
@@ -49,11 +52,7 @@ from sdc_hil.protocol import (
     decode_message,
     encode,
 )
-
-from .drive import DriveCounters, DriveFirmware
-from .faults import FaultInjection, FaultInjector
-from .rig import LoadChannel, RigConfig
-from .trace import RigTrace, TraceRecorder
+from sdc_hil.errors import FrameError
 
 log = logging.getLogger(__name__)
 

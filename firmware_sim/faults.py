@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sdc_hil.protocol import FrameIds
+from sdc_hil.bus.frames import FrameIds
 
 #: Identifier of the unknown-id junk frame: the CANopen LSS response, which no node of the
 #: predefined set (0x080..0x77F) uses, so it can never decode as one of our frames.

@@ -1,6 +1,6 @@
 """Rig files: the true plant, encoders, load profile and drive settings of one emulated rig.
 
-Built and validated in one place by :func:`sdc_hil.config.build` (frozen dataclasses, unknown
+Built and validated in one place by :func:`sdc_hil.schema.loader.build` (frozen dataclasses, unknown
 keys rejected, one-line errors naming file and key). Every key has a default, so
 ``RigConfig()`` is the paper's rig and code (tests, the lockstep runner) can build one from
 keyword arguments. Example: ``config/rig.yaml``.
@@ -14,11 +14,10 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
-from sdc_hil.config import build, load_yaml
-from sdc_hil.protocol import FrameIds
-
-from .drive import DriveConfig
-from .plant import EncoderParams, Encoders, Plant, PlantParams
+from firmware_sim.drive import DriveConfig
+from firmware_sim.plant import EncoderParams, Encoders, Plant, PlantParams
+from sdc_hil.bus.frames import FrameIds
+from sdc_hil.schema.loader import build, load_yaml
 
 
 @dataclass(frozen=True)

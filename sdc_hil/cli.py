@@ -12,18 +12,19 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .argtypes import node_id, non_negative_float, positive_float, positive_int
+from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
+
 from .errors import SdcError
 
 if TYPE_CHECKING:
-    from .experiments.scenario import Scenario
-    from .service_config import ServiceConfig
+    from sdc_hil.schema.scenario import Scenario
+    from sdc_hil.service.config import ServiceConfig
 
 EXIT_USAGE = 2
 
 
 def _controllers(text: str) -> tuple[str, ...]:
-    from .controllers import FACTORIES
+    from sdc_hil.core.registry import FACTORIES
 
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     bad = [n for n in names if n not in FACTORIES]
@@ -35,8 +36,9 @@ def _controllers(text: str) -> tuple[str, ...]:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from .experiments.experiment import as_json, print_table, run_experiment
-    from .experiments.scenario import load_scenario
+    from sdc_hil.experiments.experiment import as_json, print_table, run_experiment
+    from sdc_hil.schema.scenario import load_scenario
+
     from .fileio import write_json_atomic
 
     s = load_scenario(args.scenario)
@@ -50,14 +52,15 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         write_json_atomic(args.json, as_json(s, results))
         print(f"wrote {args.json}")
     if args.plot:
-        from .experiments.plots import plot_scenario
+        from sdc_hil.experiments.plots import plot_scenario
 
         print(f"wrote {plot_scenario(s, results, args.plot)}")
     return 0
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from .experiments.reproduce import reproduce
+    from sdc_hil.experiments.reproduce import reproduce
+
     from .fileio import write_json_atomic
 
     plots = Path(args.plots) if args.plots else None
@@ -74,11 +77,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.loop and args.passes is not None:
         raise SdcError("bench: --passes is for the solver bench, not --loop (one real-time run)")
     if args.loop:
-        from .experiments.loop_bench import run_loop_bench
+        from sdc_hil.experiments.loop_bench import run_loop_bench
 
         run_loop_bench(seconds=args.seconds, json_path=args.json, out=sys.stdout)
         return 0
-    from .bench import PASSES, run_bench
+    from sdc_hil.experiments.bench import PASSES, run_bench
 
     run_bench(horizons=tuple(args.horizons), json_path=args.json, out=sys.stdout,
               passes=args.passes or PASSES)
@@ -86,15 +89,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _scenario(text: str) -> Scenario:
-    from .experiments.scenario import find_scenario
+    from sdc_hil.schema.scenario import find_scenario
 
     return find_scenario(text)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from firmware_sim.emulator import Clock
-
-    from .experiments.demo import run_demo
+    from sdc_hil.experiments.demo import run_demo
 
     s = _scenario(args.scenario)
     seconds = args.seconds if args.seconds is not None else s.duration
@@ -105,9 +107,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from sdc_hil.bus.frames import FrameIds
+    from sdc_hil.experiments.replay import Timing, as_json, replay_capture, replay_metrics, report
+
     from .fileio import write_json_atomic
-    from .protocol import FrameIds
-    from .replay import Timing, as_json, replay_capture, replay_metrics, report
 
     s = _scenario(args.scenario)
     r = replay_capture(args.capture, s, args.controller, ids=FrameIds(args.node),
@@ -125,7 +128,7 @@ def _service_config(args: argparse.Namespace) -> ServiceConfig:
     given on the command line in place of its key."""
     from dataclasses import replace
 
-    from .service_config import ServiceConfig, SocketSettings, Start, load_service_config
+    from sdc_hil.service.config import ServiceConfig, SocketSettings, Start, load_service_config
 
     def given(**kw: Any) -> dict[str, Any]:  # None: not on the command line
         return {k: v for k, v in kw.items() if v is not None}
@@ -162,7 +165,7 @@ def _service_config(args: argparse.Namespace) -> ServiceConfig:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .daemon import ServiceOptions, run_daemon
+    from sdc_hil.service.daemon import ServiceOptions, run_daemon
 
     options = ServiceOptions(
         emulate=args.emulate, emulate_trace=Path(args.emulate_trace) if args.emulate_trace
@@ -204,7 +207,7 @@ def _cpus(text: str) -> tuple[int, ...]:
 
 def _capture_path(text: str) -> Path:
     """An .asc or .blf path (python-can picks its log writer from the suffix)."""
-    from .capture import CaptureError, check_capture_path
+    from sdc_hil.bus.capture import CaptureError, check_capture_path
 
     try:
         return check_capture_path(text)
@@ -344,8 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--stall-after", type=positive_float, default=None, help=argparse.SUPPRESS)
     u.set_defaults(func=cmd_run)
 
-    from .calibration.cli import register as register_calibrate
-    from .command.verbs import register as register_verbs
+    from sdc_hil.calibration.cli import register as register_calibrate
+    from sdc_hil.service.command.verbs import register as register_verbs
 
     register_verbs(sub)  # status, enable, disable, stop, reset, jog, limits, reference
     register_calibrate(sub)  # calibrate zero | identify
@@ -356,10 +359,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "run":
-        from .logs import setup_logging
+        from sdc_hil.service.logs import setup_logging
 
         setup_logging(verbose=args.verbose)
-    from .foreground import Interrupted
+    from sdc_hil.runtime.foreground import Interrupted
 
     try:
         return int(args.func(args))

@@ -30,9 +30,9 @@ sys.path[0] = str(Path(__file__).resolve().parents[1])  # this checkout's sdc_hi
 
 import numpy as np  # noqa: E402
 
-from sdc_hil.command.server import CommandServer  # noqa: E402
-from sdc_hil.idle import IdleTime  # noqa: E402
-from sdc_hil.loop import ControlLoop  # noqa: E402
+from sdc_hil.runtime.idle import IdleTime  # noqa: E402
+from sdc_hil.runtime.loop import ControlLoop  # noqa: E402
+from sdc_hil.service.command.server import CommandServer  # noqa: E402
 
 OUT = sys.argv.pop(1)
 

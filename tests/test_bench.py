@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sdc_hil import bench
-from sdc_hil.experiments.scenario import load_scenario
+from sdc_hil.experiments import bench
+from sdc_hil.schema.scenario import load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 

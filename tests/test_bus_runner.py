@@ -20,17 +20,17 @@ import pytest
 
 from firmware_sim.emulator import Emulator
 from firmware_sim.faults import FaultInjection
+from sdc_hil.bus.emulated import rig_of
+from sdc_hil.bus.frames import ControlWord, FaultCode, decode_message
+from sdc_hil.bus.link import ControllerLink
 from sdc_hil.experiments import bus_runner
 from sdc_hil.experiments.bus_runner import run_on_bus
 from sdc_hil.experiments.metrics import compute
+from sdc_hil.experiments.replay import read_messages
 from sdc_hil.experiments.reproduce import load_named
-from sdc_hil.experiments.rigs import rig_of
 from sdc_hil.experiments.runner import controller_of, run
-from sdc_hil.foreground import Interrupted
-from sdc_hil.link import ControllerLink
-from sdc_hil.loop import ControlLoop, LoopSettings
-from sdc_hil.protocol import ControlWord, FaultCode, decode_message
-from sdc_hil.replay import read_messages
+from sdc_hil.runtime.foreground import Interrupted
+from sdc_hil.runtime.loop import ControlLoop, LoopSettings
 
 pytestmark = pytest.mark.timeout(240)
 

@@ -25,6 +25,7 @@ from numpy.testing import assert_allclose
 
 from firmware_sim.plant import EncoderParams, Encoders
 from firmware_sim.rig import RigConfig
+from sdc_hil.bus.emulated import rig_of
 from sdc_hil.calibration.cli import register
 from sdc_hil.calibration.excitation import ExcitationSettings
 from sdc_hil.calibration.file import (
@@ -48,10 +49,9 @@ from sdc_hil.calibration.session import (
 from sdc_hil.errors import ConfigError
 from sdc_hil.experiments.metrics import compute
 from sdc_hil.experiments.reproduce import load_named
-from sdc_hil.experiments.rigs import rig_of
 from sdc_hil.experiments.runner import run
-from sdc_hil.experiments.scenario import Scenario
-from sdc_hil.foreground import Interrupted
+from sdc_hil.runtime.foreground import Interrupted
+from sdc_hil.schema.scenario import Scenario
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -379,7 +379,7 @@ def parser() -> argparse.ArgumentParser:
 
 def test_cli_zero_writes_the_file_and_keeps_the_model(tmp_path: Path,
                                                       capsys: pytest.CaptureFixture[str]) -> None:
-    from sdc_hil.experiments.rigs import write_rig
+    from sdc_hil.bus.emulated import write_rig
 
     s = wrong_nominal()
     rig_file = write_rig(rig_with_zeros(s), tmp_path / "rig.yaml")
@@ -424,8 +424,8 @@ def test_cli_identify_prints_the_table(tmp_path: Path,
 def test_the_daemon_runs_on_a_calibration_file(tmp_path: Path) -> None:
     """`sdc-hil run --calibration FILE` (or `calibration:` in its config): the controller's
     nominal model is the calibrated one and the loop subtracts the encoder zeros."""
-    from sdc_hil.daemon import plan
-    from sdc_hil.service_config import ServiceConfig, Start
+    from sdc_hil.service.config import ServiceConfig, Start
+    from sdc_hil.service.daemon import plan
 
     cal = Calibration(J_m=6.1e-4, I_m=1.4e-3, K_m=30.5, motor_zero_rad=0.01,
                       link_zero_rad=-0.02, method="zero")

@@ -32,19 +32,15 @@ import pytest
 
 from firmware_sim.emulator import Emulator
 from firmware_sim.faults import FaultInjection
-from sdc_hil.capture import CaptureError, CaptureWriter
+from sdc_hil.bus.capture import CaptureError, CaptureWriter
+from sdc_hil.bus.emulated import rig_of
+from sdc_hil.bus.frames import FrameIds
+from sdc_hil.bus.link import ControllerLink
 from sdc_hil.cli import main
 from sdc_hil.errors import SdcError
 from sdc_hil.experiments.bus_runner import BusRun, run_on_bus
 from sdc_hil.experiments.metrics import METRICS, compute
-from sdc_hil.experiments.reproduce import load_named
-from sdc_hil.experiments.rigs import rig_of
-from sdc_hil.experiments.runner import controller_of
-from sdc_hil.experiments.scenario import Scenario, scenario_dir
-from sdc_hil.link import ControllerLink
-from sdc_hil.loop import ControlLoop, LoopSettings
-from sdc_hil.protocol import FrameIds
-from sdc_hil.replay import (
+from sdc_hil.experiments.replay import (
     TORQUE_LSB,
     Replay,
     period_index,
@@ -53,6 +49,10 @@ from sdc_hil.replay import (
     replay_capture,
     replay_metrics,
 )
+from sdc_hil.experiments.reproduce import load_named
+from sdc_hil.experiments.runner import controller_of
+from sdc_hil.runtime.loop import ControlLoop, LoopSettings
+from sdc_hil.schema.scenario import Scenario, scenario_dir
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -383,8 +383,8 @@ def test_reading_and_replaying_a_capture_needs_no_firmware_sim(
     s, _, path = lockstep
     code = (
         "import sys\n"
-        "from sdc_hil.experiments.scenario import load_scenario\n"
-        "from sdc_hil.replay import replay_capture\n"
+        "from sdc_hil.schema.scenario import load_scenario\n"
+        "from sdc_hil.experiments.replay import replay_capture\n"
         f"s = load_scenario({str(scenario_dir() / (s.name + '.yaml'))!r})\n"
         f"r = replay_capture({str(path)!r}, s)\n"
         "assert r.agreement.over_lsb == 0, r.agreement\n"

@@ -35,9 +35,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from sdc_hil.command import trajectory, verbs
-from sdc_hil.command.client import BadReply, DaemonTimeout, DaemonUnavailable, request
-from sdc_hil.command.protocol import (
+from sdc_hil.errors import ConfigError, SdcError
+from sdc_hil.runtime.idle import IdleTime
+from sdc_hil.runtime.realtime import BACKGROUND_NICE
+from sdc_hil.service.command import trajectory, verbs
+from sdc_hil.service.command.client import BadReply, DaemonTimeout, DaemonUnavailable, request
+from sdc_hil.service.command.server import COST_HALF_LIFE_S, CommandServer, CommandSocketError
+from sdc_hil.service.command.trajectory import load_trajectory, parse_trajectory
+from sdc_hil.service.command.wire import (
     FileReference,
     HoldReference,
     Jog,
@@ -52,11 +57,6 @@ from sdc_hil.command.protocol import (
     parse_reply,
     parse_request,
 )
-from sdc_hil.command.server import COST_HALF_LIFE_S, CommandServer, CommandSocketError
-from sdc_hil.command.trajectory import load_trajectory, parse_trajectory
-from sdc_hil.errors import ConfigError, SdcError
-from sdc_hil.idle import IdleTime
-from sdc_hil.realtime import BACKGROUND_NICE
 
 pytestmark = pytest.mark.timeout(60)
 REPO = Path(__file__).resolve().parents[1]
@@ -449,7 +449,7 @@ def test_a_flood_of_refused_connections_logs_one_warning_a_second(
         for s in held:
             s.sendall(b'{"cmd": "status"}\n')
             assert read_lines(s, 1)[0]["ok"] is True
-        with caplog.at_level(logging.WARNING, logger="sdc_hil.command.server"):
+        with caplog.at_level(logging.WARNING, logger="sdc_hil.service.command.server"):
             for _ in range(20):
                 with connect(server.path) as extra:
                     assert "too many clients" in read_lines(extra, 1)[0]["error"]
@@ -608,7 +608,7 @@ def test_hostile_client_cannot_stall_the_event_loop(sock_path: Path, case: str,
         hostile.join()
         return late
 
-    with caplog.at_level(logging.WARNING, logger="sdc_hil.command.server"):
+    with caplog.at_level(logging.WARNING, logger="sdc_hil.service.command.server"):
         late = asyncio.run(main())
     assert logged in caplog.text
     assert len(late) > 50
@@ -725,7 +725,7 @@ def public_dir() -> Iterator[Path]:
 
 CLIENT_AS_USER = """
 import sys
-from sdc_hil.command.client import request, ClientError
+from sdc_hil.service.command.client import request, ClientError
 try:
     print(request(sys.argv[1], "status")["ok"])
 except ClientError as exc:

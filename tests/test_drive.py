@@ -9,9 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from firmware_sim.drive import DriveConfig, DriveFirmware, DriveState
-from sdc_hil.config import build
-from sdc_hil.errors import ConfigError
-from sdc_hil.protocol import (
+from sdc_hil.bus.frames import (
     ControlWord,
     EmcyCode,
     Emergency,
@@ -25,6 +23,8 @@ from sdc_hil.protocol import (
     encode,
     encode_torque_command,
 )
+from sdc_hil.errors import ConfigError
+from sdc_hil.schema.loader import build
 
 IDS = FrameIds(1)
 WATCHDOG = 0.05

@@ -33,8 +33,7 @@ from firmware_sim.faults import UNKNOWN_ID, FaultInjection, FaultInjector
 from firmware_sim.plant import EncoderParams, PlantParams
 from firmware_sim.rig import LoadChannel, LoadKind, LoadProfile, PlantConfig, RigConfig
 from firmware_sim.trace import RigTrace
-from sdc_hil.errors import ConfigError
-from sdc_hil.protocol import (
+from sdc_hil.bus.frames import (
     ControlWord,
     EmcyCode,
     Emergency,
@@ -56,6 +55,7 @@ from sdc_hil.protocol import (
     encode,
     next_counter,
 )
+from sdc_hil.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 RIG_FILE = REPO / "config" / "rig.yaml"

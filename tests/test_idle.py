@@ -10,11 +10,11 @@ import can
 import numpy as np
 import pytest
 
-from sdc_hil.command.client import request
-from sdc_hil.command.server import CommandServer
-from sdc_hil.idle import IdleTime
-from sdc_hil.link import ControllerLink
-from sdc_hil.loop import ControlLoop, LoopSettings
+from sdc_hil.bus.link import ControllerLink
+from sdc_hil.runtime.idle import IdleTime
+from sdc_hil.runtime.loop import ControlLoop, LoopSettings
+from sdc_hil.service.command.client import request
+from sdc_hil.service.command.server import CommandServer
 from tests.test_command_socket import FakeHandler
 from tests.test_loop_link import IDS, Constant, Responder, bus_pair
 

@@ -14,11 +14,7 @@ import can
 import numpy as np
 import pytest
 
-from sdc_hil.controller import Controller, StepInfo
-from sdc_hil.jitter import JitterLog, format_summary
-from sdc_hil.link import ControllerLink
-from sdc_hil.loop import ControlLoop, LoopSettings
-from sdc_hil.protocol import (
+from sdc_hil.bus.frames import (
     ControlWord,
     FaultCode,
     FrameIds,
@@ -29,7 +25,11 @@ from sdc_hil.protocol import (
     encode_feedback_pos,
     encode_feedback_vel,
 )
-from sdc_hil.timer import PeriodicTimer
+from sdc_hil.bus.link import ControllerLink
+from sdc_hil.core.controller import Controller, StepInfo
+from sdc_hil.runtime.jitter import JitterLog, format_summary
+from sdc_hil.runtime.loop import ControlLoop, LoopSettings
+from sdc_hil.runtime.timer import PeriodicTimer
 
 pytestmark = pytest.mark.timeout(60)
 IDS = FrameIds(1)

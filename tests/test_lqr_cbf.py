@@ -20,11 +20,11 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from sdc_hil.cbf import one_step_bounds
-from sdc_hil.controllers import make_controller
-from sdc_hil.lqr import LqrCbfController
-from sdc_hil.model import DiscreteModel, Discretization, JointParams, discretize
-from sdc_hil.settings import ControllerSettings, Limits
+from sdc_hil.core.cbf import one_step_bounds
+from sdc_hil.core.lqr import LqrCbfController
+from sdc_hil.core.model import DiscreteModel, Discretization, JointParams, discretize
+from sdc_hil.core.registry import make_controller
+from sdc_hil.schema.controller import ControllerSettings, Limits
 
 LIMITS = Limits(y_min=-0.5, y_max=0.5, u_min=-12.0, u_max=12.0)
 J_0 = 0.70e-3

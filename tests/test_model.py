@@ -9,7 +9,7 @@ import pytest
 import scipy.linalg
 from numpy.testing import assert_allclose
 
-from sdc_hil.model import Discretization, JointParams, continuous, discretize, steady_state_map
+from sdc_hil.core.model import Discretization, JointParams, continuous, discretize, steady_state_map
 
 # The paper's rig (J_m = 0.54e-3 is the truth; the controller's nominal J_0 differs on purpose).
 J_0, I_M, K_M = 0.70e-3, 1.0e-3, 38.5

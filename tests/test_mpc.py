@@ -14,10 +14,13 @@ import pytest
 import quadprog
 from numpy.testing import assert_allclose
 
-from sdc_hil.controller import Controller
-from sdc_hil.controllers import make_controller
+from sdc_hil.core.controller import Controller
+from sdc_hil.core.model import DiscreteModel, Discretization, JointParams, discretize
+from sdc_hil.core.mpc import MpcController, state_weight, terminal_weight
+from sdc_hil.core.registry import make_controller
 from sdc_hil.experiments.runner import run
-from sdc_hil.experiments.scenario import (
+from sdc_hil.schema.controller import ControllerSettings, Limits
+from sdc_hil.schema.scenario import (
     Channel,
     DisturbanceKind,
     DisturbanceSpec,
@@ -29,9 +32,6 @@ from sdc_hil.experiments.scenario import (
     ReferenceSpec,
     Scenario,
 )
-from sdc_hil.model import DiscreteModel, Discretization, JointParams, discretize
-from sdc_hil.mpc import MpcController, state_weight, terminal_weight
-from sdc_hil.settings import ControllerSettings, Limits
 
 NOMINAL = JointParams(J_0=0.70e-3, I_m=1.0e-3, K_m=38.5, N_m=1.0)
 TS = 1e-3

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from sdc_hil.model import DiscreteModel, Discretization, JointParams, discretize
-from sdc_hil.observer import DisturbanceObserver, observer_gain
+from sdc_hil.core.model import DiscreteModel, Discretization, JointParams, discretize
+from sdc_hil.core.observer import DisturbanceObserver, observer_gain
 
 NOMINAL = JointParams(J_0=0.70e-3, I_m=1.0e-3, K_m=38.5, N_m=1.0)
 TS = 1e-3

@@ -23,14 +23,17 @@ import pytest
 
 from firmware_sim.emulator import Clock, Emulator
 from firmware_sim.rig import LoadKind, LoadProfile
-from sdc_hil.command import protocol as proto
+from sdc_hil.bus.emulated import rig_of
+from sdc_hil.bus.frames import ControlWord, StatusBits
+from sdc_hil.bus.link import ControllerLink
 from sdc_hil.errors import ConfigError
 from sdc_hil.experiments.reproduce import load_named
-from sdc_hil.experiments.rigs import rig_of
-from sdc_hil.experiments.scenario import scenario_controller
-from sdc_hil.link import ControllerLink
-from sdc_hil.loop import ControlLoop, LoopEvents, LoopSettings
-from sdc_hil.operator import (
+from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
+from sdc_hil.runtime.references import Jog, Sine
+from sdc_hil.runtime.supervisor import Mode, SoftLimits, Supervisor
+from sdc_hil.schema.scenario import scenario_controller
+from sdc_hil.service.command import wire as proto
+from sdc_hil.service.command.operator import (
     CommandRefused,
     JogSettings,
     JointLimits,
@@ -38,9 +41,6 @@ from sdc_hil.operator import (
     ServiceInfo,
     load_soft_limits,
 )
-from sdc_hil.protocol import ControlWord, StatusBits
-from sdc_hil.references import Jog, Sine
-from sdc_hil.supervisor import Mode, SoftLimits, Supervisor
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -356,7 +356,7 @@ def test_a_trajectory_file_is_taken_from_the_loader_process(tmp_path):
 
 
 def test_start_disabled_without_a_socket_is_a_config_error(tmp_path):
-    from sdc_hil.service_config import load_service_config
+    from sdc_hil.service.config import load_service_config
 
     cfg = tmp_path / "daemon.yaml"
     cfg.write_text("scenario: table2_group1\n")

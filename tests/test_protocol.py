@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from sdc_hil import protocol as p
+from sdc_hil.bus import frames as p
 from sdc_hil.errors import FrameError
 
 IDS = p.FrameIds()  # node 1, the node the DBC is written for

@@ -12,12 +12,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sdc_hil.config import build
-from sdc_hil.controllers import FACTORIES
+from sdc_hil.core.model import Discretization
+from sdc_hil.core.registry import FACTORIES
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.experiments.runner import controller_of, encoders_of, plant_of
-from sdc_hil.experiments.scenario import Scenario, load_scenario
-from sdc_hil.model import Discretization
+from sdc_hil.schema.loader import build
+from sdc_hil.schema.scenario import Scenario, load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -46,12 +46,12 @@ import can
 import numpy as np
 import pytest
 
-from sdc_hil import realtime
-from sdc_hil.link import ControllerLink
-from sdc_hil.logs import JournalFormatter, priority, setup_logging, stderr_is_journal
-from sdc_hil.loop import ControlLoop, LoopEvents, LoopSettings
-from sdc_hil.notify import SystemdNotify, WatchdogPinger, watchdog_interval
-from sdc_hil.protocol import ControlWord, Sync, decode_message
+from sdc_hil.bus.frames import ControlWord, Sync, decode_message
+from sdc_hil.bus.link import ControllerLink
+from sdc_hil.runtime import realtime
+from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
+from sdc_hil.service.logs import JournalFormatter, priority, setup_logging, stderr_is_journal
+from sdc_hil.service.notify import SystemdNotify, WatchdogPinger, watchdog_interval
 from tests.test_loop_link import IDS, Constant, Responder, bus_pair
 
 pytestmark = pytest.mark.timeout(120)
@@ -274,7 +274,7 @@ def test_ready_status_watchdog_stopping_and_the_torque_ramp(
     lines = d.stderr.splitlines()
     assert lines and all(re.match(r"<[2-7]>", line) for line in lines), lines[:5]
     assert not any(TIMESTAMP.search(line) for line in lines)
-    assert any(line.startswith("<6>sdc_hil.daemon: SIGTERM: stopping, torque to zero")
+    assert any(line.startswith("<6>sdc_hil.service.daemon: SIGTERM: stopping, torque to zero")
                for line in lines)
     assert "stopped: ramped to zero on request" in d.stdout
 
@@ -622,7 +622,7 @@ def test_each_refused_knob_is_one_warning_and_listed(
     monkeypatch.setattr(realtime.os, "sched_setaffinity", _refuse(errno.EINVAL))
     monkeypatch.setattr(realtime, "_mlockall", lambda flags: errno.ENOMEM)
     monkeypatch.setattr(realtime.os, "sched_getscheduler", lambda pid: os.SCHED_OTHER)
-    caplog.set_level(logging.WARNING, "sdc_hil.realtime")
+    caplog.set_level(logging.WARNING, "sdc_hil.runtime.realtime")
     report = realtime.apply(realtime.RealtimeSettings(fifo_priority=80, cpus=(7,),
                                                       mlockall=True, freeze_gc=True))
     assert report.applied == ["gc off"]
@@ -722,7 +722,7 @@ def test_writer_threads_drop_to_background_priority() -> None:
     process (threads inherit the policy): they must not compete with the loop."""
     import threading
 
-    from sdc_hil.realtime import BACKGROUND_NICE, background_thread, set_fifo
+    from sdc_hil.runtime.realtime import BACKGROUND_NICE, background_thread, set_fifo
 
     seen: dict[str, int] = {}
 
@@ -744,9 +744,9 @@ def test_writer_threads_drop_to_background_priority() -> None:
 def test_the_emulated_rig_has_end_stops_beyond_the_hard_limits() -> None:
     """`run --emulate`: a joint left unpowered under a load comes to rest in an end stop, as
     on a rig, instead of spinning away (firmware_sim/plant.py has the contact)."""
-    from sdc_hil import daemon
-    from sdc_hil.experiments.scenario import find_scenario
-    from sdc_hil.operator import JointLimits
+    from sdc_hil.schema.scenario import find_scenario
+    from sdc_hil.service import daemon
+    from sdc_hil.service.command.operator import JointLimits
 
     s = find_scenario("table2_group1")
     thread = daemon._start_emulator(s, 1, f"stops-{os.getpid()}", None, False,

@@ -22,9 +22,9 @@ import can
 import numpy as np
 import pytest
 
-from sdc_hil.command.client import request
-from sdc_hil.operator import JointLimits, load_soft_limits
-from sdc_hil.protocol import ControlWord
+from sdc_hil.bus.frames import ControlWord
+from sdc_hil.service.command.client import request
+from sdc_hil.service.command.operator import JointLimits, load_soft_limits
 from tests.conftest import RERUN
 from tests.test_service import PERIOD_MS, REPO, Daemon, start_daemon
 from tests.test_telemetry import read_series

@@ -12,11 +12,13 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
-from ..argtypes import node_id, positive_float
+from sdc_hil.schema.argtypes import node_id, positive_float
+
 from .file import Calibration, load_calibration, write_calibration
 
 if TYPE_CHECKING:
-    from ..experiments.scenario import Scenario
+    from sdc_hil.schema.scenario import Scenario
+
     from .session import IdentifyRun, Target, ZeroReading
 
 DEFAULT_OUT = "out/calibration.yaml"
@@ -30,8 +32,7 @@ def _target(args: argparse.Namespace, s: Scenario) -> Target:
     if not args.emulate:
         return Target(args.interface, args.channel, args.node, lockstep=args.lockstep)
     from firmware_sim.rig import RigConfig
-
-    from ..experiments.rigs import rig_of
+    from sdc_hil.bus.emulated import rig_of
 
     rig = RigConfig.from_file(args.emulate_rig) if args.emulate_rig else rig_of(s, args.seed)
     return Target(emulate=rig)
@@ -43,7 +44,8 @@ def _base(path: Path, s: Scenario) -> Calibration:
 
 
 def cmd_zero(args: argparse.Namespace) -> int:
-    from ..cli import _scenario  # a file or a built-in name, as the other commands take it
+    from sdc_hil.cli import _scenario  # a file or a built-in name, as the other commands take it
+
     from .session import measure_zero
 
     s = _scenario(args.scenario)
@@ -57,7 +59,8 @@ def cmd_zero(args: argparse.Namespace) -> int:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    from ..cli import _scenario
+    from sdc_hil.cli import _scenario
+
     from .excitation import ExcitationSettings
     from .session import run_identify
 

@@ -16,11 +16,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..controller import Controller, StepInfo
-from ..lqr import cbf_filter
-from ..model import DiscreteModel, steady_state_map
-from ..mpc import lqr_gain
-from ..settings import ControllerSettings, Limits
+from sdc_hil.core.controller import Controller, StepInfo
+from sdc_hil.core.lqr import cbf_filter
+from sdc_hil.core.model import DiscreteModel, steady_state_map
+from sdc_hil.core.mpc import lqr_gain
+from sdc_hil.schema.controller import ControllerSettings, Limits
+
 from .file import Calibration, zeroed
 
 

@@ -1,6 +1,6 @@
 """The calibration file: the identified nominal model and the encoder zero offsets of one rig.
 
-YAML, built and validated by :func:`sdc_hil.config.build` (one-line ConfigError naming file, key
+YAML, built and validated by :func:`sdc_hil.schema.loader.build` (one-line ConfigError naming file, key
 and reason), written atomically. The controller uses it as its nominal model
 (:func:`apply_calibration`) and subtracts the zero offsets from every measurement
 (:func:`zeroed`). The friction estimates are recorded for the operator: the nominal model (15)
@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..config import build, load_yaml
-from ..errors import ConfigError
-from ..experiments.scenario import NominalSpec, Scenario
-from ..fileio import write_text_atomic
+from sdc_hil.errors import ConfigError
+from sdc_hil.fileio import write_text_atomic
+from sdc_hil.schema.loader import build, load_yaml
+from sdc_hil.schema.scenario import NominalSpec, Scenario
 
 METHODS = ("nominal", "zero", "identify", "zero+identify")
 

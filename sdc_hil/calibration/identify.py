@@ -26,7 +26,7 @@ import numpy as np
 from scipy.optimize import lsq_linear
 from scipy.signal import butter, sosfiltfilt
 
-from ..errors import SdcError
+from sdc_hil.errors import SdcError
 
 NAMES = ("J_m", "K_m", "coulomb_motor", "viscous_motor", "I_m", "coulomb_link", "viscous_link")
 

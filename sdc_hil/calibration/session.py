@@ -26,20 +26,20 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..experiments.scenario import Scenario
-from ..foreground import Interrupted, ctrl_c_sets, run_in_foreground
-from ..link import ControllerLink, open_bus
-from ..loop import ControlLoop, LoopResult, LoopSettings
-from ..model import discretize
-from ..protocol import COUNTER_FIRST, POSITION, ControlWord, FrameIds, next_counter
+from sdc_hil.bus.frames import COUNTER_FIRST, POSITION, ControlWord, FrameIds, next_counter
+from sdc_hil.bus.link import ControllerLink, open_bus
+from sdc_hil.core.model import discretize
+from sdc_hil.runtime.foreground import Interrupted, ctrl_c_sets, run_in_foreground
+from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
+from sdc_hil.schema.scenario import Scenario
+
 from .excitation import ExcitationController, ExcitationSettings, Multisine
 from .file import Calibration, Fit, apply_calibration
 from .identify import CalibrationError, Identified, IdentifyOptions, identify
 
 if TYPE_CHECKING:
     from firmware_sim.rig import RigConfig
-
-    from ..experiments.bus_runner import EmulatorThread
+    from sdc_hil.experiments.bus_runner import EmulatorThread
 
 COUNT = POSITION.scale  # rad per encoder count, as the frames carry positions
 
@@ -98,8 +98,7 @@ async def _drive(target: Target) -> AsyncIterator[_Drive]:
     interface, channel, node_id = target.interface, target.channel, target.node_id
     if target.emulate is not None:
         from firmware_sim.emulator import Clock, Emulator
-
-        from ..experiments.bus_runner import LOCKSTEP_WATCHDOG_S, EmulatorThread
+        from sdc_hil.experiments.bus_runner import LOCKSTEP_WATCHDOG_S, EmulatorThread
 
         rig = target.emulate
         # As in bus_runner: lockstep cycles are unpaced, so the drive's 50 ms wall-clock

@@ -29,14 +29,14 @@ import numpy as np
 from firmware_sim.emulator import Clock, Emulator
 from firmware_sim.faults import FaultInjection
 from firmware_sim.trace import RigTrace
+from sdc_hil.bus.emulated import rig_of, write_rig
+from sdc_hil.bus.link import ControllerLink, open_bus
+from sdc_hil.errors import BusError
+from sdc_hil.runtime.foreground import run_in_foreground
+from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
+from sdc_hil.schema.scenario import Scenario
 
-from ..errors import BusError
-from ..foreground import run_in_foreground
-from ..link import ControllerLink, open_bus
-from ..loop import ControlLoop, LoopResult, LoopSettings
-from .rigs import rig_of, write_rig
 from .runner import Trace, controller_of
-from .scenario import Scenario
 
 LOCKSTEP_WATCHDOG_S = 1.0
 

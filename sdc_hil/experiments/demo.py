@@ -21,17 +21,17 @@ from pathlib import Path
 from typing import TextIO
 
 from firmware_sim.emulator import Clock
+from sdc_hil.bus.frames import bus_load
+from sdc_hil.core.registry import SHORT
+from sdc_hil.fileio import write_json_atomic
+from sdc_hil.runtime.jitter import format_summary
+from sdc_hil.runtime.loop import LoopSettings
+from sdc_hil.schema.scenario import Scenario
 
-from ..controllers import SHORT
-from ..fileio import write_json_atomic
-from ..jitter import format_summary
-from ..loop import LoopSettings
-from ..protocol import bus_load
 from .bus_runner import BusRun, run_against_process, run_paced_in_process
 from .experiment import ControllerResult, fmt
 from .metrics import compute
 from .plots import plot_scenario
-from .scenario import Scenario
 
 # 50 ms without feedback before the safe stop: a Python emulator sharing this machine stalls for
 # 10-20 ms now and then; a rig drive answering in microseconds can use a K of a few cycles.

@@ -5,10 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TextIO
 
-from ..controllers import SHORT
+from sdc_hil.core.registry import SHORT
+from sdc_hil.schema.scenario import Scenario
+
 from .metrics import summarize
 from .runner import Trace, run
-from .scenario import Scenario
 
 
 @dataclass(frozen=True)

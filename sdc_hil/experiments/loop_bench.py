@@ -14,10 +14,11 @@ import time
 from pathlib import Path
 from typing import TextIO
 
-from ..fileio import write_json_atomic
-from ..jitter import format_summary
-from ..loop import LoopSettings
-from ..protocol import bus_load, cycle_bits
+from sdc_hil.bus.frames import bus_load, cycle_bits
+from sdc_hil.fileio import write_json_atomic
+from sdc_hil.runtime.jitter import format_summary
+from sdc_hil.runtime.loop import LoopSettings
+
 from .bus_runner import run_paced_in_process
 from .reproduce import load_named
 

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from sdc_hil.schema.scenario import DisturbanceKind, ErrorReference, Scenario
+
 from .runner import Trace
-from .scenario import DisturbanceKind, ErrorReference, Scenario
 
 METRICS = ("rmse", "mae", "iae", "mvf", "mad", "msf", "settling_time", "max_violation",
            "steady_state_error", "solver_failures", "slack_steps")

@@ -12,10 +12,11 @@ matplotlib.use("Agg")  # no display on a rig PC or in CI
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ..controllers import SHORT  # noqa: E402
+from sdc_hil.core.registry import SHORT  # noqa: E402
+from sdc_hil.schema.scenario import DisturbanceKind, Scenario  # noqa: E402
+
 from .experiment import ControllerResult  # noqa: E402
 from .metrics import tracking_reference  # noqa: E402
-from .scenario import DisturbanceKind, Scenario  # noqa: E402
 
 
 def _zoom_window(s: Scenario, results: list[ControllerResult]) -> tuple[float, float]:

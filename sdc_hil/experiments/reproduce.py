@@ -9,11 +9,12 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, TextIO
 
-from ..controllers import SHORT
-from ..model import Discretization
+from sdc_hil.core.model import Discretization
+from sdc_hil.core.registry import SHORT
+from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_dir
+
 from .experiment import ControllerResult, as_json, fmt, print_table, run_experiment
 from .plots import plot_scenario
-from .scenario import Scenario, load_scenario, scenario_dir
 
 TABLE1 = ("table1_limit_0.50", "table1_limit_0.45")
 TABLE2 = ("table2_group1", "table2_group2")

@@ -12,10 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_sim.plant import EncoderParams, Encoders, Plant, PlantParams
-
-from ..controller import Controller
-from ..errors import ConfigError
-from .scenario import Channel, Scenario, scenario_controller
+from sdc_hil.core.controller import Controller
+from sdc_hil.errors import ConfigError
+from sdc_hil.schema.scenario import Channel, Scenario, scenario_controller
 
 
 @dataclass(frozen=True)

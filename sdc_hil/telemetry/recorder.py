@@ -24,8 +24,8 @@ from types import TracebackType
 import numpy as np
 import rerun as rr
 
-from ..errors import ConfigError, SdcError
-from ..realtime import background_thread
+from sdc_hil.errors import ConfigError, SdcError
+from sdc_hil.runtime.realtime import background_thread
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import ArrayLike  # noqa: E402
 
-from ..fileio import write_bytes_atomic  # noqa: E402
+from sdc_hil.fileio import write_bytes_atomic  # noqa: E402
 
 DPI = 110  # as the experiment plots
 

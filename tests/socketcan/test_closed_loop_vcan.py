@@ -44,16 +44,8 @@ import pytest
 from firmware_sim.drive import DriveConfig
 from firmware_sim.emulator import Clock
 from firmware_sim.trace import RigTrace
-from sdc_hil.errors import FrameError
-from sdc_hil.experiments.bus_runner import EmulatorProcess
-from sdc_hil.experiments.metrics import compute
-from sdc_hil.experiments.reproduce import load_named
-from sdc_hil.experiments.rigs import rig_of, write_rig
-from sdc_hil.experiments.runner import Trace, controller_of, run
-from sdc_hil.experiments.scenario import Scenario
-from sdc_hil.link import ControllerLink, open_bus
-from sdc_hil.loop import ControlLoop, LoopResult, LoopSettings
-from sdc_hil.protocol import (
+from sdc_hil.bus.emulated import rig_of, write_rig
+from sdc_hil.bus.frames import (
     ControlWord,
     EmcyCode,
     Emergency,
@@ -69,6 +61,14 @@ from sdc_hil.protocol import (
     encode_torque_command,
     next_counter,
 )
+from sdc_hil.bus.link import ControllerLink, open_bus
+from sdc_hil.errors import FrameError
+from sdc_hil.experiments.bus_runner import EmulatorProcess
+from sdc_hil.experiments.metrics import compute
+from sdc_hil.experiments.reproduce import load_named
+from sdc_hil.experiments.runner import Trace, controller_of, run
+from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
+from sdc_hil.schema.scenario import Scenario
 
 VCAN_CHANNEL = "vcan0"  # the conftest skips this module's tests when it is missing
 SCENARIO = "table2_group1"  # hold 0.47 rad: the reference rises from 0.2 s to 0.8 s

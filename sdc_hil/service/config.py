@@ -11,10 +11,10 @@ import enum
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from .config import build, load_yaml
-from .loop import LoopSettings
-from .operator import JogSettings
-from .realtime import RealtimeSettings
+from sdc_hil.runtime.loop import LoopSettings
+from sdc_hil.runtime.realtime import RealtimeSettings
+from sdc_hil.schema.loader import build, load_yaml
+from sdc_hil.service.command.operator import JogSettings
 
 
 @dataclass(frozen=True)

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import can
 
-from .errors import SdcError
-from .realtime import background_thread
+from sdc_hil.errors import SdcError
+from sdc_hil.runtime.realtime import background_thread
 
 log = logging.getLogger(__name__)
 

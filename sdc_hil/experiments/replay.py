@@ -46,11 +46,8 @@ import can
 import numpy as np
 from can.io.blf import BLFParseError
 
-from .capture import CaptureError, check_capture_path
-from .errors import FrameError
-from .experiments.scenario import Scenario, scenario_controller
-from .loop import predict, ramp_cycles, ramp_torque
-from .protocol import (
+from sdc_hil.bus.capture import CaptureError, check_capture_path
+from sdc_hil.bus.frames import (
     TORQUE,
     ControlWord,
     Emergency,
@@ -65,9 +62,12 @@ from .protocol import (
     decode_message,
     next_counter,
 )
+from sdc_hil.errors import FrameError
+from sdc_hil.runtime.loop import predict, ramp_cycles, ramp_torque
+from sdc_hil.schema.scenario import Scenario, scenario_controller
 
 if TYPE_CHECKING:
-    from .experiments.runner import Trace
+    from .runner import Trace
 
 #: One torque LSB of TORQUE_CMD (1 mN m): replayed and captured torques agree to it or not.
 TORQUE_LSB = TORQUE.scale
@@ -448,7 +448,7 @@ def replay_capture(path: str | Path, s: Scenario, controller: str = "sdc_mpc", *
 
 def replay_trace(s: Scenario, r: Replay) -> Trace:
     """The replay in the experiment runner's Trace form: x are the *measured* states."""
-    from .experiments.runner import Trace  # imports firmware_sim.plant: only here
+    from .runner import Trace  # imports firmware_sim.plant: only here
 
     return Trace(controller=r.controller, seed=-1, t=r.t, reference=r.reference, x=r.x,
                  u=r.u_captured, d_hat=r.d_hat, slack=r.slack, margin=r.margin,
@@ -458,7 +458,7 @@ def replay_trace(s: Scenario, r: Replay) -> Trace:
 
 def replay_metrics(s: Scenario, r: Replay) -> dict[str, float | None]:
     """The metrics of `experiment` (experiments.metrics.compute) on the measured angles."""
-    from .experiments.metrics import compute
+    from .metrics import compute
 
     if r.steps == 0:
         raise CaptureError("the live loop disabled the drive from its first cycle: "

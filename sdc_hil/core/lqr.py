@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from sdc_hil.schema.controller import ControllerSettings, Limits
+
 from .cbf import one_step_bounds
 from .controller import Controller, StepInfo
 from .model import DiscreteModel, steady_state_map
 from .mpc import lqr_gain
-from .settings import ControllerSettings, Limits
 
 
 class LqrCbfController(Controller):

@@ -18,15 +18,16 @@ from typing import Any
 
 import yaml
 
-from .command import protocol as proto
-from .command.trajectory import load_elsewhere
-from .config import build, load_yaml
-from .errors import ConfigError, SdcError
-from .fileio import write_text_atomic
-from .loop import ControlLoop, joint_angle
-from .protocol import FaultCode, StatusBits
-from .references import Hold, Jog, Reference, Sine
-from .supervisor import Mode, Supervisor
+from sdc_hil.bus.frames import FaultCode, StatusBits
+from sdc_hil.errors import ConfigError, SdcError
+from sdc_hil.fileio import write_text_atomic
+from sdc_hil.runtime.loop import ControlLoop, joint_angle
+from sdc_hil.runtime.references import Hold, Jog, Reference, Sine
+from sdc_hil.runtime.supervisor import Mode, Supervisor
+from sdc_hil.schema.loader import build, load_yaml
+
+from . import wire as proto
+from .trajectory import load_elsewhere
 
 START_TOLERANCE = 1e-3  # rad: how far a new sine or trajectory may start from the present
 ENABLE_MAX_SPEED = 0.2  # rad/s (link side): a joint coasting faster is not enabled

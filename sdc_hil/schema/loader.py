@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 
 import yaml
 
-from .errors import ConfigError
+from sdc_hil.errors import ConfigError
 
 T = TypeVar("T")
 

@@ -34,25 +34,26 @@ from typing import TYPE_CHECKING, TextIO
 import can
 import numpy as np
 
-from .controller import Controller
-from .errors import ConfigError, SdcError
-from .experiments.scenario import Scenario, find_scenario, scenario_controller
-from .fileio import write_json_atomic
-from .jitter import format_summary
-from .link import ControllerLink, open_bus
-from .loop import ControlLoop, LoopEvents, LoopResult, LoopSettings
+from sdc_hil.bus.frames import FrameIds
+from sdc_hil.bus.link import ControllerLink, open_bus
+from sdc_hil.core.controller import Controller
+from sdc_hil.errors import ConfigError, SdcError
+from sdc_hil.fileio import write_json_atomic
+from sdc_hil.runtime.jitter import format_summary
+from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopResult, LoopSettings
+from sdc_hil.runtime.realtime import RealtimeReport, apply, background_thread, gc_frozen
+from sdc_hil.runtime.references import Scripted
+from sdc_hil.runtime.supervisor import Mode, SoftLimits, Supervisor
+from sdc_hil.schema.scenario import Scenario, find_scenario, scenario_controller
+from sdc_hil.service.command.operator import JointLimits, Operator, ServiceInfo, load_soft_limits
+
+from .config import BusSpec, RecordingSettings, ServiceConfig, Start
 from .notify import SystemdNotify, WatchdogPinger, watchdog_interval
-from .operator import JointLimits, Operator, ServiceInfo, load_soft_limits
-from .protocol import FrameIds
-from .realtime import RealtimeReport, apply, background_thread, gc_frozen
-from .references import Scripted
-from .service_config import BusSpec, RecordingSettings, ServiceConfig, Start
-from .supervisor import Mode, SoftLimits, Supervisor
 
 if TYPE_CHECKING:
-    from .command.server import CommandServer
-    from .experiments.bus_runner import EmulatorThread
-    from .telemetry.recorder import Recorder
+    from sdc_hil.experiments.bus_runner import EmulatorThread
+    from sdc_hil.service.command.server import CommandServer
+    from sdc_hil.telemetry.recorder import Recorder
 
 log = logging.getLogger(__name__)
 EXIT_SAFE_STOP = 3
@@ -172,9 +173,8 @@ def _start_emulator(s: Scenario, node_id: int, channel: str, watchdog_s: float |
     into the end stop)."""
     from firmware_sim.emulator import Clock, Emulator
     from firmware_sim.rig import LoadProfile
-
-    from .experiments.bus_runner import EmulatorThread
-    from .experiments.rigs import rig_of
+    from sdc_hil.bus.emulated import rig_of
+    from sdc_hil.experiments.bus_runner import EmulatorThread
 
     rig = rig_of(s, s.seed, node_id=node_id)
     stops = (hard.lower - END_STOP_MARGIN, hard.upper + END_STOP_MARGIN)
@@ -206,7 +206,7 @@ def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
     s = find_scenario(cfg.scenario)
     zero = None
     if cfg.calibration is not None:
-        from .calibration.file import apply_calibration, load_calibration, zero_offsets
+        from sdc_hil.calibration.file import apply_calibration, load_calibration, zero_offsets
 
         cal = load_calibration(cfg.calibration)
         s, zero = apply_calibration(s, cal), zero_offsets(cal)
@@ -226,7 +226,7 @@ def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
     if cfg.socket is not None:
         # Before anything opens: a refused start (another daemon on the socket, say) must not
         # truncate the capture or the recording a running daemon is writing.
-        from .command.server import check_socket
+        from sdc_hil.service.command.server import check_socket
 
         check_socket(cfg.socket.path, cfg.socket.owner, cfg.socket.group)
     cycles = None if cfg.seconds is None else max(1, int(round(cfg.seconds / s.ts)))
@@ -236,14 +236,14 @@ def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
 def open_recorder(r: RecordingSettings, s: Scenario, period_s: float) -> Recorder | None:
     if r.rrd is None and r.live is None:
         return None  # rerun is imported only for a recording
-    from .telemetry.recorder import recorder_from_options
+    from sdc_hil.telemetry.recorder import recorder_from_options
 
     return recorder_from_options(r.rrd, r.live, recording_name=s.name, period_s=period_s)
 
 
 async def start_command_server(cfg: ServiceConfig, p: Plan, control: ControlLoop,
                                bus: BusSpec, realtime: str) -> CommandServer:
-    from .command.server import CommandServer
+    from sdc_hil.service.command.server import CommandServer
 
     assert cfg.socket is not None
     soft_file = Path(cfg.limits.soft_file) if cfg.limits.soft_file else None
@@ -394,7 +394,7 @@ def run_daemon(cfg: ServiceConfig, out: TextIO, options: ServiceOptions | None =
 
 def write_summary(path: str, s: Scenario, result: LoopResult) -> Path:
     """The PNG summary of the cycles the record kept (the last loop.record_s seconds)."""
-    from .telemetry.summary import write_summary_png
+    from sdc_hil.telemetry.summary import write_summary_png
 
     first, r = result.record.chronological(result.cycles)
     kept = f" (cycles {first}-{result.cycles - 1})" if first else ""

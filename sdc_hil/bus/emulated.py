@@ -11,9 +11,8 @@ import yaml
 
 from firmware_sim.plant import EncoderParams
 from firmware_sim.rig import LoadChannel, LoadKind, LoadProfile, PlantConfig, RigConfig
-
-from ..fileio import write_text_atomic
-from .scenario import Scenario
+from sdc_hil.fileio import write_text_atomic
+from sdc_hil.schema.scenario import Scenario
 
 
 def rig_of(s: Scenario, seed: int, **overrides: Any) -> RigConfig:

@@ -50,8 +50,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ..errors import SdcError
-from ..fileio import finite_or_null
+from sdc_hil.errors import SdcError
+from sdc_hil.fileio import finite_or_null
 
 MAX_LINE = 4096
 VERBS = ("status", "enable", "disable", "stop", "reset", "jog", "limits", "reference")

@@ -23,10 +23,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ..argtypes import finite_float, non_negative_float, positive_float
-from ..errors import ConfigError
+from sdc_hil.errors import ConfigError
+from sdc_hil.schema.argtypes import finite_float, non_negative_float, positive_float
+
 from .client import ClientError, request
-from .protocol import RequestError
+from .wire import RequestError
 
 DEFAULT_SOCKET = "/run/sdc-hil/sdc-hil.sock"
 EXIT_REFUSED, EXIT_USAGE, EXIT_UNREACHABLE = 1, 2, 3

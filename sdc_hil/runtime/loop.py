@@ -38,13 +38,14 @@ from typing import Protocol
 
 import numpy as np
 
-from .controller import Controller
+from sdc_hil.bus.frames import COUNTER_FIRST, ControlWord, StatusBits, next_counter
+from sdc_hil.bus.link import ControllerLink, Feedback
+from sdc_hil.core.controller import Controller
+from sdc_hil.schema.controller import Limits
+
 from .idle import IdleTime
 from .jitter import JitterLog, format_summary
-from .link import ControllerLink, Feedback
-from .protocol import COUNTER_FIRST, ControlWord, StatusBits, next_counter
 from .references import Hold, Scripted
-from .settings import Limits
 from .supervisor import Mode, SoftLimits, Supervisor
 from .timer import PeriodicTimer
 

@@ -10,8 +10,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..errors import SdcError
-from .protocol import ReplyError, encode_request, parse_reply
+from sdc_hil.errors import SdcError
+
+from .wire import ReplyError, encode_request, parse_reply
 
 MAX_REPLY = 1024 * 1024
 _ids = itertools.count(1)

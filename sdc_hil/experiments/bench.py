@@ -39,12 +39,12 @@ from typing import IO, Any
 import numpy as np
 import piqp
 
-from .errors import ConfigError
-from .experiments.runner import controller_of, drive_plant, encoders_of, plant_of
-from .experiments.scenario import Scenario, load_scenario
-from .fileio import finite_or_null, write_json_atomic
-from .mpc import MpcController, new_solver
-from .settings import ControllerSettings
+from sdc_hil.core.mpc import MpcController, new_solver
+from sdc_hil.fileio import finite_or_null, write_json_atomic
+from sdc_hil.schema.controller import ControllerSettings
+from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_dir
+
+from .runner import controller_of, drive_plant, encoders_of, plant_of
 
 SCENARIO_FILE = "table1_limit_0.50.yaml"
 CONTROLLER = "sdc_mpc"
@@ -64,13 +64,8 @@ PEERS_N10_MS: tuple[tuple[str, float, str], ...] = (
 
 
 def default_scenario() -> Path:
-    """The Table 1 scenario: packaged data first, then the repository's config/scenarios."""
-    here = Path(__file__).resolve().parent
-    for candidate in (here / "data" / "scenarios" / SCENARIO_FILE,
-                      here.parent / "config" / "scenarios" / SCENARIO_FILE):
-        if candidate.is_file():
-            return candidate
-    raise ConfigError(SCENARIO_FILE, "", "bench scenario not found (packaged or config/)")
+    """The Table 1 scenario, from the package's built-in scenarios."""
+    return scenario_dir() / SCENARIO_FILE
 
 
 # -- the QP sequence ---------------------------------------------------------------------------

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .settings import Limits
+from sdc_hil.schema.controller import Limits
 
 
 @dataclass(slots=True)

@@ -31,12 +31,13 @@ import numpy as np
 import piqp
 from scipy.linalg import solve_discrete_are
 
+from sdc_hil.schema.controller import ControllerSettings, Limits, Margin
+
 from .cbf import AdaptiveMargin, CbfRows, fixed_margin, horizon_rows
 from .controller import Controller, StepInfo
 from .model import DiscreteModel, steady_state_map
 from .observer import DisturbanceObserver
 from .prediction import condense
-from .settings import ControllerSettings, Limits, Margin
 
 # Solver scaling (see the module docstring). Measured over the closed-loop QP sequences of every
 # scenario and MPC variant at N = 5..40 (2000 steps each): rows x 10..30 and a slack scale that

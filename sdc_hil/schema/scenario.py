@@ -16,11 +16,12 @@ from typing import Any
 
 import numpy as np
 
-from ..config import build, load_yaml
-from ..controller import Controller
-from ..controllers import FACTORIES, make_controller
-from ..model import Discretization, JointParams, discretize
-from ..settings import ControllerSettings, Limits
+from sdc_hil.core.controller import Controller
+from sdc_hil.core.model import Discretization, JointParams, discretize
+from sdc_hil.core.registry import FACTORIES, make_controller
+
+from .controller import ControllerSettings, Limits
+from .loader import build, load_yaml
 
 
 @dataclass(frozen=True)
@@ -234,10 +235,7 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def scenario_dir() -> Path:
-    """config/scenarios of a checkout, else the copy shipped inside the package."""
-    here = Path(__file__).resolve().parents[2] / "config" / "scenarios"
-    if here.is_dir():
-        return here
+    """The built-in scenarios, shipped inside the package (config/scenarios links here)."""
     return Path(str(resources.files("sdc_hil") / "data" / "scenarios"))
 
 

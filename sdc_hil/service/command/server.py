@@ -39,9 +39,10 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from ..errors import SdcError
-from ..idle import IdleTime
-from .protocol import (
+from sdc_hil.errors import SdcError
+from sdc_hil.runtime.idle import IdleTime
+
+from .wire import (
     MAX_LINE,
     Peer,
     Request,

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from sdc_hil.schema.controller import ControllerSettings, Limits, Margin
+
 from .controller import Controller
 from .lqr import LqrCbfController
 from .model import DiscreteModel
 from .mpc import MpcController, MpcFeatures
-from .settings import ControllerSettings, Limits, Margin
 
 Factory = Callable[[DiscreteModel, ControllerSettings, Limits], Controller]
 

@@ -22,9 +22,10 @@ from typing import Any
 import can
 import numpy as np
 
+from sdc_hil.errors import BusError, FrameError
+
 from .capture import CaptureWriter
-from .errors import BusError, FrameError
-from .protocol import (
+from .frames import (
     ControlWord,
     Emergency,
     FeedbackPos,

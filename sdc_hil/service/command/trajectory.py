@@ -28,9 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError
-from ..realtime import background_thread
-from ..references import Trajectory
+from sdc_hil.errors import ConfigError
+from sdc_hil.runtime.realtime import background_thread
+from sdc_hil.runtime.references import Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -100,9 +100,9 @@ def steepest(traj: Trajectory) -> float:
 
 
 LOAD_TIMEOUT_S = 20.0  # a 1e6-point file (20 MB) took 1.7 s in all on the development VM
-_PACKAGE_ROOT = Path(__file__).resolve().parents[2]  # where this sdc_hil is imported from
+_PACKAGE_ROOT = Path(__file__).resolve().parents[3]  # where this sdc_hil is imported from
 _LOADER = ("import sys; sys.path.append(sys.argv.pop(1)); "
-           "from sdc_hil.command.trajectory import _child; sys.exit(_child(sys.argv[1:]))")
+           "from sdc_hil.service.command.trajectory import _child; sys.exit(_child(sys.argv[1:]))")
 
 
 async def load_elsewhere(path: str | Path) -> tuple[Trajectory, float]:
