@@ -2,7 +2,7 @@
 
 The file is written by python-can's own log writers, picked by `can.Logger` from the suffix:
 Vector ASC (``.asc``, text) or BLF (``.blf``, binary, compressed). `can.LogReader` reads it back
-(sdc_hil/replay.py does), and so do CANalyzer, BUSMASTER, asammdf and the rest.
+(sdc_hil/experiments/replay.py does), and so do CANalyzer, BUSMASTER, asammdf and the rest.
 
 Off the control path: the event loop only puts each message on a queue; one writer thread hands
 them to the python-can writer, whose file I/O (and BLF's zlib compression of every 128 KiB

@@ -6,7 +6,7 @@ is validated by the codec; a rejected frame is counted by reason and never reach
 controller.
 
 With a capture path every frame on the bus, received and sent, goes to an ASC or BLF file
-through python-can's log writers (sdc_hil/capture.py); `sdc-hil replay` re-runs the controller
+through python-can's log writers (sdc_hil/bus/capture.py); `sdc-hil replay` re-runs the controller
 on it.
 """
 

@@ -1,12 +1,12 @@
 """How the foreground commands (demo, bench --loop, calibrate) run a control loop: with
 Ctrl-C as a stop, and setup's objects frozen out of the garbage collector's way, as the daemon
-runs its loop (daemon.py: SIGTERM, realtime.gc_frozen).
+runs its loop (service/daemon.py: SIGTERM, realtime.gc_frozen).
 
 Why not asyncio.run's own SIGINT handling: it cancels the main task, and in Python 3.11 a
 cancel requested while the loop's code runs between awaits (the common case: the loop spends
 most of a cycle in the controller) is taken by the next asyncio.timeout() that expires as its
-own (link.feedback's deadline) and swallowed. Measured: the demo ignored about one Ctrl-C in
-five and ran to its end. An event the loop reads every cycle cannot be lost, and the joint is
+own (link.feedback's deadline) and swallowed, and the demo ran to its end (docs/realtime.md).
+An event the loop reads every cycle cannot be lost, and the joint is
 stopped as the daemon stops it: the torque fades to zero, then the drive is disabled. A second
 Ctrl-C disables at once.
 """

@@ -1,12 +1,12 @@
 """The control loop's idle time: the part of each period in which its event loop is free.
 
 A paced cycle is busy from its timer's wake to its torque write: work that runs on the event
-loop then (a command socket request: parse, answer, encode, 0.1-0.3 ms of Python on the
-development VM) delays this cycle's SYNC, feedback or step, and can make it miss its deadline.
-Work that starts after the torque write and is done before the next wake delays nothing. So the
-loop opens its idle time at the end of every cycle, until `reserve_ns` before its next wake, and
-such work waits for it one piece at a time (`await idle.wait(need_ns)`), starting only if its
-expected cost fits in what is left.
+loop then (a command socket request: parse, answer, encode, a few tenths of a millisecond of
+Python; docs/operations.md) delays this cycle's SYNC, feedback or step, and can make it miss
+its deadline. Work that starts after the torque write and is done before the next wake delays
+nothing. So the loop opens its idle time at the end of every cycle, until `reserve_ns` before
+its next wake, and such work waits for it one piece at a time (`await idle.wait(need_ns)`),
+starting only if its expected cost fits in what is left.
 
 A piece that finds no idle time for `max_wait_s` is counted and runs at the next end of a cycle
 anyway: with every cycle overrunning, the loop misses its deadlines already, and an operator's

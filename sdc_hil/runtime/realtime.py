@@ -177,10 +177,9 @@ def apply(settings: RealtimeSettings) -> RealtimeReport:
 def gc_frozen(disable: bool = False) -> Iterator[None]:
     """Setup's objects out of the collector's way; with `disable`, no collection in the block.
 
-    Always frozen: a full collection over setup's ~90 000 tracked objects took 36-55 ms on the
-    development VM, past the drive's 50 ms command watchdog (a 30 s demo ended in a safe stop
-    at 17.6 s); once they are frozen, no collection in a 25 s demo took over 5 ms (measured
-    with gc.callbacks). Collection stays on unless asked: an open-ended run must not grow.
+    Always frozen: a full collection over setup's objects can outlast the drive's 50 ms command
+    watchdog and end the run in a safe stop (figures: docs/realtime.md, "What limits it").
+    Collection stays on unless asked: an open-ended run must not grow.
     """
     gc.collect()
     gc.freeze()

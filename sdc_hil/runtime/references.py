@@ -82,7 +82,7 @@ class Sine:
 @dataclass(frozen=True, eq=False)  # eq=False: arrays do not compare to one bool
 class Trajectory:
     """Angles at times t from t0 on, linearly interpolated; before the first point the first
-    angle, after the last the last one (command/trajectory.py reads them from a file)."""
+    angle, after the last the last one (service/command/trajectory.py reads them from a file)."""
 
     t: np.ndarray
     angle: np.ndarray

@@ -1,9 +1,9 @@
 """A periodic Linux timerfd on CLOCK_MONOTONIC with absolute deadlines, awaitable in asyncio.
 
-asyncio.sleep() is millisecond-granular (epoll's timeout): a 1 kHz loop on it wakes ~0.5 ms
-late. A timerfd registered with loop.add_reader() wakes tens of microseconds late, and its
-expiration count says how many periods passed, so overruns are counted, not guessed
-(platform-notes). Python 3.11 has no os.timerfd_create (3.13), hence ctypes.
+asyncio.sleep() is millisecond-granular (epoll's timeout), too coarse for a 1 kHz loop. A
+timerfd registered with loop.add_reader() wakes tens of microseconds late, and its expiration
+count says how many periods passed, so overruns are counted, not guessed (docs/realtime.md).
+Python 3.11 has no os.timerfd_create (3.13), hence ctypes.
 """
 
 from __future__ import annotations

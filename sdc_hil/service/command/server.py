@@ -1,7 +1,7 @@
 """The daemon's command socket: JSON lines over a Unix socket, on the control loop's event loop.
 
 The 1 kHz loop shares this event loop, so no client may hold it: every piece of a client's
-work (a request answered, a hang-up) waits for the loop's idle time (idle.py), between a
+work (a request answered, a hang-up) waits for the loop's idle time (runtime/idle.py), between a
 cycle's torque write and shortly before the next wake, and for enough of it to fit the longest
 piece lately, so it delays no cycle. Requests are read in chunks into a buffer bounded by
 max_line, one request is answered per event-loop iteration and at most rate_per_s a second per
@@ -334,7 +334,7 @@ class CommandServer:
         return int(self._cost_ns * 0.5 ** (age / COST_HALF_LIFE_S))
 
     async def _turn(self) -> tuple[int, int]:
-        """Wait for idle time in the control loop that fits a piece of work (idle.py); the
+        """Wait for idle time in the control loop that fits a piece of work (runtime/idle.py); the
         start of the piece, for _took()."""
         await self.loop_idle.wait(self._need())
         return self.loop_idle.opened, time.thread_time_ns()

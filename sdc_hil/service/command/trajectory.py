@@ -99,7 +99,7 @@ def steepest(traj: Trajectory) -> float:
     return float(np.max(np.abs(np.diff(traj.angle)) / np.diff(traj.t)))
 
 
-LOAD_TIMEOUT_S = 20.0  # a 1e6-point file (20 MB) took 1.7 s in all on the development VM
+LOAD_TIMEOUT_S = 20.0  # 10x what a 1e6-point file (20 MB) takes to load (docs/operations.md)
 _PACKAGE_ROOT = Path(__file__).resolve().parents[3]  # where this sdc_hil is imported from
 _LOADER = ("import sys; sys.path.append(sys.argv.pop(1)); "
            "from sdc_hil.service.command.trajectory import _child; sys.exit(_child(sys.argv[1:]))")
