@@ -12,9 +12,9 @@ from typing import Any
 import pytest
 from hypothesis import HealthCheck, settings
 
-# Hypothesis's timing checks (a slow example, slow input generation) measure this VM's host, not
-# the code: they failed a fresh-clone run while another process loaded the machine. The tests
-# check behaviour; speed is the benchmarks' (`sdc-hil bench`).
+# Hypothesis's timing checks (a slow example, slow input generation) measure the host's load,
+# not the code, and fail a run on a loaded machine. The tests check behaviour; speed is the
+# benchmarks' (`sdc-hil bench`).
 settings.register_profile("sdc-hil", deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile("sdc-hil")
 

@@ -9,7 +9,7 @@ Saved in OUT.npz at exit:
 - pieces:   (start, cpu, starved) of every piece of the command server's work that waits
             for idle time (a request answered, a client hung up on): its start once the wait
             is over, in time.monotonic_ns(); the thread CPU time it took (not wall time: a
-            preemption by this VM's host is not work the daemon did); 1 if it had found no
+            preemption by the host is not work the daemon did); 1 if it had found no
             idle time in max_wait_s;
 - full:     True if a table filled up (rows past it were not kept).
 

@@ -35,8 +35,8 @@ from sdc_hil.runtime.loop import ControlLoop, LoopSettings
 pytestmark = pytest.mark.timeout(240)
 
 # Lockstep over the bus differs from the no-bus run only by the frames' quantization (torque
-# 1 mN m, velocity 0.01 rad/s, position one count): tracking metrics agree to 2 % (measured
-# 0.2-0.5 %), peak speeds to 10 % (measured 1-4 %: a single sample), times to one sample.
+# 1 mN m, velocity 0.01 rad/s, position one count): tracking metrics agree to 2 %, peak speeds
+# (a single sample) to 10 %, times to one sample. Observed margins: docs/testing.md.
 REL_TRACKING = 0.02
 REL_PEAK_SPEED = 0.10
 

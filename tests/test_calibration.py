@@ -278,9 +278,9 @@ def calibrated() -> IdentifyRun:
 @pytest.mark.slow
 def test_identify_recovers_the_true_rig_within_5_percent(calibrated: IdentifyRun) -> None:
     cal, p = calibrated.calibration, wrong_nominal().plant
-    # Measured: -0.6 %, -0.4 %, +0.1 % (the trapezoid rule over a sample is the bias).
+    # The bias is the trapezoid rule over a sample (observed errors: docs/operations.md).
     assert_allclose([cal.J_m, cal.I_m, cal.K_m], [p.J_m, p.I_m, p.K_m], rtol=0.05)
-    # Friction: measured within 1 % (Coulomb) and 10 % (viscous, small against the inertia).
+    # Friction: looser, the viscous terms are small against the inertia.
     assert_allclose([cal.coulomb_motor, cal.coulomb_link], [p.coulomb_motor, p.coulomb_link],
                     rtol=0.1)
     assert_allclose([cal.viscous_motor, cal.viscous_link], [p.viscous_motor, p.viscous_link],
@@ -299,7 +299,7 @@ def test_identify_without_link_friction(calibrated: IdentifyRun) -> None:
     assert (found.coulomb_link, found.viscous_link) == (0.0, 0.0)
     assert math.isnan(found.stderr["coulomb_link"])
     p = wrong_nominal().plant
-    # The unmodelled link friction biases all three (measured -3.4, -4.2, -3.9 %).
+    # The unmodelled link friction biases all three (by a few %: docs/operations.md).
     assert_allclose([found.J_m, found.I_m, found.K_m], [p.J_m, p.I_m, p.K_m], rtol=0.1)
 
 
@@ -337,7 +337,7 @@ def test_identified_model_tracks_better_than_the_wrong_one(calibrated: IdentifyR
     for name, ratio in (("sdc_mpc", 0.5), ("lqr_cbf", 0.8)):
         wrong = compute(s, run(s, name, s.seed))["rmse"]
         good = compute(fixed, run(fixed, name, s.seed))["rmse"]
-        # Measured: sdc_mpc 39.5 -> 7.6 mrad, lqr_cbf 13.1 -> 8.3 mrad.
+        # Observed RMSE, wrong -> identified model: docs/operations.md (Calibration).
         assert wrong is not None and good is not None
         assert good < ratio * wrong, (name, good, wrong)
 

@@ -4,11 +4,9 @@ A lockstep closed loop over the virtual bus with the emulator writes the capture
 reads it back; the replay re-runs a fresh controller on the captured measurements and must
 give the live loop what it gave: the same measured-angle metrics and the same torques.
 
-What is measured (on the development VM): replayed torques equal the live loop's own float
-torques exactly (difference 0.0) in every test here, the captured (1 mN m quantized) torques
-to within 0.5 mN m, and the metrics computed from the loop record and from the replay are the
-same floats. The tolerances below are therefore tight: metrics rel 1e-9, torques within one
-LSB (1 mN m) in at least 99 % of cycles, as the acceptance asks.
+The replay is deterministic, so the tolerances are tight (the observed agreement is in
+docs/testing.md): metrics rel 1e-9, torques within one LSB (1 mN m) in at least 99 % of cycles,
+as the acceptance asks.
 """
 
 from __future__ import annotations
@@ -144,7 +142,7 @@ def test_replay_reproduces_the_live_run(lockstep: tuple[Scenario, BusRun, Path])
     r = replay_capture(path, s, "sdc_mpc")
     assert not r.captured.paced and r.captured.cycles == b.loop.cycles
     assert r.disabled_from == b.loop.fault_cycle and r.ramp_from is None
-    assert r.agreement.over_lsb == 0  # measured: every cycle
+    assert r.agreement.over_lsb == 0  # lockstep: every cycle within one LSB
     assert_replays_live_run(s, b, r)
     if r.disabled_from is None:
         m = replay_metrics(s, r)

@@ -169,6 +169,6 @@ def test_the_paced_loop_opens_its_idle_time_between_cycles_only() -> None:
     open_in_step, turns, starved, open_after = asyncio.run(main())
     assert len(open_in_step) >= 250 and not any(open_in_step)
     # The worker had its turns, and none of them while a cycle was under way (the starved
-    # ones excepted: none on an idle machine, but this VM's host takes whole milliseconds).
+    # ones excepted: none on an idle machine, but a loaded host takes whole milliseconds).
     assert len(turns) > 100 and sum(turns) <= starved, (sum(turns), starved)
     assert open_after  # released at the end

@@ -180,7 +180,7 @@ def test_the_observer_sees_the_faded_torque():
     n = loop.settings.ramp_cycles
     np.testing.assert_allclose(rec.d_hat[590:600, 1], 2.0 / 1.0e-3, rtol=0.05)  # load / I_m
     # Motor side: ~0 before the fade, ~110 rad/s^2 by its end as the joint starts to give way
-    # (the inertia mismatch); told the full torque was applied it reaches ~5600 (measured).
+    # (the inertia mismatch); told the full torque was applied it would reach thousands.
     assert np.max(np.abs(rec.d_hat[590:600 + n, 0])) < 500.0
 
 
@@ -269,8 +269,8 @@ def test_handle_dispatches_protocol_requests():
 
 def test_sigterm_during_a_jog_fades_with_the_joint_held():
     """Stopping 1 rad/s into a jog: the controller keeps holding the reference of the stop
-    cycle while its torque fades; replaying the last torque open loop took the link 1.5 rad
-    past the limit (measured before the fade was closed loop)."""
+    cycle while its torque fades; replaying the last torque open loop throws the link far past
+    the limit (docs/operations.md)."""
     loop, result, script, emulator = run({
         10: lambda op: op.enable(),
         20: lambda op: op.jog(to=0.45, speed=1.0),

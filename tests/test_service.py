@@ -13,10 +13,11 @@ ends in one Python process (README, "Real time"), and nothing under test depends
 Both watchdogs of the link are widened: the loop's feedback watchdog to 250 cycles (0.5 s),
 the emulated drive's command watchdog to 1 s (--emulate-watchdog-ms). Sharing one process and
 its GIL, on a 2-core machine that also runs other work (a software-emulated vcan VM took a
-core and more here), the two ends stall each other for 50-100 ms now and then, and a drive
+core and more), the two ends stall each other for tens of milliseconds now and then, and a drive
 fault would end the run in a safe stop; those watchdogs are tested in test_loop_link.py,
 test_bus_runner.py and test_emulator.py. The runs in motion also use --freeze-gc, as the unit
-file does: a full collection of this process takes ~55 ms on this VM.
+file does: a full collection of this process can outlast the drive's watchdog
+(docs/realtime.md).
 """
 
 from __future__ import annotations

@@ -175,7 +175,7 @@ def test_hostile_clients_work_runs_in_the_loops_idle_time_only(tmp_path: Path,
     in the loop's idle time only: no piece starts inside a control cycle or runs into the next
     cycle's deadline, unless it found no idle time in max_wait_s. Checked on the daemon's own
     record of its event loop (tests/loop_census.py), since its deadline misses alone swing with
-    this VM's host more than the clients could move them: they are printed, not asserted."""
+    the host's load more than the clients could move them: they are printed, not asserted."""
     write_config(tmp_path, "realtime: {fifo_priority: 80}\n")  # as deployed, where permitted
     census = tmp_path / "census.npz"
     d, sock = start(tmp_path, daemons, census)
