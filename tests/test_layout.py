@@ -5,8 +5,10 @@
        errors, fileio  ->  schema  ->  core  ->  bus  ->  runtime  ->  service | telemetry |
                                                                       calibration | experiments
 
-   A module may import its own package and any layer below its own, never one above. The four
-   top packages are peers and may import each other, except `experiments`: only the entry point
+   A module may import its own package and any layer below its own, never one above. A new
+   top-level module (`sdc_hil/x.py`, not a package) is a shared utility like `fileio` (lowest
+   layer) unless RANK says otherwise; a new package needs its rank in RANK. The four top
+   packages are peers and may import each other, except `experiments`: only the entry point
    `sdc_hil/cli.py` imports it. Nothing imports `sdc_hil/cli.py`. `firmware_sim` (the drive and
    plant side) may use only what the two sides share: the error root, the YAML schema and the
    frame codec `sdc_hil/bus/frames.py`.
@@ -141,6 +143,14 @@ def allowed(edge: tuple[str, str], known: dict[tuple[str, str], str]) -> bool:
     return any(edge[0] == imp and within(edge[1], tgt) for imp, tgt in known)
 
 
+def rank(package: str) -> int:
+    if package in RANK:
+        return RANK[package]
+    path = ROOT.joinpath(*package.split("."))
+    assert path.with_suffix(".py").is_file(), f"{package}: give the new package a rank in RANK"
+    return 0  # a top-level utility module, as fileio
+
+
 def layer_violations() -> list[tuple[str, str]]:
     bad = []
     for importer, target in edges():
@@ -152,8 +162,7 @@ def layer_violations() -> list[tuple[str, str]]:
             continue
         if src is None or dst is None or src == dst:
             continue
-        assert src in RANK and dst in RANK, f"{src} or {dst}: give the new package a rank in RANK"
-        if (RANK[dst] > RANK[src] or dst == ENTRY_POINT
+        if (rank(dst) > rank(src) or dst == ENTRY_POINT
                 or (dst == ONLY_FROM_CLI and src != ENTRY_POINT)):
             bad.append((importer, target))
     return bad
@@ -175,8 +184,10 @@ def test_the_import_parser_sees_the_known_edges() -> None:
 
 
 def test_every_sdc_hil_package_has_a_layer() -> None:
-    packages = {layer(module_name(p)) for p in modules()} - {None}
-    assert packages <= set(RANK), f"give these a rank in RANK: {sorted(packages - set(RANK))}"
+    packages = {pkg for p in modules() if (pkg := layer(module_name(p))) is not None}
+    unranked = sorted(p for p in packages - set(RANK)
+                      if not ROOT.joinpath(*p.split(".")).with_suffix(".py").is_file())
+    assert not unranked, f"give these packages a rank in RANK: {unranked}"
 
 
 def test_layers_import_only_downwards() -> None:
