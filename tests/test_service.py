@@ -9,7 +9,7 @@ the protocol pieces are also tested in process, against the minimal responder of
 test_loop_link.py and a fake clock.
 
 The loop runs at 2 ms here: at 1 ms this 2-core VM misses a fifth of the deadlines with both
-ends in one Python process (README, "Real time"), and nothing under test depends on the rate.
+ends in one Python process (docs/realtime.md), and nothing under test depends on the rate.
 Both watchdogs of the link are widened: the loop's feedback watchdog to 250 cycles (0.5 s),
 the emulated drive's command watchdog to 1 s (--emulate-watchdog-ms). Sharing one process and
 its GIL, on a 2-core machine that also runs other work (a software-emulated vcan VM took a
