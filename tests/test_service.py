@@ -8,7 +8,7 @@ this host has no vcan. What the drive saw comes from the emulator's own state an
 the protocol pieces are also tested in process, against the minimal responder of
 test_loop_link.py and a fake clock.
 
-The loop runs at 2 ms here: at 1 ms this 2-core VM misses a fifth of the deadlines with both
+The loop runs at 2 ms here: at 1 ms a 2-core VM misses a fifth of the deadlines with both
 ends in one Python process (docs/realtime.md), and nothing under test depends on the rate.
 Both watchdogs of the link are widened: the loop's feedback watchdog to 250 cycles (0.5 s),
 the emulated drive's command watchdog to 1 s (--emulate-watchdog-ms). Sharing one process and
