@@ -12,6 +12,7 @@ second-order CBF (paper-notes 7).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum
 
@@ -54,18 +55,36 @@ class ContinuousModel:
 
 @dataclass(frozen=True)
 class DiscreteModel:
-    """x(t+1) = A x + B u + Bd d,  y = C x."""
+    """x(t+1) = A x + B u + Bd d,  y = C x.
+
+    With an input delay tau > 0 the state carries the torque still in flight: x = [theta,
+    theta_dot, q, q_dot, u(t-1)], so x(t+1) = Phi x + Gamma1 u(t-1) + Gamma0 u(t) + Bd d is
+    again of this form (see `discretize`). `n` counts that extra state; `n_joint` does not.
+    """
 
     A: np.ndarray
-    B: np.ndarray  # shape (4,)
-    Bd: np.ndarray  # shape (4, 2)
-    C: np.ndarray  # shape (4,)
+    B: np.ndarray  # shape (n,)
+    Bd: np.ndarray  # shape (n, 2)
+    C: np.ndarray  # shape (n,)
     ts: float
     method: Discretization
+    input_delay: float = 0.0  # s, in [0, ts]: when a torque computed at t_k starts to act
 
     @property
     def n(self) -> int:
         return self.A.shape[0]
+
+    @property
+    def n_joint(self) -> int:
+        """The joint's own states (4): the measured part of x."""
+        return N_JOINT
+
+    @property
+    def delayed(self) -> bool:
+        return self.n > N_JOINT
+
+
+N_JOINT = 4
 
 
 def continuous(p: JointParams) -> ContinuousModel:
@@ -85,29 +104,64 @@ def continuous(p: JointParams) -> ContinuousModel:
     return ContinuousModel(Ac, Bc, Bdc, C)
 
 
-def discretize(p: JointParams, ts: float, method: Discretization | str) -> DiscreteModel:
-    """Forward Euler as eq. (16), or the exact zero-order hold of (15)."""
-    if not ts > 0:
-        raise ValueError(f"sample time must be positive, got {ts}")
+def discretize(p: JointParams, ts: float, method: Discretization | str,
+               input_delay: float = 0.0) -> DiscreteModel:
+    """Forward Euler as eq. (16), or the exact zero-order hold of (15).
+
+    A torque computed from the sample at t_k acts from t_k + tau on (compute, bus, drive). For
+    tau in (0, ts] the sampled system with that delay (Astrom & Wittenmark, Computer-Controlled
+    Systems, sampling of systems with time delay) is
+
+        x(k+1) = Phi x(k) + Gamma1 u(k-1) + Gamma0 u(k) + Bd d(k),
+        Gamma0 = int_0^(ts-tau) e^(A s) ds B,   Gamma1 = e^(A (ts-tau)) int_0^tau e^(A s) ds B,
+
+    returned in state form with u(k-1) as a fifth state. tau = ts (a drive that applies each
+    command at the next SYNC) gives Gamma0 = 0. The disturbances act without delay. tau = 0 is
+    the paper's undelayed model, unchanged.
+    """
+    if not (math.isfinite(ts) and ts > 0):
+        raise ValueError(f"sample time must be finite and positive, got {ts}")
+    if not (math.isfinite(input_delay) and 0.0 <= input_delay <= ts * (1 + 1e-9)):
+        raise ValueError(f"input delay must lie in [0, ts = {ts}] s, got {input_delay}")
+    input_delay = min(input_delay, ts)
     method = Discretization(method)
     cm = continuous(p)
     n = cm.Ac.shape[0]
     if method is Discretization.EULER:
         A = np.eye(n) + cm.Ac * ts
-        B = cm.Bc * ts
+        gamma0 = cm.Bc * (ts - input_delay)
+        gamma1 = cm.Bc * input_delay
         Bd = cm.Bdc * ts
     else:
-        # Van Loan: expm([[Ac, [Bc Bdc]], [0, 0]] ts) holds A and the ZOH input integrals.
-        inputs = np.column_stack([cm.Bc, cm.Bdc])
-        m = inputs.shape[1]
-        big = np.zeros((n + m, n + m))
-        big[:n, :n] = cm.Ac
-        big[:n, n:] = inputs
-        e = expm(big * ts)
-        A = e[:n, :n]
-        B = e[:n, n]
-        Bd = e[:n, n + 1 :]
-    return DiscreteModel(A=A, B=B, Bd=Bd, C=cm.C.copy(), ts=ts, method=method)
+        A, gamma_h, Bd = _zoh(cm, ts)
+        if input_delay == 0.0:
+            gamma0, gamma1 = gamma_h, np.zeros(n)
+        else:
+            phi_rest, gamma0, _ = _zoh(cm, ts - input_delay)
+            _, gamma_tau, _ = _zoh(cm, input_delay)
+            gamma1 = phi_rest @ gamma_tau
+    if input_delay == 0.0:
+        return DiscreteModel(A=A, B=gamma0, Bd=Bd, C=cm.C.copy(), ts=ts, method=method)
+    Az = np.zeros((n + 1, n + 1))
+    Az[:n, :n] = A
+    Az[:n, n] = gamma1
+    Bz = np.append(gamma0, 1.0)
+    Bdz = np.vstack([Bd, np.zeros((1, Bd.shape[1]))])
+    Cz = np.append(cm.C, 0.0)
+    return DiscreteModel(A=Az, B=Bz, Bd=Bdz, C=Cz, ts=ts, method=method,
+                         input_delay=input_delay)
+
+
+def _zoh(cm: ContinuousModel, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(e^(A t), int_0^t e^(A s) ds B, the same for Bd): one matrix exponential (Van Loan)."""
+    n = cm.Ac.shape[0]
+    inputs = np.column_stack([cm.Bc, cm.Bdc])
+    m = inputs.shape[1]
+    big = np.zeros((n + m, n + m))
+    big[:n, :n] = cm.Ac
+    big[:n, n:] = inputs
+    e = expm(big * t)
+    return e[:n, :n], e[:n, n], e[:n, n + 1 :]
 
 
 def steady_state_map(m: DiscreteModel) -> np.ndarray:

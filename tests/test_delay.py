@@ -1,0 +1,81 @@
+"""The input-delay discretizations against a fine-step simulation of the continuous model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from sdc_hil.core.model import Discretization, JointParams, continuous, discretize
+
+PARAMS = JointParams(J_0=0.54e-3, I_m=1.0e-3, K_m=38.5, N_m=1.0)
+TS = 1e-3
+FINE = 2000  # RK4 sub-steps a period: the switching instants below fall on this grid
+
+
+def _rk4(Ac: np.ndarray, f: np.ndarray, x: np.ndarray, dt: float, steps: int) -> np.ndarray:
+    """x' = Ac x + f with f constant, integrated by RK4."""
+    for _ in range(steps):
+        k1 = Ac @ x + f
+        k2 = Ac @ (x + 0.5 * dt * k1) + f
+        k3 = Ac @ (x + 0.5 * dt * k2) + f
+        k4 = Ac @ (x + dt * k3) + f
+        x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+def _continuous_run(x0: np.ndarray, u: np.ndarray, d: np.ndarray, delay: float) -> np.ndarray:
+    """States at every sample when u[k] acts from t_k + delay to t_(k+1) + delay."""
+    cm = continuous(PARAMS)
+    dt = TS / FINE
+    first = round(delay / dt)
+    x, u_prev, out = x0.copy(), 0.0, [x0.copy()]
+    for k in range(len(u)):
+        x = _rk4(cm.Ac, cm.Bc * u_prev + cm.Bdc @ d[k], x, dt, first)
+        x = _rk4(cm.Ac, cm.Bc * u[k] + cm.Bdc @ d[k], x, dt, FINE - first)
+        u_prev = float(u[k])
+        out.append(x.copy())
+    return np.array(out)
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.3, 0.5, 0.7, 1.0])
+def test_delayed_zoh_model_matches_the_continuous_plant(fraction: float) -> None:
+    rng = np.random.default_rng(7)
+    steps = 30
+    u = rng.uniform(-5.0, 5.0, steps)
+    d = rng.uniform(-50.0, 50.0, (steps, 2))
+    x0 = np.array([0.1, -2.0, 0.05, 1.0])
+    truth = _continuous_run(x0, u, d, fraction * TS)
+    m = discretize(PARAMS, TS, Discretization.ZOH, input_delay=fraction * TS)
+    z = np.append(x0, 0.0) if m.delayed else x0.copy()
+    for k in range(steps):
+        z = m.A @ z + m.B * u[k] + m.Bd @ d[k]
+        assert_allclose(z[:4], truth[k + 1], rtol=1e-9, atol=1e-11)
+    assert m.delayed == (fraction > 0)
+
+
+def test_undelayed_model_is_unchanged_and_the_delay_splits_the_zoh_input() -> None:
+    plain = discretize(PARAMS, TS, Discretization.ZOH)
+    zero = discretize(PARAMS, TS, Discretization.ZOH, input_delay=0.0)
+    assert zero.n == 4 and np.array_equal(zero.A, plain.A) and np.array_equal(zero.B, plain.B)
+    for fraction in (0.3, 1.0):
+        m = discretize(PARAMS, TS, Discretization.ZOH, input_delay=fraction * TS)
+        gamma0, gamma1 = m.B[:4], m.A[:4, 4]
+        assert_allclose(gamma0 + gamma1, plain.B, rtol=1e-12, atol=1e-15)  # Gamma0 + Gamma1
+        assert_allclose(m.A[:4, :4], plain.A, rtol=1e-12, atol=1e-15)
+        assert m.B[4] == 1.0 and not m.A[4].any() and m.C[4] == 0.0
+    sync = discretize(PARAMS, TS, Discretization.ZOH, input_delay=TS)
+    assert not sync.B[:4].any()  # next-SYNC application: u(k) does not act within its period
+
+
+def test_delayed_euler_splits_the_input_by_the_delay() -> None:
+    m = discretize(PARAMS, TS, Discretization.EULER, input_delay=0.25 * TS)
+    plain = discretize(PARAMS, TS, Discretization.EULER)
+    assert_allclose(m.B[:4], 0.75 * plain.B, rtol=1e-12)
+    assert_allclose(m.A[:4, 4], 0.25 * plain.B, rtol=1e-12)
+
+
+@pytest.mark.parametrize("delay", [-1e-6, 1.5e-3, float("nan"), float("inf")])
+def test_a_delay_outside_one_period_is_refused(delay: float) -> None:
+    with pytest.raises(ValueError, match="input delay"):
+        discretize(PARAMS, TS, Discretization.ZOH, input_delay=delay)
