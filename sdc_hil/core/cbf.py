@@ -85,7 +85,14 @@ class CbfRows:
 def horizon_rows(pred: Prediction, g1: float, g2: float) -> CbfRows:
     first_order_row = bool(np.any(np.abs(pred.Ou[1]) > 1e-12))  # h(1) depends on u_0
     Psi = psi_matrix(pred.horizon, g1, g2, first_order_row)
-    PO_u, PO_x, PO_d = Psi @ pred.Ou, Psi @ pred.Ox, Psi @ pred.Od
+    # With an input delay the first rows can be fixed by the torque already in flight: no
+    # decision changes them, so they could only make the hard QP infeasible. They are left out.
+    PO_u = Psi @ pred.Ou
+    free = np.max(np.abs(PO_u), axis=1) <= 1e-12 * np.max(np.abs(PO_u))
+    if free.any():
+        Psi = Psi[~free]
+        PO_u = PO_u[~free]
+    PO_x, PO_d = Psi @ pred.Ox, Psi @ pred.Od
     return CbfRows(
         Gu=np.vstack([PO_u, -PO_u]),
         Hx=np.vstack([-PO_x, PO_x]),
@@ -143,17 +150,26 @@ def one_step_bounds(
     """
     c1 = 2 - g1 - g2
     c0 = (1 - g1) * (1 - g2)
-    a = float(C @ (A @ B + B) - c1 * (C @ B))  # coefficient of u in -psi_2(0)
-    y0 = float(C @ x)
-    y1 = float(C @ (A @ x))
-    y2 = float(C @ (A @ (A @ x)))
-    # psi_2^up(0) = (g1 g2) y_max - [y2 - c1 y1 + c0 y0] - a u >= 0
-    free = y2 - c1 * y1 + c0 * y0
+    # y(j) = y_free(j) + b(j) u with u held from now on, j = 0..3
+    y_free, b = [float(C @ x)], [0.0]
+    xj, bj = x, np.zeros_like(B)
+    for _ in range(3):
+        xj, bj = A @ xj, A @ bj + B
+        y_free.append(float(C @ xj))
+        b.append(float(C @ bj))
     g = g1 * g2
+    # psi_2(k) = (g1 g2) y_max - [y(k+2) - c1 y(k+1) + c0 y(k)] >= 0 at the first k that u can
+    # change: k = 0 without delay; with a torque in flight, psi_2(0) may be fixed already.
+    for k in (0, 1):
+        a = b[k + 2] - c1 * b[k + 1] + c0 * b[k]
+        if abs(a) > 1e-12 * max(abs(v) for v in b):
+            break
+    free = y_free[k + 2] - c1 * y_free[k + 1] + c0 * y_free[k]
     hi = (g * y_max - free) / a
     lo = (g * y_min - free) / a
-    cb = float(C @ B)
+    cb = b[1]
     if cb > 1e-12:  # psi_1(0) = h(1) - (1 - g1) h(0) >= 0, h(1) = h_free(1) - CB u
+        y0, y1 = y_free[0], y_free[1]
         hi = min(hi, (g1 * y_max - y1 + (1 - g1) * y0) / cb)
         lo = max(lo, (g1 * y_min - y1 + (1 - g1) * y0) / cb)
     return lo, hi

@@ -14,6 +14,8 @@ import numpy as np
 
 from sdc_hil.schema.controller import Limits
 
+from .model import N_JOINT
+
 
 @dataclass(slots=True)
 class StepInfo:
@@ -82,9 +84,11 @@ class Controller:
         try:
             # len() rejects scalars and keeps a length-1 sequence from broadcasting; the copy
             # rejects any other shape and anything not numeric.
-            good = len(measurement) == 4
+            good = len(measurement) == N_JOINT
             if good:
-                x[...] = measurement
+                x[:N_JOINT] = measurement
+                if x.shape[0] > N_JOINT:  # a delayed model: the torque still in flight
+                    x[N_JOINT] = self._last_u
         except (TypeError, ValueError):
             good = False
         # Per element on a list of 4 floats: a fraction of the cost of np.isfinite(x).all().

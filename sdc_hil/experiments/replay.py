@@ -411,10 +411,10 @@ def _replay(run: CapturedRun, s: Scenario, controller: str, timing: Timing, n: i
     ref, x, u = np.zeros(n), np.zeros((n, 4)), np.zeros(n)
     d_hat, slack, margin, step_time = np.zeros((n, 2)), np.zeros(n), np.zeros(n), np.zeros(n)
     x_last: np.ndarray | None = None
-    u_last = hold = 0.0
+    u_last = u_before = hold = 0.0
     info = ctrl.info
     for i in range(n):
-        xi = run.x[i] if run.valid[i] else predict(ctrl, x_last, u_last)
+        xi = run.x[i] if run.valid[i] else predict(ctrl, x_last, u_last, u_before)
         r = float(s.reference(np.asarray(t_all[i])))  # one t at a time, as the loop does
         if ramp_from is not None and i >= ramp_from:  # the stop fade, holding as the loop
             hold = r if i == ramp_from else hold
@@ -426,7 +426,7 @@ def _replay(run: CapturedRun, s: Scenario, controller: str, timing: Timing, n: i
         d_hat[i], slack[i], margin[i] = info.d_hat, info.slack, info.margin
         step_time[i] = info.step_time
         ref[i], x[i], u[i] = r, xi, ui
-        x_last, u_last = xi, ui
+        x_last, u_before, u_last = xi, u_last, ui
     diff = np.abs(u - run.torque[:n])
     agreement = TorqueAgreement(n, float(diff.max()) if n else 0.0,
                                 int(np.count_nonzero(diff > TORQUE_LSB)))

@@ -57,13 +57,19 @@ RESET_GRACE_CYCLES = 10  # after FAULT_RESET, cycles the drive may still report 
 IDLE_RESERVE = 0.25
 
 
-def predict(controller: Controller, x_last: np.ndarray | None, u_last: float) -> np.ndarray:
+def predict(controller: Controller, x_last: np.ndarray | None, u_last: float,
+            u_before: float = 0.0) -> np.ndarray:
     """The stand-in for a missed sample: one step of the controller's own model from the last
-    state and torque (replay.py uses the same rule)."""
+    state and torque (replay.py uses the same rule). With an input delay, u_before, the torque
+    still in flight at the last sample, acts first."""
     x = x_last if x_last is not None else np.zeros(4)
     m = getattr(controller, "model", None)
     if m is None:
         return x
+    if m.delayed:
+        n = m.n_joint
+        return (m.A[:n, :n] @ x + m.A[:n, n] * u_before + m.B[:n] * u_last
+                + m.Bd[:n] @ controller.info.d_hat)
     return m.A @ x + m.B * u_last + m.Bd @ controller.info.d_hat
 
 
@@ -259,7 +265,7 @@ class ControlLoop:
         self._misses_in_row = 0
         self._pending: Feedback | None = None  # a sample already in hand for the next cycle
         self._x_last: np.ndarray | None = None
-        self._u_last = 0.0
+        self._u_last = self._u_before = 0.0  # the last torque sent, and the one before it
         self._fade: _Fade | None = None  # stopping or disabling
         self._resetting = 0  # cycles the drive still has to clear its fault after a reset
         self._stop: asyncio.Event | None = None
@@ -444,7 +450,7 @@ class ControlLoop:
         rec.lower[j], rec.upper[j] = sup.limits.lower, sup.limits.upper
         if x is not None:
             self._x_last = x
-        self._u_last = u
+        self._u_before, self._u_last = self._u_last, u
         wake_us, total_us = (wake - deadline) / 1e3, (done - deadline) / 1e3
         rec.total_us[j] = total_us
         self.jitter.record(wake_us, latency, compute, total_us)
@@ -557,7 +563,7 @@ class ControlLoop:
         if self._misses_in_row >= self.settings.watchdog_cycles:
             self._safe_stop(i, f"no valid feedback for {self._misses_in_row} cycles")
             return None
-        return predict(self.controller, self._x_last, self._u_last)
+        return predict(self.controller, self._x_last, self._u_last, self._u_before)
 
     def _safe_stop(self, i: int, cause: str) -> None:
         if self.fault is None:
