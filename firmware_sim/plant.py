@@ -145,6 +145,24 @@ class Plant:
 
     def step(self, motor_torque: float, load_torque: float = 0.0) -> None:
         """Advance by exactly ts; load_torque is the external torque on the link (in Gamma_q)."""
+        self._integrate(motor_torque, load_torque, self.params.substeps, self._h)
+        self._steps += 1
+
+    def advance(self, duration: float, motor_torque: float, load_torque: float = 0.0) -> None:
+        """Advance by `duration` (0 <= duration <= ts) in equal sub-steps no longer than the
+        nominal one; `time` moves on only with `step` or `finish_period`."""
+        _require(math.isfinite(duration) and 0.0 <= duration <= self.ts * (1 + 1e-9),
+                 f"duration must lie in [0, ts], got {duration}")
+        if duration > 0.0:
+            n = max(1, math.ceil(duration / self._h - 1e-9))
+            self._integrate(motor_torque, load_torque, n, duration / n)
+
+    def finish_period(self) -> None:
+        """Count one period after `advance` pieces that together made it up."""
+        self._steps += 1
+
+    def _integrate(self, motor_torque: float, load_torque: float, substeps: int,
+                   h: float) -> None:
         u = float(motor_torque)
         w = float(load_torque)
         _require(math.isfinite(u) and math.isfinite(w), f"torques must be finite: {u}, {w}")
@@ -165,11 +183,10 @@ class Plant:
             qdd = (w + tau + stop - fcl * tanh(qd * inv_eps) - bl * qd) * inv_i
             return thdd, qdd
 
-        h = self._h
         h2 = 0.5 * h
         h6 = h / 6.0
         th, thd, q, qd = self._th, self._thd, self._q, self._qd
-        for _ in range(p.substeps):
+        for _ in range(substeps):
             a1, b1 = accel(th, thd, q, qd)
             v2, r2 = thd + h2 * a1, qd + h2 * b1
             a2, b2 = accel(th + h2 * thd, v2, q + h2 * qd, r2)
@@ -182,7 +199,6 @@ class Plant:
             thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
             qd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
         self._th, self._thd, self._q, self._qd = th, thd, q, qd
-        self._steps += 1
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ class LqrCbfController(Controller):
     ) -> None:
         super().__init__(name)
         self.model, self.settings, self.limits = model, settings, limits
+        self._x = np.zeros(model.n)  # with an input delay, the torque in flight too
         self.K = lqr_gain(model, settings)
         T = steady_state_map(model)
         self._x_bar_r = T[: model.n, model.n]

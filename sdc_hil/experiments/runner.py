@@ -73,10 +73,12 @@ def run(s: Scenario, name: str, seed: int) -> Trace:
     d_hat = np.zeros((n, 2))
     slack, margin, step_time = np.zeros(n), np.zeros(n), np.zeros(n)
     info = ctrl.info
+    held = 0.0  # the torque acting when the period begins (the drive's previous command)
     for k in range(n):
         x[k] = plant.state
         torque = ctrl.step(np.asarray(enc.measure(x[k])), float(ref[k]))
-        u[k] = drive_plant(plant, s, torque, float(t[k]))
+        u[k] = drive_plant(plant, s, torque, float(t[k]), held)
+        held = u[k]
         d_hat[k] = info.d_hat
         slack[k], margin[k], step_time[k] = info.slack, info.margin, info.step_time
     c = ctrl.counters
@@ -84,13 +86,19 @@ def run(s: Scenario, name: str, seed: int) -> Trace:
                  c.solver_failures, c.slack_steps)
 
 
-def drive_plant(plant: Plant, s: Scenario, torque: float, t: float) -> float:
-    """One plant step under the commanded torque, clipped to the scenario's torque bounds, and
-    the scenario's load at time t; returns the torque applied (`sdc-hil bench` uses it too)."""
+def drive_plant(plant: Plant, s: Scenario, torque: float, t: float, held: float = 0.0) -> float:
+    """One period of the plant under the scenario's load at time t, with the torque command
+    clipped to the scenario's torque bounds and applied as the scenario's drive applies it:
+    `held` (the previous command) acts until it lands. Returns the clipped command (`sdc-hil
+    bench` uses this too)."""
     torque = min(max(torque, s.limits.torque_min), s.limits.torque_max)
     load = s.disturbance.torque(t)
-    if s.disturbance.channel is Channel.LINK:
-        plant.step(torque, load)
-    else:
-        plant.step(torque + load, 0.0)
+    link = s.disturbance.channel is Channel.LINK
+    delay = s.drive.input_delay(s.ts)
+    if delay == 0.0:
+        plant.step(torque if link else torque + load, load if link else 0.0)
+        return torque
+    for duration, u in ((delay, held), (s.ts - delay, torque)):
+        plant.advance(duration, u if link else u + load, load if link else 0.0)
+    plant.finish_period()
     return torque

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum
 
@@ -49,6 +50,9 @@ class ControllerSettings:
     robust_d2_max: float = 0.0  # rad/s^2: worst-case |d2|
     solver_eps: float = 1e-8
     solver_max_iter: int = 100
+    # s from the sample to when its torque acts; None: what the drive's timing implies (one
+    # period for a synchronous drive, its latency for one that applies torque on receipt)
+    input_delay_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -61,6 +65,9 @@ class ControllerSettings:
                      "margin_scale", "margin_cap", "robust_d1_max", "robust_d2_max"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
+        if self.input_delay_s is not None and not (
+                math.isfinite(self.input_delay_s) and self.input_delay_s >= 0):
+            raise ValueError(f"input_delay_s must be finite and >= 0, got {self.input_delay_s}")
         for name in ("gamma1", "gamma2"):
             if not 0 < getattr(self, name) <= 1:
                 raise ValueError(f"{name} must lie in (0, 1], got {getattr(self, name)}")

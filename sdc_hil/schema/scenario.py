@@ -21,6 +21,7 @@ from sdc_hil.core.model import Discretization, JointParams, discretize
 from sdc_hil.core.registry import FACTORIES, make_controller
 
 from .controller import ControllerSettings, Limits
+from .drive import DriveTiming
 from .loader import build, load_yaml
 
 
@@ -199,12 +200,19 @@ class Scenario:
     encoders: EncoderSpec = field(default_factory=EncoderSpec)
     controller: ControllerSettings = field(default_factory=ControllerSettings)
     metrics: MetricsSpec = field(default_factory=MetricsSpec)
+    drive: DriveTiming = field(default_factory=DriveTiming)
 
     def __post_init__(self) -> None:
         if not self.ts > 0:
             raise ValueError(f"ts must be positive, got {self.ts}")
         if not self.duration > self.ts:
             raise ValueError(f"duration must exceed ts, got {self.duration}")
+        if self.drive.latency_s > self.ts:
+            raise ValueError(f"drive.latency_s must be at most ts = {self.ts}, got "
+                             f"{self.drive.latency_s}")
+        delay = self.controller.input_delay_s
+        if delay is not None and delay > self.ts:
+            raise ValueError(f"controller.input_delay_s must be at most ts = {self.ts}, got {delay}")
         if self.trials < 1:
             raise ValueError(f"trials must be at least 1, got {self.trials}")
         if self.seed < 0:
@@ -225,8 +233,14 @@ class Scenario:
 
 def scenario_controller(s: Scenario, name: str) -> Controller:
     """The named controller on the scenario's nominal model, limits and settings."""
-    model = discretize(s.nominal.params(), s.ts, s.discretization)
+    model = discretize(s.nominal.params(), s.ts, s.discretization, input_delay(s))
     return make_controller(name, model, s.controller, s.limits.limits())
+
+
+def input_delay(s: Scenario) -> float:
+    """The delay the controller models: its own setting, else what the drive implies."""
+    delay = s.controller.input_delay_s
+    return s.drive.input_delay(s.ts) if delay is None else delay
 
 
 def load_scenario(path: str | Path) -> Scenario:
