@@ -5,6 +5,11 @@ Four figures per cycle, in microseconds: wake-up lateness (wake - deadline), fee
 torque command sent). Summaries give min / mean / p50 / p99 / p99.9 / max, a histogram with
 1 us buckets up to `histogram_us` plus an overflow count (as cyclictest prints), and deadline
 misses: cycles whose total exceeded the period, plus periods skipped by an overrun.
+
+A fifth figure, command offset (SYNC sent -> torque command sent), is held against the input
+delay the controller's model assumes: a command sent later than that acts later than the
+controller predicted (a synchronous drive's delay is one period, so only a command that misses
+the next SYNC is late there).
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SERIES = ("wake_lateness", "feedback_latency", "compute", "cycle_total")
+SERIES = ("wake_lateness", "feedback_latency", "compute", "cycle_total", "command_offset")
 
 
 @dataclass
@@ -23,6 +28,7 @@ class JitterLog:
     capacity: int
     period_us: float
     histogram_us: int = 1000
+    modelled_delay_us: float | None = None  # the controller's input delay; None: not checked
 
     def __post_init__(self) -> None:
         self.data = {name: np.full(self.capacity, np.nan) for name in SERIES}
@@ -30,8 +36,10 @@ class JitterLog:
         self.skipped_periods = 0  # timer expirations beyond one per wait: cycles not run
         self.feedback_misses = 0
         self.late_cycles = 0  # counted as they come: exact when the ring has wrapped
+        self.late_commands = 0  # sent later after their SYNC than the modelled delay
 
-    def record(self, wake: float, feedback: float, compute: float, total: float) -> None:
+    def record(self, wake: float, feedback: float, compute: float, total: float,
+               command: float = float("nan")) -> None:
         """One cycle, microseconds (nan where a figure does not exist, e.g. no feedback)."""
         i = self.n
         if i >= self.capacity:  # a longer run than planned: keep the newest, ring-wise
@@ -41,8 +49,11 @@ class JitterLog:
         d["feedback_latency"][i] = feedback
         d["compute"][i] = compute
         d["cycle_total"][i] = total
+        d["command_offset"][i] = command
         if total > self.period_us:
             self.late_cycles += 1
+        if self.modelled_delay_us is not None and command > self.modelled_delay_us:
+            self.late_commands += 1
         self.n += 1
 
     @property
@@ -64,6 +75,8 @@ class JitterLog:
         out["deadline_misses"] = late + self.skipped_periods
         cycles = max(self.n + self.skipped_periods, 1)
         out["deadline_miss_ratio"] = (late + self.skipped_periods) / cycles
+        out["modelled_delay_us"] = self.modelled_delay_us
+        out["late_commands"] = self.late_commands
         for name in SERIES:
             v = self._values(name)
             if v.size == 0:
@@ -98,4 +111,8 @@ def format_summary(s: dict[str, object]) -> str:
         lines.append(f"{name:<18}" + "".join(f"{v[k]:>9.1f}" for k in
                                              ("min", "mean", "p50", "p99", "p99.9", "max"))
                      + f"{v['overflow']:>7}")
+    late, delay = s.get("late_commands"), s.get("modelled_delay_us")
+    if late and delay is not None:
+        lines.append(f"{late} commands reached the drive later than the modelled input delay of "
+                     f"{float(delay):.0f} us: the controller predicted with too little delay")  # type: ignore[arg-type]
     return "\n".join(lines)

@@ -253,8 +253,13 @@ class ControlLoop:
                 else int(math.ceil((settings.record_s or 60.0) / settings.period_s)))
         planned = cycles + settings.ramp_cycles if cycles is not None else None  # stop at last
         capacity = min(c for c in (kept, planned) if c is not None)
+        model = getattr(controller, "model", None)
+        # Held against a paced loop's commands only: in lockstep the plant waits for them.
+        delay_us = (model.input_delay * 1e6 if model is not None else 0.0) if settings.paced \
+            else None
         self.jitter = JitterLog(capacity=capacity, period_us=period_us,
-                                histogram_us=max(1000, int(2 * period_us)))
+                                histogram_us=max(1000, int(2 * period_us)),
+                                modelled_delay_us=delay_us)
         self.record = LoopRecord.empty(capacity)
         self.fault: str | None = None
         self.fault_cycle: int | None = None
@@ -415,6 +420,7 @@ class ControlLoop:
         if self._pending is not None:
             fb, self._pending = self._pending, None
             latency = math.nan
+            sent = 0  # the SYNC this answers was the startup probe's
         else:
             link.send_sync(counter)
             sent = time.monotonic_ns()
@@ -453,7 +459,8 @@ class ControlLoop:
         self._u_before, self._u_last = self._u_last, u
         wake_us, total_us = (wake - deadline) / 1e3, (done - deadline) / 1e3
         rec.total_us[j] = total_us
-        self.jitter.record(wake_us, latency, compute, total_us)
+        command_us = (done - sent) / 1e3 if stepped and sent else math.nan
+        self.jitter.record(wake_us, latency, compute, total_us, command_us)
         if self.recorder is not None:
             self.recorder.append(
                 t, rec.x[j], ref, sup.limits.lower, sup.limits.upper, u, info.d_hat,

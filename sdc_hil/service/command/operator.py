@@ -144,6 +144,8 @@ class Operator:
                      "deadline_miss_ratio": jitter.deadline_misses / max(
                          loop.cycle + jitter.skipped_periods, 1),
                      "feedback_misses": jitter.feedback_misses,
+                     "late_commands": jitter.late_commands,
+                     "modelled_delay_us": jitter.modelled_delay_us,
                      "commands_without_idle": loop.idle.starved},
             "realtime": self.info.realtime,
         }

@@ -103,7 +103,9 @@ def format_status(r: Reply) -> str:
                  f"({_f(_percent(loop.get('deadline_miss_ratio')), '.3f')} %), feedback misses "
                  f"{_f(loop.get('feedback_misses'), 'd')}"
                  + (f", {starved} commands ran without idle time" if (
-                     starved := loop.get("commands_without_idle")) else "")),
+                     starved := loop.get("commands_without_idle")) else "")
+                 + (f", {late} commands later than the modelled delay" if (
+                     late := loop.get("late_commands")) else "")),
     ]
     head = (f"● sdc-hil — {r.get('service') or '-'}: {r.get('controller') or '-'} at "
             f"{_f(r.get('rate_hz'), 'g')} Hz on {r.get('bus') or '-'}")

@@ -38,6 +38,8 @@ not known, e.g. before the first feedback):
     disturbance {"motor": rad/s^2, "link": rad/s^2}   the DOB's estimate d_hat = [d1, d2]
     loop        {"cycles": int, "deadline_misses": int, "deadline_miss_ratio": float,
                  "feedback_misses": int,            as in jitter.JitterLog.summary()
+                 "late_commands": int,              sent later after their SYNC than
+                 "modelled_delay_us": float | null, the controller's modelled input delay
                  "commands_without_idle": int}      pieces of command work that found no idle
                                                     time in the loop (idle.py) and ran anyway
 """
