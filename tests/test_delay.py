@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
 from sdc_hil.core.model import Discretization, JointParams, continuous, discretize
+from sdc_hil.experiments.delays import delayed
+from sdc_hil.experiments.experiment import run_experiment
+from sdc_hil.schema.drive import Application, DriveTiming
+from sdc_hil.schema.scenario import find_scenario
 
 PARAMS = JointParams(J_0=0.54e-3, I_m=1.0e-3, K_m=38.5, N_m=1.0)
 TS = 1e-3
@@ -79,3 +85,19 @@ def test_delayed_euler_splits_the_input_by_the_delay() -> None:
 def test_a_delay_outside_one_period_is_refused(delay: float) -> None:
     with pytest.raises(ValueError, match="input delay"):
         discretize(PARAMS, TS, Discretization.ZOH, input_delay=delay)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("drive", [DriveTiming(Application.ON_RECEIPT, 0.5e-3),
+                                   DriveTiming(Application.ON_RECEIPT, 1.0e-3),
+                                   DriveTiming(Application.SYNCHRONOUS)],
+                         ids=["on_receipt-0.5Ts", "on_receipt-1.0Ts", "synchronous"])
+def test_delay_aware_sdc_mpc_holds_the_limit_where_the_unaware_one_crosses_it(
+        drive: DriveTiming) -> None:
+    """table2_group1 (the load pushes the held joint at its limit) on a delayed drive."""
+    s = replace(find_scenario("table2_group1"), trials=1)
+    aware = run_experiment(delayed(s, drive, aware=True), ("sdc_mpc",))[0].summary
+    unaware = run_experiment(delayed(s, drive, aware=False), ("sdc_mpc",))[0].summary
+    assert aware["max_violation"] <= 1e-3
+    assert unaware["max_violation"] > 1e-3  # the delay is what the aware model takes care of
+    assert aware["rmse"] < 0.004  # undelayed: 0.0025 rad

@@ -13,6 +13,8 @@ from sdc_hil.core.model import Discretization
 from sdc_hil.core.registry import SHORT
 from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_dir
 
+from .delays import SCENARIOS as DELAY_SCENARIOS
+from .delays import delay_table
 from .experiment import ControllerResult, as_json, fmt, print_table, run_experiment
 from .plots import plot_scenario
 
@@ -127,6 +129,10 @@ def reproduce(out: TextIO, plots: Path | None = None, trials: int | None = None)
         print_table(s, res + res_e, out)
         abl[name] = as_json(s, res + res_e)
     report["ablations"] = abl
+
+    out.write("\n== Beyond the paper: input delay (the torque acts d after its sample) ==\n")
+    report["input_delay"] = {name: delay_table(load_named(name, trials), out)
+                             for name in DELAY_SCENARIOS}
 
     out.write("\n== Soft vs hard CBF where a hard CBF is infeasible ==\n")
     s = load_named(INFEASIBLE, trials)
