@@ -28,7 +28,8 @@ class DriveTiming:
         if not (math.isfinite(self.latency_s) and self.latency_s >= 0.0):
             raise ValueError(f"latency_s must be finite and >= 0, got {self.latency_s!r}")
         if self.application is Application.SYNCHRONOUS and self.latency_s != 0.0:
-            raise ValueError("latency_s applies to on_receipt drives only (synchronous: one period)")
+            raise ValueError("latency_s applies to on_receipt drives only (synchronous: one "
+                             "period)")
 
     def input_delay(self, ts: float) -> float:
         """How long after its sample a torque starts to act, s: what the controller models."""

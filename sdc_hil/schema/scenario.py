@@ -212,7 +212,8 @@ class Scenario:
                              f"{self.drive.latency_s}")
         delay = self.controller.input_delay_s
         if delay is not None and delay > self.ts:
-            raise ValueError(f"controller.input_delay_s must be at most ts = {self.ts}, got {delay}")
+            raise ValueError(f"controller.input_delay_s must be at most ts = {self.ts}, got "
+                             f"{delay}")
         if self.trials < 1:
             raise ValueError(f"trials must be at least 1, got {self.trials}")
         if self.seed < 0:
