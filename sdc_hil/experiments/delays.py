@@ -44,8 +44,9 @@ def delayed(s: Scenario, drive: DriveTiming, aware: bool) -> Scenario:
 
 def delay_table(s: Scenario, out: TextIO) -> dict[str, object]:
     """Max violation (mrad) and RMSE (rad), unaware / aware, for each controller and drive."""
-    out.write(f"-- {s.name}: max violation mrad and RMSE rad, unaware / aware --\n")
-    out.write(f"{'drive':<20}" + "".join(f"{SHORT[c]:>28}" for c in CONTROLLERS) + "\n")
+    out.write(f"-- {s.name}: cells unaware / aware --\n")
+    out.write(f"{'':<20}" + "".join(f"{SHORT[c]:^38}" for c in CONTROLLERS) + "\n")
+    out.write(f"{'drive':<20}" + f"{'viol mrad':>16}{'RMSE rad':>22}" * len(CONTROLLERS) + "\n")
     report: dict[str, object] = {}
     for row in rows(s.ts):
         cells, entry = [], {}
@@ -53,9 +54,9 @@ def delay_table(s: Scenario, out: TextIO) -> dict[str, object]:
             delayed(s, row.drive, aware), CONTROLLERS)} for aware in (False, True)}
         for c in CONTROLLERS:
             un, aw = results[False][c], results[True][c]
-            cells.append(f"{fmt(un['max_violation'], 1e3)}/{fmt(aw['max_violation'], 1e3)} "
-                         f"{fmt(un['rmse'])}/{fmt(aw['rmse'])}")
+            viol = f"{fmt(un['max_violation'], 1e3)} / {fmt(aw['max_violation'], 1e3)}"
+            cells.append(f"{viol:>16}{fmt(un['rmse']) + ' / ' + fmt(aw['rmse']):>22}")
             entry[c] = {"unaware": un, "aware": aw}
         report[row.label] = entry
-        out.write(f"{row.label:<20}" + "".join(f"{cell:>28}" for cell in cells) + "\n")
+        out.write(f"{row.label:<20}" + "".join(cells) + "\n")
     return report
