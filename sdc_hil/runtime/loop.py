@@ -57,13 +57,19 @@ RESET_GRACE_CYCLES = 10  # after FAULT_RESET, cycles the drive may still report 
 IDLE_RESERVE = 0.25
 
 
-def predict(controller: Controller, x_last: np.ndarray | None, u_last: float) -> np.ndarray:
+def predict(controller: Controller, x_last: np.ndarray | None, u_last: float,
+            u_before: float = 0.0) -> np.ndarray:
     """The stand-in for a missed sample: one step of the controller's own model from the last
-    state and torque (replay.py uses the same rule)."""
+    state and torque (replay.py uses the same rule). With an input delay, u_before, the torque
+    still in flight at the last sample, acts first."""
     x = x_last if x_last is not None else np.zeros(4)
     m = getattr(controller, "model", None)
     if m is None:
         return x
+    if m.delayed:
+        n = m.n_joint
+        return (m.A[:n, :n] @ x + m.A[:n, n] * u_before + m.B[:n] * u_last
+                + m.Bd[:n] @ controller.info.d_hat)
     return m.A @ x + m.B * u_last + m.Bd @ controller.info.d_hat
 
 
@@ -247,8 +253,13 @@ class ControlLoop:
                 else int(math.ceil((settings.record_s or 60.0) / settings.period_s)))
         planned = cycles + settings.ramp_cycles if cycles is not None else None  # stop at last
         capacity = min(c for c in (kept, planned) if c is not None)
+        model = getattr(controller, "model", None)
+        # Held against a paced loop's commands only: in lockstep the plant waits for them.
+        delay_us = (model.input_delay * 1e6 if model is not None else 0.0) if settings.paced \
+            else None
         self.jitter = JitterLog(capacity=capacity, period_us=period_us,
-                                histogram_us=max(1000, int(2 * period_us)))
+                                histogram_us=max(1000, int(2 * period_us)),
+                                modelled_delay_us=delay_us)
         self.record = LoopRecord.empty(capacity)
         self.fault: str | None = None
         self.fault_cycle: int | None = None
@@ -259,7 +270,7 @@ class ControlLoop:
         self._misses_in_row = 0
         self._pending: Feedback | None = None  # a sample already in hand for the next cycle
         self._x_last: np.ndarray | None = None
-        self._u_last = 0.0
+        self._u_last = self._u_before = 0.0  # the last torque sent, and the one before it
         self._fade: _Fade | None = None  # stopping or disabling
         self._resetting = 0  # cycles the drive still has to clear its fault after a reset
         self._stop: asyncio.Event | None = None
@@ -409,6 +420,7 @@ class ControlLoop:
         if self._pending is not None:
             fb, self._pending = self._pending, None
             latency = math.nan
+            sent = 0  # the SYNC this answers was the startup probe's
         else:
             link.send_sync(counter)
             sent = time.monotonic_ns()
@@ -444,10 +456,11 @@ class ControlLoop:
         rec.lower[j], rec.upper[j] = sup.limits.lower, sup.limits.upper
         if x is not None:
             self._x_last = x
-        self._u_last = u
+        self._u_before, self._u_last = self._u_last, u
         wake_us, total_us = (wake - deadline) / 1e3, (done - deadline) / 1e3
         rec.total_us[j] = total_us
-        self.jitter.record(wake_us, latency, compute, total_us)
+        command_us = (done - sent) / 1e3 if stepped and sent else math.nan
+        self.jitter.record(wake_us, latency, compute, total_us, command_us)
         if self.recorder is not None:
             self.recorder.append(
                 t, rec.x[j], ref, sup.limits.lower, sup.limits.upper, u, info.d_hat,
@@ -557,7 +570,7 @@ class ControlLoop:
         if self._misses_in_row >= self.settings.watchdog_cycles:
             self._safe_stop(i, f"no valid feedback for {self._misses_in_row} cycles")
             return None
-        return predict(self.controller, self._x_last, self._u_last)
+        return predict(self.controller, self._x_last, self._u_last, self._u_before)
 
     def _safe_stop(self, i: int, cause: str) -> None:
         if self.fault is None:
