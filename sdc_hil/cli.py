@@ -170,7 +170,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     options = ServiceOptions(
         emulate=args.emulate, emulate_trace=Path(args.emulate_trace) if args.emulate_trace
         else None, emulate_watchdog_s=args.emulate_watchdog_ms / 1e3
-        if args.emulate_watchdog_ms is not None else None, stall_after_s=args.stall_after)
+        if args.emulate_watchdog_ms is not None else None)
     return run_daemon(_service_config(args), sys.stdout, options)
 
 
@@ -342,9 +342,6 @@ def build_parser() -> argparse.ArgumentParser:
     em.add_argument("--emulate-watchdog-ms", type=positive_float, default=None, metavar="MS",
                     help="with --emulate: the emulated drive's command watchdog (default: the "
                     "rig's, 50 ms; sharing this process, it trips on a loaded machine)")
-    # Testing only: the controller step hangs after S s, so the loop stops pinging the
-    # watchdog (tests/test_service.py). Not for operators, hence hidden.
-    u.add_argument("--stall-after", type=positive_float, default=None, help=argparse.SUPPRESS)
     u.set_defaults(func=cmd_run)
 
     from sdc_hil.calibration.cli import register as register_calibrate

@@ -48,6 +48,7 @@ import pytest
 
 from sdc_hil.bus.frames import ControlWord, Sync, decode_message
 from sdc_hil.bus.link import ControllerLink
+from sdc_hil.bus.session import DriveSession, InProcess
 from sdc_hil.runtime import realtime
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
 from sdc_hil.service.logs import JournalFormatter, priority, setup_logging, stderr_is_journal
@@ -175,10 +176,14 @@ class Daemon:
 
 def start_daemon(tmp: Path, systemd: FakeSystemd | None, *args: str, emulate: bool = True,
                  journal: bool = False, preexec_fn: Callable[[], None] | None = None,
-                 census: Path | None = None) -> Daemon:
-    """`census`: run it under tests/loop_census.py, which saves its event loop's record there."""
-    run = (["-m", "sdc_hil.cli"] if census is None
-           else [str(REPO / "tests" / "loop_census.py"), str(census)])
+                 census: Path | None = None, stall_after: float | None = None) -> Daemon:
+    """`census`: run it under tests/loop_census.py, which saves its event loop's record there;
+    `stall_after`: under tests/stalling_daemon.py, its controller step hanging after so long."""
+    run = ["-m", "sdc_hil.cli"]
+    if census is not None:
+        run = [str(REPO / "tests" / "loop_census.py"), str(census)]
+    elif stall_after is not None:
+        run = [str(REPO / "tests" / "stalling_daemon.py"), str(stall_after)]
     cmd = [sys.executable, *run, "run", "--scenario", "table2_group1",
            "--seconds", "60", "--period-ms", str(PERIOD_MS), "--watchdog-cycles", "250",
            "--json", str(tmp / "run.json")]
@@ -322,9 +327,9 @@ def test_no_ready_without_valid_feedback(tmp_path: Path, systemd: FakeSystemd,
 
 def test_a_stalled_loop_stops_pinging(tmp_path: Path, systemd: FakeSystemd,
                                       daemons: list[Daemon]) -> None:
-    # The controller step hangs 0.5 s in (a hidden testing option), as a stuck solver would;
+    # The controller step hangs 0.5 s in (tests/stalling_daemon.py), as a stuck solver would;
     # the emulator thread and python-can's receive thread go on, only the loop is stuck.
-    d = start_daemon(tmp_path, systemd, "--stall-after", "0.5", "--freeze-gc")
+    d = start_daemon(tmp_path, systemd, "--freeze-gc", stall_after=0.5)
     daemons.append(d)
     ready = systemd.wait_for("READY", proc=d.proc)
     sleep_until(ready + 2.5)
@@ -749,11 +754,14 @@ def test_the_emulated_rig_has_end_stops_beyond_the_hard_limits() -> None:
     from sdc_hil.service.command.operator import JointLimits
 
     s = find_scenario("table2_group1")
-    thread = daemon._start_emulator(s, 1, f"stops-{os.getpid()}", None, False,
-                                    JointLimits(-0.6, 0.55))
-    try:
-        m = daemon.END_STOP_MARGIN
-        assert thread.emulator.rig.plant.end_stops == (-0.6 - m, 0.55 + m)
-        assert thread.emulator.plant.params.end_stops == (-0.6 - m, 0.55 + m)
-    finally:
-        thread.stop()
+    drive = daemon.emulated_drive(s, 1, None, False, JointLimits(-0.6, 0.55))
+
+    async def main() -> None:
+        async with DriveSession(InProcess(), IDS, emulate=drive) as session:
+            assert session.emulated is not None
+            emulator = session.emulated.emulator
+            m = daemon.END_STOP_MARGIN
+            assert emulator.rig.plant.end_stops == (-0.6 - m, 0.55 + m)
+            assert emulator.plant.params.end_stops == (-0.6 - m, 0.55 + m)
+
+    asyncio.run(main())

@@ -1,18 +1,35 @@
-"""The emulated rig of a scenario: its true plant, encoders and load profile as a RigConfig."""
+"""The one adapter to firmware_sim: a scenario's emulated rig (its true plant, encoders and load
+profile as a RigConfig), and the drive emulator running in this process (DriveSession's
+emulated drive).
+"""
 
 from __future__ import annotations
 
-from dataclasses import asdict, fields
+import asyncio
+import contextlib
+import threading
+from collections.abc import AsyncIterator
+from dataclasses import asdict, dataclass, fields
 from enum import Enum
 from pathlib import Path
 from typing import Any
 
+import can
 import yaml
 
+from firmware_sim.emulator import Clock, Emulator
+from firmware_sim.faults import FaultInjection
 from firmware_sim.plant import EncoderParams
 from firmware_sim.rig import LoadChannel, LoadKind, LoadProfile, PlantConfig, RigConfig
+from sdc_hil.errors import BusError
 from sdc_hil.fileio import write_text_atomic
 from sdc_hil.schema.scenario import Scenario
+
+# Lockstep cycles are unpaced, for deterministic runs (CI): the drive's 50 ms wall-clock
+# watchdog would trip on a scheduler stall of a loaded machine. The default is tested in
+# tests/test_bus_runner.py and tests/test_drive.py.
+LOCKSTEP_WATCHDOG_S = 1.0
+SETTLE_S = 0.02  # before the emulator stops: time to take the controller's final DISABLE
 
 
 def rig_of(s: Scenario, seed: int, **overrides: Any) -> RigConfig:
@@ -43,3 +60,107 @@ def _plain(value: Any) -> Any:
 def write_rig(rig: RigConfig, path: str | Path) -> Path:
     """A rig file the emulator process loads with RigConfig.from_file."""
     return write_text_atomic(path, yaml.safe_dump(_plain(asdict(rig)), sort_keys=False))
+
+
+class Placement(Enum):
+    """Where the emulator runs in this process."""
+
+    THREAD = "thread"  # its own event loop on a thread: its work does not delay the loop's
+    TASK = "task"  # a task on the controller's event loop: the two ends take turns
+
+
+@dataclass(frozen=True)
+class EmulatedDrive:
+    """firmware_sim's drive emulator standing in for the drive: the rig, how its plant keeps
+    time (one step per SYNC, or the wall clock), the faults to inject, where it runs."""
+
+    rig: RigConfig
+    clock: Clock = Clock.LOCKSTEP
+    faults: FaultInjection | None = None
+    placement: Placement = Placement.THREAD
+
+
+class EmulatorThread:
+    """The emulator on its own event loop in a thread: in one process, but its work does not
+    delay the control loop's event loop (python-can's virtual bus is thread-safe)."""
+
+    def __init__(self, emulator: Emulator) -> None:
+        self.emulator = emulator
+        self._ready = threading.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self.stats: object = None
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._main, name="firmware_sim", daemon=True)
+
+    def _main(self) -> None:
+        async def serve() -> None:
+            self._loop = asyncio.get_running_loop()
+            self._stop = asyncio.Event()
+            self.stats = await self.emulator.run(self._stop, on_ready=self._ready.set)
+
+        try:
+            asyncio.run(serve())
+        except BaseException as exc:  # noqa: BLE001 - reported to the caller by stop()
+            self.error = exc
+            self._ready.set()
+
+    def start(self, timeout_s: float = 10.0) -> None:
+        self._thread.start()
+        if not self._ready.wait(timeout_s) or self.error is not None:
+            raise BusError(f"the in-process drive emulator did not start: {self.error}")
+
+    def stop(self) -> None:
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(10.0)
+
+
+class EmulatorTask:
+    """The emulator as a task on the running event loop; an error of its run is raised by
+    stop()."""
+
+    def __init__(self, emulator: Emulator) -> None:
+        self.emulator = emulator
+        self.error: BaseException | None = None  # (none kept: stop() raises it)
+        self._stop = asyncio.Event()
+        self._task: asyncio.Task[object] | None = None
+
+    async def start(self) -> None:
+        self._task = asyncio.create_task(self.emulator.run(self._stop))
+        await self.emulator.ready.wait()  # a frame sent before its notifier runs is lost
+
+    async def stop(self) -> None:
+        self._stop.set()
+        if self._task is not None:
+            await self._task
+
+
+RunningEmulator = EmulatorThread | EmulatorTask
+
+
+@contextlib.asynccontextmanager
+async def emulating(drive: EmulatedDrive, bus: can.BusABC) -> AsyncIterator[RunningEmulator]:
+    """The emulator serving `bus` (its run shuts the bus down) until the block ends; then it
+    has SETTLE_S to take the final DISABLE (unless the block raised), and stops."""
+    try:
+        emulator = Emulator(drive.rig, bus, clock=drive.clock, faults=drive.faults)
+    except BaseException:
+        bus.shutdown()
+        raise
+    if drive.placement is Placement.THREAD:
+        thread = EmulatorThread(emulator)
+        try:
+            thread.start()
+            yield thread
+            await asyncio.sleep(SETTLE_S)
+        finally:
+            thread.stop()
+    else:
+        task = EmulatorTask(emulator)
+        try:
+            await task.start()
+            yield task
+            await asyncio.sleep(SETTLE_S)
+        finally:
+            await task.stop()

@@ -21,22 +21,20 @@ vcan). It is the one path from the daemon into firmware_sim, imported only then.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import signal
 import sys
-import time
-import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
-import can
 import numpy as np
 
 from sdc_hil.bus.frames import FrameIds
-from sdc_hil.bus.link import ControllerLink, open_bus
-from sdc_hil.core.controller import Controller
+from sdc_hil.bus.link import ControllerLink
+from sdc_hil.bus.session import BusChannel, DriveSession, InProcess, Transport
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.fileio import write_json_atomic
 from sdc_hil.runtime.jitter import format_summary
@@ -51,7 +49,7 @@ from .config import BusSpec, RecordingSettings, ServiceConfig, Start
 from .notify import SystemdNotify, WatchdogPinger, watchdog_interval
 
 if TYPE_CHECKING:
-    from sdc_hil.experiments.bus_runner import EmulatorThread
+    from sdc_hil.bus.emulated import EmulatedDrive
     from sdc_hil.service.command.server import CommandServer
     from sdc_hil.telemetry.recorder import Recorder
 
@@ -63,12 +61,11 @@ END_STOP_MARGIN = 0.1  # rad: where the emulated rig's end stops sit beyond the 
 
 @dataclass(frozen=True)
 class ServiceOptions:
-    """What the configuration file does not say: emulation and test aids."""
+    """What the configuration file does not say: emulation."""
 
     emulate: bool = False  # firmware_sim in this process stands in for the drive
     emulate_trace: Path | None = None  # with emulate: the emulated rig's trace (.npz) at exit
     emulate_watchdog_s: float | None = None  # with emulate: the drive's command watchdog
-    stall_after_s: float | None = None  # testing: the controller step hangs after this long
 
 
 def at_period(s: Scenario, period_s: float) -> Scenario:
@@ -124,38 +121,6 @@ class ServiceEvents(LoopEvents):
             self.stopping_sent = True
 
 
-class _Stalling(Controller):
-    """Testing aid (hidden `--stall-after S`): after S s of steps the step never returns, as a
-    hung solver would; the loop, and with it the watchdog pings, hang in that step."""
-
-    def __init__(self, inner: Controller, after_s: float) -> None:
-        super().__init__(inner.name)
-        self.inner, self.after_s = inner, after_s
-        self.info, self.counters = inner.info, inner.counters
-        self.model = getattr(inner, "model", None)  # the loop predicts with it on a miss
-        self._t0: float | None = None
-
-    def applied(self, u: float) -> None:
-        self.inner.applied(u)
-
-    def reset(self) -> None:
-        self.inner.reset()
-        self.info, self.counters = self.inner.info, self.inner.counters
-
-    def set_angle_limits(self, lower: float, upper: float) -> None:
-        self.inner.set_angle_limits(lower, upper)
-
-    def step(self, measurement: np.ndarray, reference: float) -> float:
-        now = time.monotonic()
-        if self._t0 is None:
-            self._t0 = now
-        elif now - self._t0 >= self.after_s:
-            log.warning("--stall-after: the controller step hangs now")
-            while True:
-                time.sleep(3600)
-        return self.inner.step(measurement, reference)
-
-
 @dataclass
 class ServeResult:
     loop: LoopResult
@@ -164,17 +129,15 @@ class ServeResult:
     emulated_drive: dict[str, object] | None = None
 
 
-def _start_emulator(s: Scenario, node_id: int, channel: str, watchdog_s: float | None,
-                    scripted: bool, hard: JointLimits) -> EmulatorThread:
+def emulated_drive(s: Scenario, node_id: int, watchdog_s: float | None, scripted: bool,
+                   hard: JointLimits) -> EmulatedDrive:
     """The scenario's rig, with end stops END_STOP_MARGIN beyond the hard limits (a joint left
     unpowered under load comes to rest there, as on a rig); its load profile only when the
     scenario runs from the start (the profile's times count from the emulator's start, which
     an operator's enable is not tied to: a load step on a disabled joint would only push it
-    into the end stop)."""
-    from firmware_sim.emulator import Clock, Emulator
+    into the end stop). Its plant steps once per SYNC."""
     from firmware_sim.rig import LoadProfile
-    from sdc_hil.bus.emulated import rig_of
-    from sdc_hil.experiments.bus_runner import EmulatorThread
+    from sdc_hil.bus.emulated import EmulatedDrive, rig_of
 
     rig = rig_of(s, s.seed, node_id=node_id)
     stops = (hard.lower - END_STOP_MARGIN, hard.upper + END_STOP_MARGIN)
@@ -183,11 +146,7 @@ def _start_emulator(s: Scenario, node_id: int, channel: str, watchdog_s: float |
         rig = replace(rig, load=LoadProfile())
     if watchdog_s is not None:
         rig = replace(rig, drive=replace(rig.drive, watchdog_s=watchdog_s))
-    thread = EmulatorThread(Emulator(rig, can.Bus(interface="virtual", channel=channel),
-                                     clock=Clock.LOCKSTEP))
-    thread.start()
-    log.info("emulated drive (firmware_sim, plant in lockstep with SYNC) on virtual:%s", channel)
-    return thread
+    return EmulatedDrive(rig)
 
 
 @dataclass(frozen=True)
@@ -256,87 +215,101 @@ async def start_command_server(cfg: ServiceConfig, p: Plan, control: ControlLoop
     return server
 
 
-async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, options: ServiceOptions,
-                 events: ServiceEvents) -> ServeResult:
+def _stop_signals(stack: contextlib.AsyncExitStack, events: ServiceEvents,
+                  ramp_s: float) -> tuple[asyncio.Event, asyncio.Event]:
+    """SIGTERM / SIGINT as the loop's stop, a second one as its abort, until `stack` closes;
+    then _after_the_loop's handler."""
     loop = asyncio.get_running_loop()
-    # asyncio.to_thread's workers (saving the soft limits, the trajectory loader's waits) are
-    # started by the loop thread and would inherit its SCHED_FIFO: made ordinary instead.
-    loop.set_default_executor(ThreadPoolExecutor(max_workers=2, thread_name_prefix="worker",
-                                                 initializer=background_thread))
     stop, abort = asyncio.Event(), asyncio.Event()
-    s, settings = p.scenario, p.settings
 
     def on_signal(sig: signal.Signals) -> None:
         if not stop.is_set():
             log.info("%s: stopping, torque to zero over %g s, then the drive is disabled (send "
-                     "it again to stop at once)", sig.name, settings.stop_ramp_s)
-            events.stopping(f"stopping: {sig.name}, torque to zero over "
-                            f"{settings.stop_ramp_s:g} s")
+                     "it again to stop at once)", sig.name, ramp_s)
+            events.stopping(f"stopping: {sig.name}, torque to zero over {ramp_s:g} s")
             stop.set()
         else:
             log.warning("%s again: stopping at once", sig.name)
             events.stopping(f"stopping at once: {sig.name} again")
             abort.set()
 
+    def restore() -> None:
+        for sig in STOP_SIGNALS:
+            loop.remove_signal_handler(sig)  # (which resets it to the default action)
+            signal.signal(sig, _after_the_loop)
+
     for sig in STOP_SIGNALS:
         loop.add_signal_handler(sig, on_signal, sig)
-    emulator = None
-    can_bus = link = server = recorder = None
-    try:
+    stack.callback(restore)
+    return stop, abort
+
+
+def _close_recorder(recorder: Recorder) -> None:
+    log.info("recording: %s", recorder.close())
+
+
+def _control_loop(cfg: ServiceConfig, p: Plan, link: ControllerLink, events: ServiceEvents,
+                  stack: contextlib.AsyncExitStack) -> ControlLoop:
+    """The scenario's controller within the soft limits, the supervisor (with the scenario's
+    reference when it starts enabled) and the recorder, closed with `stack`."""
+    s = p.scenario
+    ctrl = scenario_controller(s, cfg.controller)
+    ctrl.set_angle_limits(p.soft.lower, p.soft.upper)
+    supervisor = Supervisor(SoftLimits(p.soft.lower, p.soft.upper),
+                            Scripted(lambda t: float(s.reference(t)), s.name)
+                            if cfg.start is Start.SCENARIO else None)
+    recorder = open_recorder(cfg.recording, s, p.settings.period_s)
+    if recorder is not None:
+        stack.callback(_close_recorder, recorder)
+    return ControlLoop(link, ctrl, supervisor.reference, p.settings, p.cycles, events,
+                       supervisor, recorder, p.zero)
+
+
+def _at_exit(drive: DriveSession, trace: Path | None) -> dict[str, object] | None:
+    """The emulated drive's state once it has stopped; its trace written to `trace`."""
+    if drive.emulated is None:
+        return None
+    emulator = drive.emulated.emulator
+    if trace is not None:
+        emulator.save_trace(trace)
+    d = emulator.drive
+    return {"state": d.state.value, "applied_torque": d.applied_torque,
+            "fault": d.fault_code.name}
+
+
+async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, transport: Transport,
+                 options: ServiceOptions, events: ServiceEvents) -> ServeResult:
+    # asyncio.to_thread's workers (saving the soft limits, the trajectory loader's waits) are
+    # started by the loop thread and would inherit its SCHED_FIFO: made ordinary instead.
+    asyncio.get_running_loop().set_default_executor(ThreadPoolExecutor(
+        max_workers=2, thread_name_prefix="worker", initializer=background_thread))
+    settings = p.settings
+    emulate = (emulated_drive(p.scenario, bus.node_id, options.emulate_watchdog_s,
+                              cfg.start is Start.SCENARIO, p.hard) if options.emulate else None)
+    capture = Path(cfg.recording.capture) if cfg.recording.capture else None
+    drive = DriveSession(transport, FrameIds(bus.node_id), emulate=emulate, capture=capture)
+    # Closed in reverse: the command server, the recorder, the link, the bus, the emulator,
+    # then the signal handlers. The drive is disabled by then (the loop's own finally).
+    async with contextlib.AsyncExitStack() as stack:
+        stop, abort = _stop_signals(stack, events, settings.stop_ramp_s)
         events.notify.status("starting: opening the bus")
-        if options.emulate:  # before the real-time knobs: the drive's thread does not inherit
-            emulator = _start_emulator(s, bus.node_id, bus.channel, options.emulate_watchdog_s,
-                                       cfg.start is Start.SCENARIO, p.hard)
-        rt = apply(cfg.realtime)  # before the bus: its receive thread inherits them
-        can_bus = open_bus(bus.interface, bus.channel)
-        capture = cfg.recording.capture
-        link = ControllerLink(can_bus, FrameIds(bus.node_id), loop,
-                              capture=Path(capture) if capture else None)
-        ctrl: Controller = scenario_controller(s, cfg.controller)
-        ctrl.set_angle_limits(p.soft.lower, p.soft.upper)
-        if options.stall_after_s is not None:
-            ctrl = _Stalling(ctrl, options.stall_after_s)
-        supervisor = Supervisor(SoftLimits(p.soft.lower, p.soft.upper),
-                                Scripted(lambda t: float(s.reference(t)), s.name)
-                                if cfg.start is Start.SCENARIO else None)
-        recorder = open_recorder(cfg.recording, s, settings.period_s)
+        stack.push_async_exit(drive)
+        await drive.start_drive()  # before the real-time knobs: its thread does not inherit
+        if emulate is not None:
+            log.info("emulated drive (firmware_sim, plant in lockstep with SYNC) on %s",
+                     transport)
+        rt = apply(cfg.realtime)  # before the link: its receive thread inherits them
+        control = _control_loop(cfg, p, drive.connect(), events, stack)
         events.running = (f"running: {cfg.controller} at {1 / settings.period_s:g} Hz on "
                           f"{bus.interface}:{bus.channel}; real time: {rt.summary()}")
-        control = ControlLoop(link, ctrl, supervisor.reference, settings, p.cycles, events,
-                              supervisor, recorder, p.zero)
         if cfg.socket is not None:
             server = await start_command_server(cfg, p, control, bus, rt.summary())
+            stack.push_async_callback(server.close)
         events.notify.status(f"starting: waiting for the drive on {bus.interface}:"
                              f"{bus.channel} (node {bus.node_id})")
         with gc_frozen(disable=cfg.realtime.freeze_gc):
             result = await control.run(stop, abort)
-        drive: dict[str, object] | None = None
-        if emulator is not None:
-            await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
-            emulator.stop()
-            d = emulator.emulator.drive
-            drive = {"state": d.state.value, "applied_torque": d.applied_torque,
-                     "fault": d.fault_code.name}
-            if options.emulate_trace is not None:
-                emulator.emulator.save_trace(options.emulate_trace)
-            emulator = None
-        return ServeResult(result, rt, events.pinger.pings, drive)
-    finally:
-        # The drive is disabled by now (the loop's own finally); close what records the run.
-        if server is not None:
-            await server.close()
-        if recorder is not None:
-            stats = recorder.close()
-            log.info("recording: %s", stats)
-        if link is not None:
-            link.close()
-        if can_bus is not None:
-            can_bus.shutdown()
-        if emulator is not None:
-            emulator.stop()
-        for sig in STOP_SIGNALS:
-            loop.remove_signal_handler(sig)  # (which resets it to the default action)
-            signal.signal(sig, _after_the_loop)
+    return ServeResult(result, rt, events.pinger.pings, _at_exit(drive, options.emulate_trace))
 
 
 def _after_the_loop(signum: int, frame: object) -> None:
@@ -369,9 +342,9 @@ def _how_it_ended(result: LoopResult) -> str:
 def run_daemon(cfg: ServiceConfig, out: TextIO, options: ServiceOptions | None = None) -> int:
     options = options or ServiceOptions()
     p = plan(cfg, options.emulate)
-    bus = cfg.bus
-    if options.emulate:
-        bus = replace(bus, interface="virtual", channel=f"sdc-hil-emulated-{uuid.uuid4().hex}")
+    transport: Transport = (InProcess.named("sdc-hil-emulated") if options.emulate
+                            else BusChannel(cfg.bus.interface, cfg.bus.channel))
+    bus = replace(cfg.bus, interface=transport.interface, channel=transport.channel)
     notify = SystemdNotify()
     watchdog_s = watchdog_interval()
     if notify.enabled:
@@ -381,7 +354,7 @@ def run_daemon(cfg: ServiceConfig, out: TextIO, options: ServiceOptions | None =
     events = ServiceEvents(notify, watchdog_s)
     previous = {sig: signal.getsignal(sig) for sig in STOP_SIGNALS}
     try:
-        served = asyncio.run(_serve(cfg, p, bus, options, events))
+        served = asyncio.run(_serve(cfg, p, bus, transport, options, events))
         return _report(cfg, p, bus, served, events, out)
     except SdcError as exc:
         notify.status(f"failed: {exc}")
