@@ -142,7 +142,7 @@ RunningEmulator = EmulatorThread | EmulatorTask
 @contextlib.asynccontextmanager
 async def emulating(drive: EmulatedDrive, bus: can.BusABC) -> AsyncIterator[RunningEmulator]:
     """The emulator serving `bus` (its run shuts the bus down) until the block ends; then it
-    has SETTLE_S to take the final DISABLE (unless the block raised), and stops."""
+    has SETTLE_S to take the final DISABLE, and stops."""
     try:
         emulator = Emulator(drive.rig, bus, clock=drive.clock, faults=drive.faults)
     except BaseException:
@@ -150,17 +150,17 @@ async def emulating(drive: EmulatedDrive, bus: can.BusABC) -> AsyncIterator[Runn
         raise
     if drive.placement is Placement.THREAD:
         thread = EmulatorThread(emulator)
+        thread.start()
         try:
-            thread.start()
             yield thread
-            await asyncio.sleep(SETTLE_S)
         finally:
+            await asyncio.sleep(SETTLE_S)
             thread.stop()
     else:
         task = EmulatorTask(emulator)
+        await task.start()
         try:
-            await task.start()
             yield task
-            await asyncio.sleep(SETTLE_S)
         finally:
+            await asyncio.sleep(SETTLE_S)
             await task.stop()

@@ -16,18 +16,16 @@ over a python-can virtual bus, in lockstep (one plant step per SYNC), as `sdc-hi
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
 import time
-import uuid
-from collections.abc import AsyncIterator
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sdc_hil.bus.frames import COUNTER_FIRST, POSITION, ControlWord, FrameIds, next_counter
-from sdc_hil.bus.link import ControllerLink, open_bus
+from sdc_hil.bus.link import ControllerLink
+from sdc_hil.bus.session import BusChannel, DriveSession, InProcess
 from sdc_hil.core.model import discretize
 from sdc_hil.runtime.foreground import Interrupted, ctrl_c_sets, run_in_foreground
 from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
@@ -39,7 +37,6 @@ from .identify import CalibrationError, Identified, IdentifyOptions, identify
 
 if TYPE_CHECKING:
     from firmware_sim.rig import RigConfig
-    from sdc_hil.experiments.bus_runner import EmulatorThread
 
 COUNT = POSITION.scale  # rad per encoder count, as the frames carry positions
 
@@ -86,41 +83,15 @@ class IdentifyRun:
     true_x: np.ndarray | None  # (n, 4) the emulated plant's true states, if emulated
 
 
-@dataclass
-class _Drive:
-    link: ControllerLink
-    emulator: EmulatorThread | None
+def _session(target: Target) -> DriveSession:
+    if target.emulate is None:
+        return DriveSession(BusChannel(target.interface, target.channel),
+                            FrameIds(target.node_id))
+    from sdc_hil.bus.emulated import LOCKSTEP_WATCHDOG_S, EmulatedDrive
 
-
-@contextlib.asynccontextmanager
-async def _drive(target: Target) -> AsyncIterator[_Drive]:
-    thread = None
-    interface, channel, node_id = target.interface, target.channel, target.node_id
-    if target.emulate is not None:
-        from firmware_sim.emulator import Clock, Emulator
-        from sdc_hil.experiments.bus_runner import LOCKSTEP_WATCHDOG_S, EmulatorThread
-
-        rig = target.emulate
-        # As in bus_runner: lockstep cycles are unpaced, so the drive's 50 ms wall-clock
-        # watchdog would trip on a scheduler stall of a loaded machine.
-        rig = replace(rig, drive=replace(rig.drive, watchdog_s=LOCKSTEP_WATCHDOG_S))
-        interface, channel, node_id = "virtual", f"sdc-hil-{uuid.uuid4().hex}", rig.node_id
-        thread = EmulatorThread(Emulator(rig, open_bus(interface, channel), clock=Clock.LOCKSTEP))
-        thread.start()
-    try:
-        bus = open_bus(interface, channel)
-        try:
-            link = ControllerLink(bus, FrameIds(node_id), asyncio.get_running_loop())
-            try:
-                yield _Drive(link, thread)
-            finally:
-                link.close()
-        finally:
-            bus.shutdown()
-    finally:
-        if thread is not None:
-            await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
-            thread.stop()
+    rig = target.emulate
+    rig = replace(rig, drive=replace(rig.drive, watchdog_s=LOCKSTEP_WATCHDOG_S))
+    return DriveSession(InProcess(), FrameIds(rig.node_id), emulate=EmulatedDrive(rig))
 
 
 async def _read_at_rest(link: ControllerLink, cycles: int, period_s: float,
@@ -181,7 +152,7 @@ def measure_zero(target: Target, s: Scenario, seconds: float = 0.5, at: float = 
 
     async def read() -> tuple[np.ndarray, np.ndarray]:
         stop = asyncio.Event()
-        async with _drive(target) as drive:
+        async with _session(target) as drive:
             with ctrl_c_sets(stop):
                 return await _read_at_rest(drive.link, cycles, s.ts, target.paced, stop)
 
@@ -203,10 +174,10 @@ def run_identify(target: Target, s: Scenario, base: Calibration, seconds: float 
     settings = LoopSettings(period_s=s.ts, paced=target.paced)
 
     async def excite() -> tuple[LoopResult, np.ndarray | None]:
-        async with _drive(target) as drive:
+        async with _session(target) as drive:
             result = await run_in_foreground(
                 ControlLoop(drive.link, ctrl, reference, settings, cycles))
-        emulated = drive.emulator
+        emulated = drive.emulated
         return result, (emulated.emulator.trace().x if emulated is not None else None)
 
     result, true_x = asyncio.run(excite())

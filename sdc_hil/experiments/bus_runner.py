@@ -17,28 +17,24 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
-import uuid
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import can
 import numpy as np
 
-from firmware_sim.emulator import Clock, Emulator
+from firmware_sim.emulator import Clock
 from firmware_sim.faults import FaultInjection
 from firmware_sim.trace import RigTrace
-from sdc_hil.bus.emulated import rig_of, write_rig
-from sdc_hil.bus.link import ControllerLink, open_bus
+from sdc_hil.bus.emulated import LOCKSTEP_WATCHDOG_S, EmulatedDrive, Placement, rig_of, write_rig
+from sdc_hil.bus.session import BusChannel, DriveSession, InProcess
+from sdc_hil.core.controller import Controller
 from sdc_hil.errors import BusError
 from sdc_hil.runtime.foreground import run_in_foreground
 from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
 from sdc_hil.schema.scenario import Scenario
 
 from .runner import Trace, controller_of
-
-LOCKSTEP_WATCHDOG_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -61,79 +57,25 @@ def _trace(name: str, seed: int, loop: LoopResult, rig: RigTrace, failures: int,
     )
 
 
-async def _run_in_process(s: Scenario, name: str, seed: int, clock: Clock,
-                          settings: LoopSettings, faults: FaultInjection | None,
-                          cycles: int, capture: Path | None) -> BusRun:
-    channel = f"sdc-hil-{uuid.uuid4().hex}"
-    rig = rig_of(s, seed)
-    if clock is Clock.LOCKSTEP:
-        # Lockstep is for deterministic runs (CI): the drive's 50 ms wall-clock watchdog would
-        # trip on a scheduler stall of a loaded machine. The watchdog is tested with its
-        # default in tests/test_bus_runner.py and tests/test_drive.py.
-        rig = replace(rig, drive=replace(rig.drive, watchdog_s=LOCKSTEP_WATCHDOG_S))
-    emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel), clock=clock,
-                        faults=faults)
-    ctrl = controller_of(s, name)
-    ctrl_bus = can.Bus(interface="virtual", channel=channel)
-    stop = asyncio.Event()
-    emu_task = asyncio.create_task(emulator.run(stop))
-    await emulator.ready.wait()
-    try:
-        link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop(), capture=capture)
-    except BaseException:  # e.g. a capture path that cannot be written: end the emulator too
-        ctrl_bus.shutdown()
-        stop.set()
-        await emu_task
-        raise
-    try:
-        result = await run_in_foreground(
-            ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
-        await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
-    finally:
-        link.close()
-        ctrl_bus.shutdown()
-        stop.set()
-        stats = await emu_task
-    rig_trace = emulator.trace()
+def _bus_run(name: str, seed: int, loop: LoopResult, rig: RigTrace, ctrl: Controller,
+             emulator_stats: str) -> BusRun:
     c = ctrl.counters
-    return BusRun(result, rig_trace, _trace(name, seed, result, rig_trace, c.solver_failures,
-                                            c.slack_steps), str(stats))
+    return BusRun(loop, rig, _trace(name, seed, loop, rig, c.solver_failures, c.slack_steps),
+                  emulator_stats)
 
 
-class EmulatorThread:
-    """The emulator on its own event loop in a thread: in one process, but its work does not
-    delay the control loop's event loop (python-can's virtual bus is thread-safe)."""
-
-    def __init__(self, emulator: Emulator) -> None:
-        self.emulator = emulator
-        self._ready = threading.Event()
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._stop: asyncio.Event | None = None
-        self.stats: object = None
-        self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._main, name="firmware_sim", daemon=True)
-
-    def _main(self) -> None:
-        async def serve() -> None:
-            self._loop = asyncio.get_running_loop()
-            self._stop = asyncio.Event()
-            self.stats = await self.emulator.run(self._stop, on_ready=self._ready.set)
-
-        try:
-            asyncio.run(serve())
-        except BaseException as exc:  # noqa: BLE001 - reported to the caller by stop()
-            self.error = exc
-            self._ready.set()
-
-    def start(self, timeout_s: float = 10.0) -> None:
-        self._thread.start()
-        if not self._ready.wait(timeout_s) or self.error is not None:
-            raise BusError(f"the in-process drive emulator did not start: {self.error}")
-
-    def stop(self) -> None:
-        if self._loop is not None and self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
-        self._thread.join(10.0)
+async def _in_process(s: Scenario, name: str, seed: int, drive: EmulatedDrive,
+                      settings: LoopSettings, cycles: int, capture: Path | None) -> BusRun:
+    session = DriveSession(InProcess(), drive.rig.ids, emulate=drive, capture=capture)
+    async with session:
+        ctrl = controller_of(s, name)  # after the drive started: a wall-clock plant runs since
+        result = await run_in_foreground(
+            ControlLoop(session.link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
+    assert session.emulated is not None
+    if session.emulated.error is not None:
+        raise BusError(f"the in-process drive emulator failed: {session.emulated.error}")
+    emulator = session.emulated.emulator
+    return _bus_run(name, seed, result, emulator.trace(), ctrl, str(emulator.stats))
 
 
 def run_paced_in_process(s: Scenario, name: str, seed: int, *, settings: LoopSettings,
@@ -142,51 +84,22 @@ def run_paced_in_process(s: Scenario, name: str, seed: int, *, settings: LoopSet
                          capture: Path | None = None) -> BusRun:
     """The loop paced in real time over the virtual bus, the emulator in its own thread
     (demo, bench --loop); its plant follows the wall clock or steps once per SYNC."""
-    channel = f"sdc-hil-{uuid.uuid4().hex}"
-    rig = rig_of(s, seed)
-    emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel), clock=clock,
-                        faults=faults)
-    thread = EmulatorThread(emulator)
-    thread.start()
-    ctrl = controller_of(s, name)
-
-    async def control() -> LoopResult:
-        ctrl_bus = can.Bus(interface="virtual", channel=channel)
-        try:
-            link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop(),
-                                  capture=capture)
-        except BaseException:
-            ctrl_bus.shutdown()
-            raise
-        try:
-            result = await run_in_foreground(
-                ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
-            await asyncio.sleep(0.02)  # let the emulator take the final DISABLE first
-            return result
-        finally:
-            link.close()
-            ctrl_bus.shutdown()
-
-    try:
-        result = asyncio.run(control())
-    finally:
-        thread.stop()
-    if thread.error is not None:
-        raise BusError(f"the in-process drive emulator failed: {thread.error}")
-    rig_trace = emulator.trace()
-    c = ctrl.counters
-    return BusRun(result, rig_trace, _trace(name, seed, result, rig_trace, c.solver_failures,
-                                            c.slack_steps), str(thread.stats))
+    drive = EmulatedDrive(rig_of(s, seed), Clock(clock), faults, Placement.THREAD)
+    return asyncio.run(_in_process(s, name, seed, drive, settings, cycles, capture))
 
 
 def run_on_bus(s: Scenario, name: str, seed: int, *, clock: Clock = Clock.LOCKSTEP,
                settings: LoopSettings | None = None, faults: FaultInjection | None = None,
                cycles: int | None = None, capture: Path | None = None) -> BusRun:
-    """In process over the virtual bus; lockstep unpaced, realtime paced at Ts."""
+    """In process over the virtual bus, the emulator a task on the loop's event loop;
+    lockstep unpaced, realtime paced at Ts."""
     if settings is None:
         settings = LoopSettings(period_s=s.ts, paced=clock is Clock.REALTIME)
-    return asyncio.run(_run_in_process(s, name, seed, Clock(clock), settings, faults,
-                                       cycles or s.steps, capture))
+    rig = rig_of(s, seed)
+    if clock is Clock.LOCKSTEP:
+        rig = replace(rig, drive=replace(rig.drive, watchdog_s=LOCKSTEP_WATCHDOG_S))
+    drive = EmulatedDrive(rig, Clock(clock), faults, Placement.TASK)
+    return asyncio.run(_in_process(s, name, seed, drive, settings, cycles or s.steps, capture))
 
 
 # --- the emulator as its own process over SocketCAN ------------------------------------------
@@ -236,31 +149,23 @@ class EmulatorProcess:
 async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, clock: Clock,
                                settings: LoopSettings, cycles: int, ready_timeout_s: float,
                                extra: list[str] | None, capture: Path | None) -> BusRun:
+    rig = rig_of(s, seed)
     with tempfile.TemporaryDirectory(prefix="sdc-hil-") as tmp:
-        rig_file = write_rig(rig_of(s, seed), Path(tmp) / "rig.yaml")
+        rig_file = write_rig(rig, Path(tmp) / "rig.yaml")
         emu = EmulatorProcess(rig_file, channel, clock, Path(tmp) / "trace.npz", extra)
-        ctrl_bus = None
         try:
             emu.wait_ready(ready_timeout_s)
-            ctrl_bus = open_bus("socketcan", channel)
-            ctrl = controller_of(s, name)  # before the link: nothing to close if this fails
-            link = ControllerLink(ctrl_bus, rig_of(s, seed).ids, asyncio.get_running_loop(),
-                                  capture=capture)
-            try:
-                result = await run_in_foreground(
-                    ControlLoop(link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
-            finally:
-                link.close()
+            ctrl = controller_of(s, name)
+            async with DriveSession(BusChannel("socketcan", channel), rig.ids,
+                                    capture=capture) as session:
+                result = await run_in_foreground(ControlLoop(
+                    session.link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
         finally:
-            if ctrl_bus is not None:
-                ctrl_bus.shutdown()
             code = emu.stop()
         if not os.path.exists(emu.trace_path):
             raise BusError(f"the drive emulator left no trace (exit code {code})")
         rig_trace = RigTrace.from_file(emu.trace_path)
-    c = ctrl.counters
-    return BusRun(result, rig_trace, _trace(name, seed, result, rig_trace, c.solver_failures,
-                                            c.slack_steps), f"emulator exit code {code}")
+    return _bus_run(name, seed, result, rig_trace, ctrl, f"emulator exit code {code}")
 
 
 def run_against_process(s: Scenario, name: str, seed: int, *, channel: str = "vcan0",
