@@ -12,9 +12,7 @@ import asyncio
 import dataclasses
 import os
 import signal
-import uuid
 
-import can
 import numpy as np
 import pytest
 
@@ -22,7 +20,6 @@ from firmware_sim.emulator import Emulator
 from firmware_sim.faults import FaultInjection
 from sdc_hil.bus.emulated import rig_of
 from sdc_hil.bus.frames import ControlWord, FaultCode, decode_message
-from sdc_hil.bus.link import ControllerLink
 from sdc_hil.experiments import bus_runner
 from sdc_hil.experiments.bus_runner import run_on_bus
 from sdc_hil.experiments.metrics import compute
@@ -31,6 +28,7 @@ from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.runner import controller_of, run
 from sdc_hil.runtime.foreground import Interrupted
 from sdc_hil.runtime.loop import ControlLoop, LoopSettings
+from tests.harness import emulated
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -84,29 +82,24 @@ def test_dead_controller_trips_the_drive_watchdog_and_latches() -> None:
     rig = rig_of(s, s.seed)
 
     async def main() -> tuple[Emulator, float, float]:
-        channel = f"t-{uuid.uuid4().hex}"
-        emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel))  # lockstep
-        stop = asyncio.Event()
-        emu_task = asyncio.create_task(emulator.run(stop))
-        await emulator.ready.wait()
-        ctrl_bus = can.Bus(interface="virtual", channel=channel)
-        link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
-        loop = ControlLoop(link, controller_of(s, "sdc_mpc"), lambda t: float(s.reference(t)),
-                           LoopSettings(period_s=s.ts, paced=False), cycles=100_000)
-        task = asyncio.create_task(loop.run())
-        while emulator.plant.time < 0.5:  # the reference is moving the joint by then
-            await asyncio.sleep(0.01)
-        assert loop.fault is None and emulator.drive.applied_torque != 0.0
-        task.cancel()  # like SIGKILL for the drive: no more commands, not even a DISABLE
-        link.notifier.stop()
-        ctrl_bus.shutdown()
-        died = asyncio.get_running_loop().time()
-        while emulator.drive.fault_code is FaultCode.NONE:
-            await asyncio.sleep(0.001)
-        tripped = asyncio.get_running_loop().time()
-        await asyncio.sleep(0.2)
-        stop.set()
-        await emu_task
+        async with emulated(rig) as session:  # lockstep
+            assert session.emulated is not None
+            emulator, link = session.emulated.emulator, session.link
+            loop = ControlLoop(link, controller_of(s, "sdc_mpc"),
+                               lambda t: float(s.reference(t)),
+                               LoopSettings(period_s=s.ts, paced=False), cycles=100_000)
+            task = asyncio.create_task(loop.run())
+            while emulator.plant.time < 0.5:  # the reference is moving the joint by then
+                await asyncio.sleep(0.01)
+            assert loop.fault is None and emulator.drive.applied_torque != 0.0
+            task.cancel()  # like SIGKILL for the drive: no more commands, not even a DISABLE
+            link.notifier.stop()
+            link.bus.shutdown()
+            died = asyncio.get_running_loop().time()
+            while emulator.drive.fault_code is FaultCode.NONE:
+                await asyncio.sleep(0.001)
+            tripped = asyncio.get_running_loop().time()
+            await asyncio.sleep(0.2)
         return emulator, died, tripped
 
     emulator, died, tripped = asyncio.run(main())

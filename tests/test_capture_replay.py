@@ -22,7 +22,6 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
 from collections import Counter
 from pathlib import Path
 
@@ -30,12 +29,10 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim.emulator import Emulator
 from firmware_sim.faults import FaultInjection
 from sdc_hil.bus.capture import CaptureError, CaptureWriter
 from sdc_hil.bus.emulated import rig_of
 from sdc_hil.bus.frames import FrameIds
-from sdc_hil.bus.link import ControllerLink
 from sdc_hil.cli import main
 from sdc_hil.errors import SdcError
 from sdc_hil.experiments.bus_runner import BusRun, run_on_bus
@@ -53,6 +50,7 @@ from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.runner import controller_of
 from sdc_hil.runtime.loop import ControlLoop, LoopSettings
 from sdc_hil.schema.scenario import Scenario, scenario_dir
+from tests.harness import emulated
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -217,25 +215,17 @@ def test_a_stopped_run_is_replayed_with_its_stop_ramp(tmp_path: Path) -> None:
     settings = LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05)
 
     async def main() -> ControlLoop:
-        channel = f"t-{uuid.uuid4().hex}"
-        emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel))  # lockstep
-        done = asyncio.Event()
-        emu_task = asyncio.create_task(emulator.run(done))
-        await emulator.ready.wait()
-        ctrl_bus = can.Bus(interface="virtual", channel=channel)
-        link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop(), capture=path)
-        loop = ControlLoop(link, controller_of(s, "sdc_mpc"), lambda t: float(s.reference(t)),
-                           settings, cycles=100_000)
-        stop = asyncio.Event()
-        task = asyncio.create_task(loop.run(stop))
-        while emulator.plant.time < 0.5:  # in motion
-            await asyncio.sleep(0.01)
-        stop.set()  # what the daemon does on SIGTERM
-        await task
-        link.close()
-        ctrl_bus.shutdown()
-        done.set()
-        await emu_task
+        async with emulated(rig, capture=path) as session:  # lockstep
+            assert session.emulated is not None
+            emulator = session.emulated.emulator
+            loop = ControlLoop(session.link, controller_of(s, "sdc_mpc"),
+                               lambda t: float(s.reference(t)), settings, cycles=100_000)
+            stop = asyncio.Event()
+            task = asyncio.create_task(loop.run(stop))
+            while emulator.plant.time < 0.5:  # in motion
+                await asyncio.sleep(0.01)
+            stop.set()  # what the daemon does on SIGTERM
+            await task
         return loop
 
     loop = asyncio.run(main())

@@ -6,17 +6,18 @@ import asyncio
 import time
 from pathlib import Path
 
-import can
 import numpy as np
 import pytest
 
+from sdc_hil.bus.frames import ControlWord
 from sdc_hil.bus.link import ControllerLink
 from sdc_hil.runtime.idle import IdleTime
 from sdc_hil.runtime.loop import ControlLoop, LoopSettings
 from sdc_hil.service.command.client import request
 from sdc_hil.service.command.server import CommandServer
+from tests.harness import responding
 from tests.test_command_socket import FakeHandler
-from tests.test_loop_link import IDS, Constant, Responder, bus_pair
+from tests.test_loop_link import Constant, Responder
 
 pytestmark = pytest.mark.timeout(60)
 MS = 1_000_000
@@ -105,18 +106,23 @@ def test_a_request_is_answered_only_in_idle_time(tmp_path: Path) -> None:
     assert after < 1.0 and cost_ns > 0  # its cost learnt from the request's thread time
 
 
-class _Watched(ControllerLink):
-    """Says whether a cycle is under way: from its SYNC to its torque write."""
+class _Watched:
+    """Says whether a cycle is under way on `link`: from its SYNC to its torque write."""
 
-    busy = False
-
-    def send_sync(self, counter: int) -> None:
-        self.busy = True
-        super().send_sync(counter)
-
-    def send_torque(self, torque: float, word: object, counter: int) -> None:
-        super().send_torque(torque, word, counter)  # type: ignore[arg-type]
+    def __init__(self, link: ControllerLink) -> None:
         self.busy = False
+        send_sync, send_torque = link.send_sync, link.send_torque
+
+        def sync(counter: int) -> bool:
+            self.busy = True
+            return send_sync(counter)
+
+        def torque(torque: float, word: ControlWord, counter: int) -> bool:
+            sent = send_torque(torque, word, counter)
+            self.busy = False
+            return sent
+
+        link.send_sync, link.send_torque = sync, torque  # type: ignore[method-assign]
 
 
 class _Probe(Constant):
@@ -135,35 +141,28 @@ class _Probe(Constant):
 
 def test_the_paced_loop_opens_its_idle_time_between_cycles_only() -> None:
     async def main() -> tuple[list[bool], list[bool], int, bool]:
-        ctrl_bus, drive_bus = bus_pair()
-        loop = asyncio.get_running_loop()
-        responder = Responder(drive_bus)
-        notifier = can.Notifier(drive_bus, [responder.on_message], loop=loop)
-        link = _Watched(ctrl_bus, IDS, loop)
-        probe = _Probe()
-        control = ControlLoop(link, probe, lambda t: 0.0, LoopSettings(period_s=0.002), 300)
-        probe.loop = control
-        turns: list[bool] = []  # per turn of the worker: was a cycle under way?
-        done = asyncio.Event()
+        async with responding(Responder) as (link, _):
+            watched = _Watched(link)
+            probe = _Probe()
+            control = ControlLoop(link, probe, lambda t: 0.0, LoopSettings(period_s=0.002), 300)
+            probe.loop = control
+            turns: list[bool] = []  # per turn of the worker: was a cycle under way?
+            done = asyncio.Event()
 
-        async def worker() -> None:
-            while control.cycle < 1:  # the startup probe's SYNCs are not cycles
-                await asyncio.sleep(0.001)
-            while not done.is_set():
-                await control.idle.wait()
-                turns.append(link.busy)
-                await asyncio.sleep(0)
+            async def worker() -> None:
+                while control.cycle < 1:  # the startup probe's SYNCs are not cycles
+                    await asyncio.sleep(0.001)
+                while not done.is_set():
+                    await control.idle.wait()
+                    turns.append(watched.busy)
+                    await asyncio.sleep(0)
 
-        work = asyncio.create_task(worker())
-        try:
-            await control.run()
-        finally:
-            done.set()
-            await work
-            link.close()
-            notifier.stop()
-            ctrl_bus.shutdown()
-            drive_bus.shutdown()
+            work = asyncio.create_task(worker())
+            try:
+                await control.run()
+            finally:
+                done.set()
+                await work
         return probe.open_in_step, turns, control.idle.starved, control.idle.is_open()
 
     open_in_step, turns, starved, open_after = asyncio.run(main())

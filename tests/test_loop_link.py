@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import time
-import uuid
 
 import can
 import numpy as np
@@ -17,7 +16,6 @@ import pytest
 from sdc_hil.bus.frames import (
     ControlWord,
     FaultCode,
-    FrameIds,
     StatusBits,
     Sync,
     TorqueCommand,
@@ -25,20 +23,13 @@ from sdc_hil.bus.frames import (
     encode_feedback_pos,
     encode_feedback_vel,
 )
-from sdc_hil.bus.link import ControllerLink
 from sdc_hil.core.controller import Controller, StepInfo
 from sdc_hil.runtime.jitter import JitterLog, format_summary
 from sdc_hil.runtime.loop import ControlLoop, LoopSettings
 from sdc_hil.runtime.timer import PeriodicTimer
+from tests.harness import IDS, responding
 
 pytestmark = pytest.mark.timeout(60)
-IDS = FrameIds(1)
-
-
-def bus_pair() -> tuple[can.BusABC, can.BusABC]:
-    channel = f"test-{uuid.uuid4().hex}"
-    return (can.Bus(interface="virtual", channel=channel),
-            can.Bus(interface="virtual", channel=channel))
 
 
 class Responder:
@@ -97,19 +88,8 @@ class Exploding(Controller):
 
 async def run_loop(controller: Controller, responder_kwargs: dict, cycles: int,
                    settings: LoopSettings) -> tuple[object, Responder]:
-    ctrl_bus, drive_bus = bus_pair()
-    loop = asyncio.get_running_loop()
-    responder = Responder(drive_bus, **responder_kwargs)
-    notifier = can.Notifier(drive_bus, [responder.on_message], loop=loop)
-    link = ControllerLink(ctrl_bus, IDS, loop)
-    try:
+    async with responding(lambda bus: Responder(bus, **responder_kwargs)) as (link, responder):
         result = await ControlLoop(link, controller, lambda t: 0.0, settings, cycles).run()
-        await asyncio.sleep(0.05)  # let the last commands arrive
-    finally:
-        link.close()
-        notifier.stop()
-        ctrl_bus.shutdown()
-        drive_bus.shutdown()
     return result, responder
 
 

@@ -12,7 +12,6 @@ and soft limits move the CBF bound live and are persisted atomically.
 from __future__ import annotations
 
 import asyncio
-import uuid
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -21,11 +20,9 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim.emulator import Clock, Emulator
 from firmware_sim.rig import LoadKind, LoadProfile
 from sdc_hil.bus.emulated import rig_of
 from sdc_hil.bus.frames import ControlWord, StatusBits
-from sdc_hil.bus.link import ControllerLink
 from sdc_hil.errors import ConfigError
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
@@ -41,6 +38,7 @@ from sdc_hil.service.command.operator import (
     ServiceInfo,
     load_soft_limits,
 )
+from tests.harness import emulated
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -81,38 +79,29 @@ def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
                   plant=replace(rig.plant, initial_state=(start_at, 0.0, start_at, 0.0)))
 
     async def main():
-        channel = f"sdc-hil-{uuid.uuid4().hex}"
-        emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel),
-                            clock=Clock.LOCKSTEP)
-        ctrl_bus = can.Bus(interface="virtual", channel=channel)
-        spy = can.Bus(interface="virtual", channel=channel)  # sees what the drive receives
-        notifier = can.Notifier(spy, [lambda m: words.append(m.data[2]) if words is not None
-                                      and m.arbitration_id == rig.ids.torque_cmd else None])
-        stop = asyncio.Event()
-        task = asyncio.create_task(emulator.run(stop))
-        await emulator.ready.wait()
-        link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
-        script = Script(actions, until)
-        stop_event = script.stop
-        if stop_at is not None:  # the daemon's first SIGTERM, after cycle stop_at
-            actions[stop_at] = lambda op: stop_event.set()
-        sup = Supervisor(SoftLimits(s.limits.lower, s.limits.upper))
-        loop = ControlLoop(link, scenario_controller(s, "sdc_mpc"), sup.reference,
-                           LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05),
-                           cycles, script, sup)
-        script.operator = Operator(loop, HARD, limits_file, JogSettings(),
-                                   ServiceInfo("sdc_mpc", "virtual:test", "none"))
-        try:
-            result = await loop.run(stop_event)
-            await asyncio.sleep(0.02)
-        finally:
-            link.close()
-            notifier.stop()
-            spy.shutdown()
-            ctrl_bus.shutdown()
-            stop.set()
-            await task
-        return loop, result, script, emulator
+        async with emulated(rig) as session:
+            assert session.emulated is not None
+            spy = session.transport.open()  # sees what the drive receives
+            notifier = can.Notifier(spy, [lambda m: words.append(m.data[2])
+                                          if words is not None
+                                          and m.arbitration_id == rig.ids.torque_cmd else None])
+            script = Script(actions, until)
+            stop_event = script.stop
+            if stop_at is not None:  # the daemon's first SIGTERM, after cycle stop_at
+                actions[stop_at] = lambda op: stop_event.set()
+            sup = Supervisor(SoftLimits(s.limits.lower, s.limits.upper))
+            loop = ControlLoop(session.link, scenario_controller(s, "sdc_mpc"), sup.reference,
+                               LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05),
+                               cycles, script, sup)
+            script.operator = Operator(loop, HARD, limits_file, JogSettings(),
+                                       ServiceInfo("sdc_mpc", "virtual:test", "none"))
+            try:
+                result = await loop.run(stop_event)
+                await asyncio.sleep(0.02)
+            finally:
+                notifier.stop()
+                spy.shutdown()
+        return loop, result, script, session.emulated.emulator
 
     return asyncio.run(main())
 

@@ -47,13 +47,13 @@ import numpy as np
 import pytest
 
 from sdc_hil.bus.frames import ControlWord, Sync, decode_message
-from sdc_hil.bus.link import ControllerLink
 from sdc_hil.bus.session import DriveSession, InProcess
 from sdc_hil.runtime import realtime
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
 from sdc_hil.service.logs import JournalFormatter, priority, setup_logging, stderr_is_journal
 from sdc_hil.service.notify import SystemdNotify, WatchdogPinger, watchdog_interval
-from tests.test_loop_link import IDS, Constant, Responder, bus_pair
+from tests.harness import IDS, responding
+from tests.test_loop_link import Constant, Responder
 
 pytestmark = pytest.mark.timeout(120)
 REPO = Path(__file__).resolve().parents[1]
@@ -448,21 +448,10 @@ class LateResponder(Responder):
 def run_with_events(events_of: Callable[[Responder], Recorder], settings: LoopSettings,
                     cycles: int, late: int = 0) -> tuple[object, Responder, Recorder]:
     async def main() -> tuple[object, Responder, Recorder]:
-        ctrl_bus, drive_bus = bus_pair()
-        loop = asyncio.get_running_loop()
-        responder = LateResponder(drive_bus, late)
-        events = events_of(responder)
-        notifier = can.Notifier(drive_bus, [responder.on_message], loop=loop)
-        link = ControllerLink(ctrl_bus, IDS, loop)
-        try:
+        async with responding(lambda bus: LateResponder(bus, late)) as (link, responder):
+            events = events_of(responder)
             result = await ControlLoop(link, Constant(0.5), lambda t: 0.0, settings, cycles,
                                        events).run(events.stop, events.abort)
-            await asyncio.sleep(0.05)  # let the last commands arrive
-        finally:
-            link.close()
-            notifier.stop()
-            ctrl_bus.shutdown()
-            drive_bus.shutdown()
         return result, responder, events
 
     return asyncio.run(main())

@@ -9,7 +9,7 @@ import asyncio
 import contextlib
 import threading
 from collections.abc import AsyncIterator
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -60,6 +60,11 @@ def _plain(value: Any) -> Any:
 def write_rig(rig: RigConfig, path: str | Path) -> Path:
     """A rig file the emulator process loads with RigConfig.from_file."""
     return write_text_atomic(path, yaml.safe_dump(_plain(asdict(rig)), sort_keys=False))
+
+
+def unloaded(rig: RigConfig) -> RigConfig:
+    """The rig without its load profile."""
+    return replace(rig, load=LoadProfile())
 
 
 class Placement(Enum):

@@ -68,7 +68,7 @@ async def _in_process(s: Scenario, name: str, seed: int, drive: EmulatedDrive,
                       settings: LoopSettings, cycles: int, capture: Path | None) -> BusRun:
     session = DriveSession(InProcess(), drive.rig.ids, emulate=drive, capture=capture)
     async with session:
-        ctrl = controller_of(s, name)  # after the drive started: a wall-clock plant runs since
+        ctrl = controller_of(s, name)
         result = await run_in_foreground(
             ControlLoop(session.link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
     assert session.emulated is not None

@@ -136,14 +136,13 @@ def emulated_drive(s: Scenario, node_id: int, watchdog_s: float | None, scripted
     scenario runs from the start (the profile's times count from the emulator's start, which
     an operator's enable is not tied to: a load step on a disabled joint would only push it
     into the end stop). Its plant steps once per SYNC."""
-    from firmware_sim.rig import LoadProfile
-    from sdc_hil.bus.emulated import EmulatedDrive, rig_of
+    from sdc_hil.bus.emulated import EmulatedDrive, rig_of, unloaded
 
     rig = rig_of(s, s.seed, node_id=node_id)
     stops = (hard.lower - END_STOP_MARGIN, hard.upper + END_STOP_MARGIN)
     rig = replace(rig, plant=replace(rig.plant, end_stops=stops))
     if not scripted:
-        rig = replace(rig, load=LoadProfile())
+        rig = unloaded(rig)
     if watchdog_s is not None:
         rig = replace(rig, drive=replace(rig.drive, watchdog_s=watchdog_s))
     return EmulatedDrive(rig)
@@ -265,7 +264,7 @@ def _control_loop(cfg: ServiceConfig, p: Plan, link: ControllerLink, events: Ser
                        supervisor, recorder, p.zero)
 
 
-def _at_exit(drive: DriveSession, trace: Path | None) -> dict[str, object] | None:
+def _emulator_at_exit(drive: DriveSession, trace: Path | None) -> dict[str, object] | None:
     """The emulated drive's state once it has stopped; its trace written to `trace`."""
     if drive.emulated is None:
         return None
@@ -309,7 +308,8 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, transport: Transport
                              f"{bus.channel} (node {bus.node_id})")
         with gc_frozen(disable=cfg.realtime.freeze_gc):
             result = await control.run(stop, abort)
-    return ServeResult(result, rt, events.pinger.pings, _at_exit(drive, options.emulate_trace))
+    emulated = _emulator_at_exit(drive, options.emulate_trace)
+    return ServeResult(result, rt, events.pinger.pings, emulated)
 
 
 def _after_the_loop(signum: int, frame: object) -> None:

@@ -61,7 +61,7 @@ from sdc_hil.bus.frames import (
     encode_torque_command,
     next_counter,
 )
-from sdc_hil.bus.link import ControllerLink, open_bus
+from sdc_hil.bus.session import BusChannel, DriveSession
 from sdc_hil.errors import FrameError
 from sdc_hil.experiments.bus_runner import EmulatorProcess
 from sdc_hil.experiments.metrics import compute
@@ -246,19 +246,12 @@ LOOP_CYCLES = 800
 
 async def _loop_against(s: Scenario, settings: LoopSettings,
                         cycles: int) -> tuple[LoopResult, int, int]:
-    ctrl_bus = open_bus("socketcan", VCAN_CHANNEL)
-    try:
-        link = ControllerLink(ctrl_bus, IDS, asyncio.get_running_loop())
+    async with DriveSession(BusChannel("socketcan", VCAN_CHANNEL), IDS) as session:
         ctrl = controller_of(s, CONTROLLER)
-        try:
-            # the reference as bus_runner and the daemon pass it
-            result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)),  # type: ignore[arg-type]
-                                       settings, cycles).run()
-            await asyncio.sleep(0.1)  # let the emulator take the final DISABLE first
-        finally:
-            link.close()
-    finally:
-        ctrl_bus.shutdown()
+        # the reference as bus_runner and the daemon pass it
+        result = await ControlLoop(session.link, ctrl, lambda t: float(s.reference(t)),  # type: ignore[arg-type]
+                                   settings, cycles).run()
+        await asyncio.sleep(0.1)  # let the emulator take the final DISABLE first
     return result, ctrl.counters.solver_failures, ctrl.counters.slack_steps
 
 
