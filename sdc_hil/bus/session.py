@@ -72,6 +72,8 @@ class InProcess:
         return f"{self.interface}:{self.channel}"
 
 
+# Where a session's bus is: a value with `interface`, `channel` and `open()`. Another kind (a
+# network namespace of its own, say) is one more such class here; callers only pass it on.
 Transport = BusChannel | InProcess
 
 
