@@ -106,7 +106,7 @@ class EmulatorThread:
 
         try:
             asyncio.run(serve())
-        except BaseException as exc:  # noqa: BLE001 - reported to the caller by stop()
+        except BaseException as exc:  # noqa: BLE001 - kept for the caller: start() raises it
             self.error = exc
             self._ready.set()
 
