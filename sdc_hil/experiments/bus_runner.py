@@ -66,9 +66,10 @@ def _bus_run(name: str, seed: int, loop: LoopResult, rig: RigTrace, ctrl: Contro
 
 async def _in_process(s: Scenario, name: str, seed: int, drive: EmulatedDrive,
                       settings: LoopSettings, cycles: int, capture: Path | None) -> BusRun:
+    # The controller first: an emulator's fault times (silent_after) count from its start.
+    ctrl = controller_of(s, name)
     session = DriveSession(InProcess(), drive.rig.ids, emulate=drive, capture=capture)
     async with session:
-        ctrl = controller_of(s, name)
         result = await run_in_foreground(
             ControlLoop(session.link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
     assert session.emulated is not None
