@@ -15,8 +15,9 @@ import quadprog
 from numpy.testing import assert_allclose
 
 from sdc_hil.core.controller import Controller
+from sdc_hil.core.lqr import state_weight, terminal_weight
 from sdc_hil.core.model import DiscreteModel, Discretization, JointParams, discretize
-from sdc_hil.core.mpc import MpcController, state_weight, terminal_weight
+from sdc_hil.core.mpc import MpcController
 from sdc_hil.core.registry import make_controller
 from sdc_hil.experiments.runner import run
 from sdc_hil.schema.controller import ControllerSettings, Limits

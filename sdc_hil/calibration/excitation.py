@@ -17,9 +17,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from sdc_hil.core.controller import Controller, StepInfo
-from sdc_hil.core.lqr import cbf_filter
+from sdc_hil.core.lqr import cbf_filter, lqr_gain
 from sdc_hil.core.model import DiscreteModel, steady_state_map
-from sdc_hil.core.mpc import lqr_gain
 from sdc_hil.schema.controller import ControllerSettings, Limits
 
 from .file import Calibration, zeroed
@@ -81,6 +80,8 @@ class ExcitationController(Controller):
 
     With `zero` the measurement is zeroed first (the offsets of `calibrate zero`).
     """
+
+    model: DiscreteModel
 
     def __init__(self, model: DiscreteModel, settings: ControllerSettings, limits: Limits,
                  excitation: ExcitationSettings, cycles: int,

@@ -14,6 +14,8 @@ import numpy as np
 
 from sdc_hil.schema.controller import Limits
 
+from .model import DiscreteModel
+
 
 @dataclass(slots=True)
 class StepInfo:
@@ -42,7 +44,14 @@ SLACK_ACTIVE = 1e-7  # rad: a slack above this means the soft CBF was relaxed at
 
 
 class Controller:
+    """A subclass sets `model` and `limits` when it has them; the loop reads both."""
+
     name: str
+    # The model it predicts with: the loop's stand-in for a missed sample and the joint angle
+    # y = C x come from it. None: the loop holds the last state and takes the link angle.
+    model: DiscreteModel | None = None
+    # The bounds it enforces: the loop's default soft limits. None: it knows no angle limits.
+    limits: Limits | None = None
 
     def __init__(self, name: str) -> None:
         self.name = name
@@ -60,10 +69,9 @@ class Controller:
 
     def set_angle_limits(self, lower: float, upper: float) -> None:
         """New joint-angle bounds (the operator's soft limits) from the next step on; a no-op for
-        a controller without `limits` (one that does not know the angle limits)."""
-        limits: Limits | None = getattr(self, "limits", None)
-        if limits is not None:
-            self.limits = replace(limits, y_min=lower, y_max=upper)
+        a controller without `limits`."""
+        if self.limits is not None:
+            self.limits = replace(self.limits, y_min=lower, y_max=upper)
 
     def applied(self, u: float) -> None:
         """The loop applied u instead of the last step's torque (a stop or disable fades it): a

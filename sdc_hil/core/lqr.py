@@ -1,5 +1,8 @@
 """LQR + CBF baseline: state feedback from the DARE with a one-step CBF safety filter.
 
+Also the LQR design itself (Q, the DARE's F and the gain K), which the MPC shares: F is its
+terminal weight and K its fallback law.
+
 The LQR tracks the target (42) computed without a disturbance estimate (no DOB), and a CBF
 filter clips its torque to the interval of `cbf.one_step_bounds`. When that interval and the
 torque bounds do not intersect the filter keeps the torque bound on the side of the violated
@@ -9,16 +12,43 @@ limit ("filter-dependent" feasibility, Table 4) and counts the step as relaxed.
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import solve_discrete_are
 
 from sdc_hil.schema.controller import ControllerSettings, Limits
 
 from .cbf import one_step_bounds
 from .controller import Controller, StepInfo
 from .model import DiscreteModel, steady_state_map
-from .mpc import lqr_gain
+
+
+def state_weight(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
+    """Q = q_angle C^T C + q_velocity on both velocities (C^T C weights the joint angle only)."""
+    Q = s.q_angle * np.outer(m.C, m.C)
+    Q[1, 1] += s.q_velocity
+    Q[3, 3] += s.q_velocity
+    return Q
+
+
+def terminal_weight(m: DiscreteModel, Q: np.ndarray, r: float) -> np.ndarray:
+    """F of the DARE (38)."""
+    return solve_discrete_are(m.A, m.B[:, None], Q, np.array([[r]]))
+
+
+def feedback_gain(m: DiscreteModel, F: np.ndarray, r: float) -> np.ndarray:
+    """K = (r + B'FB)^-1 B'FA: the state feedback for the cost-to-go F."""
+    B = m.B[:, None]
+    return np.linalg.solve(r + B.T @ F @ B, B.T @ F @ m.A).ravel()
+
+
+def lqr_gain(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
+    """K of u = u_bar - K (x - x_bar), the infinite-horizon law behind F (eq. (47))."""
+    return feedback_gain(m, terminal_weight(m, state_weight(m, s), s.r), s.r)
 
 
 class LqrCbfController(Controller):
+    model: DiscreteModel
+    limits: Limits
+
     def __init__(
         self, name: str, model: DiscreteModel, settings: ControllerSettings, limits: Limits
     ) -> None:

@@ -29,12 +29,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import piqp
-from scipy.linalg import solve_discrete_are
 
 from sdc_hil.schema.controller import ControllerSettings, Limits, Margin
 
 from .cbf import AdaptiveMargin, CbfRows, fixed_margin, horizon_rows
 from .controller import Controller, StepInfo
+from .lqr import feedback_gain, state_weight, terminal_weight
 from .model import DiscreteModel, steady_state_map
 from .observer import DisturbanceObserver
 from .prediction import condense
@@ -85,29 +85,6 @@ def new_solver(settings: ControllerSettings) -> piqp.DenseSolver:
     return solver
 
 
-def state_weight(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
-    """Q = q_angle C^T C + small velocity weights (paper-notes 3)."""
-    Q = s.q_angle * np.outer(m.C, m.C)
-    Q[1, 1] += s.q_velocity
-    Q[3, 3] += s.q_velocity
-    return Q
-
-
-def terminal_weight(m: DiscreteModel, Q: np.ndarray, r: float) -> np.ndarray:
-    """F of the DARE (38)."""
-    return solve_discrete_are(m.A, m.B[:, None], Q, np.array([[r]]))
-
-
-def _gain(m: DiscreteModel, F: np.ndarray, r: float) -> np.ndarray:
-    B = m.B[:, None]
-    return np.linalg.solve(r + B.T @ F @ B, B.T @ F @ m.A).ravel()
-
-
-def lqr_gain(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
-    """K of u = u_bar - K (x - x_bar), the infinite-horizon law behind F (eq. (47))."""
-    return _gain(m, terminal_weight(m, state_weight(m, s), s.r), s.r)
-
-
 @dataclass(frozen=True)
 class QpData:
     """The condensed QP and the affine maps from (x0, d_hat, y_r) to its vectors."""
@@ -145,7 +122,8 @@ def build_qp(m: DiscreteModel, s: ControllerSettings, with_cbf: bool) -> QpData:
     c_d = -Gx @ x_bar_d - np.outer(p1, u_bar_d)
     c_r = -Gx @ x_bar_r - p1 * u_bar_r
     cbf = horizon_rows(pred, s.gamma1, s.gamma2) if with_cbf and N >= 2 else None
-    return QpData(P, Gx, c_d, c_r, x_bar_d, x_bar_r, u_bar_d, u_bar_r, cbf, _gain(m, F, s.r))
+    return QpData(P, Gx, c_d, c_r, x_bar_d, x_bar_r, u_bar_d, u_bar_r, cbf,
+                  feedback_gain(m, F, s.r))
 
 
 @dataclass(frozen=True)
@@ -160,6 +138,9 @@ class MpcFeatures:
 
 class MpcController(Controller):
     """SDC-MPC and its ablations behind `step(measurement, reference) -> torque`."""
+
+    model: DiscreteModel
+    limits: Limits
 
     def __init__(
         self,

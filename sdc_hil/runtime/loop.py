@@ -41,7 +41,6 @@ import numpy as np
 from sdc_hil.bus.frames import COUNTER_FIRST, ControlWord, StatusBits, next_counter
 from sdc_hil.bus.link import ControllerLink, Feedback
 from sdc_hil.core.controller import Controller
-from sdc_hil.schema.controller import Limits
 
 from .idle import IdleTime
 from .jitter import JitterLog, format_summary
@@ -61,7 +60,7 @@ def predict(controller: Controller, x_last: np.ndarray | None, u_last: float) ->
     """The stand-in for a missed sample: one step of the controller's own model from the last
     state and torque (replay.py uses the same rule)."""
     x = x_last if x_last is not None else np.zeros(4)
-    m = getattr(controller, "model", None)
+    m = controller.model
     if m is None:
         return x
     return m.A @ x + m.B * u_last + m.Bd @ controller.info.d_hat
@@ -234,7 +233,7 @@ class ControlLoop:
         self.settings = settings
         self.cycles = cycles
         self.events = events or LoopEvents()
-        lim: Limits | None = getattr(controller, "limits", None)
+        lim = controller.limits
         bounds = (lim.y_min, lim.y_max) if lim is not None else (-math.inf, math.inf)
         self.supervisor = supervisor or Supervisor(SoftLimits(*bounds),
                                                    Scripted(reference, "reference"))
@@ -576,5 +575,5 @@ class ControlLoop:
 
 def joint_angle(controller: Controller, x: np.ndarray) -> float:
     """The limited angle y = C x of the controller's model (the link angle without one)."""
-    m = getattr(controller, "model", None)
+    m = controller.model
     return float(m.C @ x) if m is not None else float(x[2])

@@ -132,7 +132,7 @@ class _Stalling(Controller):
         super().__init__(inner.name)
         self.inner, self.after_s = inner, after_s
         self.info, self.counters = inner.info, inner.counters
-        self.model = getattr(inner, "model", None)  # the loop predicts with it on a miss
+        self.model = inner.model  # the loop predicts with it on a miss
         self._t0: float | None = None
 
     def applied(self, u: float) -> None:

@@ -104,7 +104,7 @@ class Operator:
         return self.loop.t + self.loop.settings.period_s
 
     def _gear(self) -> float:
-        m = getattr(self.loop.controller, "model", None)
+        m = self.loop.controller.model
         return 1.0 / float(m.C[0]) if m is not None else 1.0  # C = [1/N_m, 0, 0, 0]
 
     def _angle(self) -> float | None:
