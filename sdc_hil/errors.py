@@ -20,9 +20,5 @@ class FrameError(SdcError, ValueError):
     """A CAN frame failed validation (wrong DLC, unknown id, out-of-range value, bad counter)."""
 
 
-class FeedbackTimeout(SdcError, TimeoutError):
-    """No valid feedback arrived within the allowed number of cycles."""
-
-
 class BusError(SdcError, ConnectionError):
     """The CAN bus could not be opened or used."""

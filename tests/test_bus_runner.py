@@ -28,9 +28,10 @@ from sdc_hil.experiments.bus_runner import run_on_bus
 from sdc_hil.experiments.metrics import compute
 from sdc_hil.experiments.replay import read_messages
 from sdc_hil.experiments.reproduce import load_named
-from sdc_hil.experiments.runner import controller_of, run
+from sdc_hil.experiments.runner import run
 from sdc_hil.runtime.foreground import Interrupted
 from sdc_hil.runtime.loop import ControlLoop, LoopSettings
+from sdc_hil.schema.scenario import scenario_controller
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -91,7 +92,7 @@ def test_dead_controller_trips_the_drive_watchdog_and_latches() -> None:
         await emulator.ready.wait()
         ctrl_bus = can.Bus(interface="virtual", channel=channel)
         link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
-        loop = ControlLoop(link, controller_of(s, "sdc_mpc"), lambda t: float(s.reference(t)),
+        loop = ControlLoop(link, scenario_controller(s, "sdc_mpc"), lambda t: float(s.reference(t)),
                            LoopSettings(period_s=s.ts, paced=False), cycles=100_000)
         task = asyncio.create_task(loop.run())
         while emulator.plant.time < 0.5:  # the reference is moving the joint by then
@@ -153,7 +154,7 @@ def test_ctrl_c_stops_the_loop_with_the_fade_and_is_never_lost(
     Python 3.11's asyncio.timeout swallowed in about one demo in five). Sent from inside the
     controller's step, as a real Ctrl-C mostly lands: while the loop's code runs."""
     s = load_named("table2_group1", trials=None)
-    ctrl = controller_of(s, "sdc_mpc")
+    ctrl = scenario_controller(s, "sdc_mpc")
     step, steps = ctrl.step, []
 
     def step_then_interrupt(x, reference):
@@ -163,7 +164,7 @@ def test_ctrl_c_stops_the_loop_with_the_fade_and_is_never_lost(
         return step(x, reference)
 
     monkeypatch.setattr(ctrl, "step", step_then_interrupt)
-    monkeypatch.setattr(bus_runner, "controller_of", lambda *_: ctrl)
+    monkeypatch.setattr(bus_runner, "scenario_controller", lambda *_: ctrl)
     capture = tmp_path / "stopped.blf"
     settings = LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05)
     with pytest.raises(Interrupted, match="torque faded to zero"):

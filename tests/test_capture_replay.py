@@ -50,9 +50,8 @@ from sdc_hil.experiments.replay import (
     replay_metrics,
 )
 from sdc_hil.experiments.reproduce import load_named
-from sdc_hil.experiments.runner import controller_of
 from sdc_hil.runtime.loop import ControlLoop, LoopSettings
-from sdc_hil.schema.scenario import Scenario, scenario_dir
+from sdc_hil.schema.scenario import Scenario, scenario_controller, scenario_dir
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -224,7 +223,7 @@ def test_a_stopped_run_is_replayed_with_its_stop_ramp(tmp_path: Path) -> None:
         await emulator.ready.wait()
         ctrl_bus = can.Bus(interface="virtual", channel=channel)
         link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop(), capture=path)
-        loop = ControlLoop(link, controller_of(s, "sdc_mpc"), lambda t: float(s.reference(t)),
+        loop = ControlLoop(link, scenario_controller(s, "sdc_mpc"), lambda t: float(s.reference(t)),
                            settings, cycles=100_000)
         stop = asyncio.Event()
         task = asyncio.create_task(loop.run(stop))

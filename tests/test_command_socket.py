@@ -69,7 +69,7 @@ STATUS = {
     "service": "running", "controller": "sdc_mpc", "rate_hz": 1000.0, "bus": "socketcan:can0",
     "state": "enabled", "drive": {"state": "enabled", "fault": None},
     "joint": {"link": 0.1234, "motor": 0.12341, "velocity": 0.01},
-    "reference": {"kind": "jog", "target": 0.2, "speed": 0.5},
+    "reference": {"text": "jog to 0.2000 rad at 0.50 rad/s", "value": 0.1},
     "limits": {"soft": [-0.45, 0.45], "hard": [-0.6, 0.6]},
     "torque": 0.123, "disturbance": {"motor": 0.001, "link": -0.02},
     "loop": {"cycles": 123456, "deadline_misses": 12, "deadline_miss_ratio": 12 / 123456,

@@ -15,9 +15,9 @@ from hypothesis import strategies as st
 from sdc_hil.core.model import Discretization
 from sdc_hil.core.registry import FACTORIES
 from sdc_hil.errors import ConfigError, SdcError
-from sdc_hil.experiments.runner import controller_of, encoders_of, plant_of
+from sdc_hil.experiments.runner import encoders_of, plant_of
 from sdc_hil.schema.loader import build
-from sdc_hil.schema.scenario import Scenario, load_scenario
+from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_controller
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -173,7 +173,7 @@ def test_shipped_scenario_loads_and_builds(path: Path) -> None:
     plant_of(s)
     encoders_of(s, s.seed)
     for name in s.controllers:
-        controller_of(s, name)
+        scenario_controller(s, name)
 
 
 # --- validation gaps: accepted at load, rejected later by a plain ValueError ------------------

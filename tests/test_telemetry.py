@@ -27,6 +27,7 @@ rr = pytest.importorskip("rerun", reason="rerun-sdk is not installed: pip instal
 from rerun.chunk import RrdReader  # noqa: E402
 
 from sdc_hil.errors import ConfigError  # noqa: E402
+from sdc_hil.runtime.cycle_row import CycleRow  # noqa: E402
 from sdc_hil.telemetry import recorder as recorder_module  # noqa: E402
 from sdc_hil.telemetry.recorder import (  # noqa: E402
     Recorder,
@@ -71,9 +72,9 @@ def feed(r: Recorder, d: dict[str, np.ndarray], pace: int | None = None) -> None
     """Append every cycle; with `pace`, wait for the writer after each `pace` rows (a test
     appends far faster than 1 kHz, and this makes it reuse its blocks without dropping)."""
     for k in range(len(d["t"])):
-        r.append(float(d["t"][k]), d["x"][k], 0.4, -0.5, 0.5, float(d["u"][k]), d["d_hat"][k],
-                 0.1, 0.2, 0.0, 0.01, float(d["wake_us"][k]), float(d["feedback_us"][k]),
-                 150.0, 900.0, bool(d["valid"][k]), 1)
+        r.append(CycleRow(float(d["t"][k]), d["x"][k], 0.4, -0.5, 0.5, float(d["u"][k]),
+                          d["d_hat"][k], 0.1, 0.2, 0.0, 0.01, float(d["wake_us"][k]),
+                          float(d["feedback_us"][k]), 150.0, 900.0, bool(d["valid"][k]), 1))
         if pace and (k + 1) % pace == 0:
             wait_for(lambda: r.stats().rows + r.stats().failed == k + 1)  # noqa: B023 (runs now)
 
@@ -139,11 +140,12 @@ def test_interrupted_run_leaves_a_readable_file(tmp_path: Path,
 import os, signal, sys, time
 from pathlib import Path
 import numpy as np
+from sdc_hil.runtime.cycle_row import CycleRow
 from sdc_hil.telemetry.recorder import Recorder, RecordingTarget
 r = Recorder(RecordingTarget(Path(sys.argv[1]), block=500))
 x, d = np.zeros(4), np.zeros(2)
 for i in range(1200):
-    r.append(i * 1e-3, x, 0.0, -1.0, 1.0, float(i), d, 0, 0, 0, 0, 0, 0, 0, 0, True, 1)
+    r.append(CycleRow(i * 1e-3, x, 0.0, -1.0, 1.0, float(i), d, 0, 0, 0, 0, 0, 0, 0, 0, True, 1))
 end = time.monotonic() + 20
 while r.stats().blocks < 2 and time.monotonic() < end:
     time.sleep(0.01)
@@ -203,7 +205,8 @@ def test_rows_dropped_while_the_writer_is_blocked(tmp_path: Path,
 def test_close_is_idempotent_and_append_never_raises(tmp_path: Path) -> None:
     r = Recorder(RecordingTarget(tmp_path / "twice.rrd", block=500))
     feed(r, synthetic(10))
-    r.append(0.0, np.zeros(3), 0, 0, 0, 0, np.zeros(2), 0, 0, 0, 0, 0, 0, 0, 0, True, 1)  # bad x
+    r.append(CycleRow(0.0, np.zeros(3), 0, 0, 0, 0, np.zeros(2), 0, 0, 0, 0, 0, 0, 0, 0, True,
+                      1))  # bad x
     first = r.close()
     assert r.close() is first
     feed(r, synthetic(5))  # after close: counted, not written

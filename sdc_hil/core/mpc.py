@@ -127,6 +127,29 @@ def build_qp(m: DiscreteModel, s: ControllerSettings, with_cbf: bool) -> QpData:
 
 
 @dataclass(frozen=True)
+class QpSnapshot:
+    """The QP of one step as the controller handed it to PIQP, in original units:
+
+        min 0.5 v'Pv + c'v  s.t.  x_l <= v <= x_u,  G v <= h_u
+
+    v = [U; s] (s, the CBF slack, only with `slack`). PIQP is given v' = v / var_scale and the
+    rows times row_scale (`solver_scaling`); the arrays here are unscaled copies, exact because
+    both scales are powers of two. `v` is PIQP's last result, also when it did not solve.
+    """
+
+    P: np.ndarray
+    G: np.ndarray  # (rows, nv): 0 rows without the CBF
+    x_l: np.ndarray
+    x_u: np.ndarray
+    c: np.ndarray
+    h_u: np.ndarray
+    v: np.ndarray
+    var_scale: np.ndarray
+    row_scale: float
+    slack: bool
+
+
+@dataclass(frozen=True)
 class MpcFeatures:
     """Which parts of SDC-MPC are switched on (the baselines and Table 4 rows)."""
 
@@ -252,6 +275,20 @@ class MpcController(Controller):
             kwargs = {"G": np.asfortranarray(G), "h_u": np.zeros(cbf.rows)}
         solver.setup(P=np.asfortranarray(P), c=c, x_l=self._x_l, x_u=self._x_u, **kwargs)
         self._solver = solver
+
+    def snapshot(self) -> QpSnapshot:
+        """The QP of the last step (the constant part as set up, c and h_u as last updated)."""
+        N, nv = self._n_u, self._nv
+        S, r = self._S, self._row_scale
+        P = np.zeros((nv, nv))
+        P[:N, :N] = self.qp.P
+        if self._soft:
+            P[N, N] = 2.0 * self.settings.slack_quadratic
+        cbf = self.qp.cbf is not None
+        return QpSnapshot(
+            P=P, G=self._G / r / S if cbf else np.zeros((0, nv)), x_l=self._x_l * S,
+            x_u=self._x_u * S, c=self._c / S, h_u=self._h_u / r if cbf else np.zeros(0),
+            v=self._solver.result.x * S, var_scale=S.copy(), row_scale=r, slack=self._soft)
 
     def set_angle_limits(self, lower: float, upper: float) -> None:
         super().set_angle_limits(lower, upper)

@@ -42,9 +42,9 @@ import piqp
 from sdc_hil.core.mpc import MpcController, new_solver
 from sdc_hil.fileio import finite_or_null, write_json_atomic
 from sdc_hil.schema.controller import ControllerSettings
-from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_dir
+from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_controller, scenario_dir
 
-from .runner import controller_of, drive_plant, encoders_of, plant_of
+from .runner import drive_plant, encoders_of, plant_of
 
 SCENARIO_FILE = "table1_limit_0.50.yaml"
 CONTROLLER = "sdc_mpc"
@@ -118,23 +118,6 @@ class QpSequence:
         return float(worst)
 
 
-def _fixed_qp(ctrl: MpcController) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The constant part (P, G, x_l, x_u) of the QP the controller set up, in original units.
-
-    Read back from the controller's solver arrays rather than rebuilt, so the bench solves the
-    QP the controller solves; P gets the slack entry _setup_solver adds to qp.P. G and the bounds
-    are unscaled from what PIQP was given (exact: the scales are powers of two).
-    """
-    N, nv = ctrl._n_u, ctrl._nv
-    S, r = ctrl._S, ctrl._row_scale
-    P = np.zeros((nv, nv))
-    P[:N, :N] = ctrl.qp.P
-    if ctrl._soft:
-        P[N, N] = 2.0 * ctrl.settings.slack_quadratic
-    G = ctrl._G / r / S if ctrl.qp.cbf is not None else np.zeros((0, nv))
-    return P, G, ctrl._x_l * S, ctrl._x_u * S
-
-
 @dataclass(frozen=True)
 class LoopRecord:
     step_ns: np.ndarray  # controller.step() per timed step
@@ -149,17 +132,18 @@ class LoopRecord:
 def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
     """Lockstep closed loop; times every step and records the QP solved at it."""
     plant, enc = plant_of(scenario), encoders_of(scenario, scenario.seed)
-    ctrl = controller_of(scenario, CONTROLLER)
+    ctrl = scenario_controller(scenario, CONTROLLER)
     if not isinstance(ctrl, MpcController):  # pragma: no cover - CONTROLLER is an MPC
         raise TypeError(f"{CONTROLLER} is not an MpcController")
-    P, G, x_l, x_u = _fixed_qp(ctrl)
-    S, r = ctrl._S, ctrl._row_scale
+    fixed = ctrl.snapshot()  # P, G and the bounds stay as set up
+    G = fixed.G
     total = warmup + steps
     t = np.arange(total) * scenario.ts
     ref = scenario.reference(t).tolist()
-    c = np.zeros((total, ctrl._nv))
+    nv = fixed.P.shape[0]
+    c = np.zeros((total, nv))
     h_u = np.zeros((total, G.shape[0]))
-    v = np.zeros((steps, ctrl._nv))
+    v = np.zeros((steps, nv))
     step_ns = np.zeros(steps, dtype=np.int64)
     solve_ns = np.zeros(steps, dtype=np.int64)
     fallbacks = slack_steps = 0
@@ -171,18 +155,19 @@ def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
             t0 = clock()
             torque = ctrl.step(meas, ref[k])
             t1 = clock()
-            c[k] = ctrl._c / S  # back to original units, exactly
-            if G.shape[0]:
-                h_u[k] = ctrl._h_u / r
+            qp_k = ctrl.snapshot()
+            c[k] = qp_k.c
+            h_u[k] = qp_k.h_u
             if k >= warmup:
                 j = k - warmup
                 step_ns[j] = t1 - t0
                 solve_ns[j] = round(info.solve_time * 1e9)
-                v[j] = ctrl._solver.result.x * S
+                v[j] = qp_k.v
                 fallbacks += info.fallback
                 slack_steps += info.slack > 1e-7
             drive_plant(plant, scenario, torque, float(t[k]))
-    qp = QpSequence(P, G, x_l, x_u, c, h_u, warmup, ctrl._soft, S.copy(), r, ctrl.settings)
+    qp = QpSequence(fixed.P, G, fixed.x_l, fixed.x_u, c, h_u, warmup, fixed.slack,
+                    fixed.var_scale, fixed.row_scale, ctrl.settings)
     cbf_active = 0
     if qp.rows:
         gap = qp.h_u[warmup:] - v @ G.T

@@ -34,9 +34,9 @@ from sdc_hil.bus.link import ControllerLink, open_bus
 from sdc_hil.errors import BusError
 from sdc_hil.runtime.foreground import run_in_foreground
 from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
-from sdc_hil.schema.scenario import Scenario
+from sdc_hil.schema.scenario import Scenario, scenario_controller
 
-from .runner import Trace, controller_of
+from .runner import Trace
 
 LOCKSTEP_WATCHDOG_S = 1.0
 
@@ -73,7 +73,7 @@ async def _run_in_process(s: Scenario, name: str, seed: int, clock: Clock,
         rig = replace(rig, drive=replace(rig.drive, watchdog_s=LOCKSTEP_WATCHDOG_S))
     emulator = Emulator(rig, can.Bus(interface="virtual", channel=channel), clock=clock,
                         faults=faults)
-    ctrl = controller_of(s, name)
+    ctrl = scenario_controller(s, name)
     ctrl_bus = can.Bus(interface="virtual", channel=channel)
     stop = asyncio.Event()
     emu_task = asyncio.create_task(emulator.run(stop))
@@ -148,7 +148,7 @@ def run_paced_in_process(s: Scenario, name: str, seed: int, *, settings: LoopSet
                         faults=faults)
     thread = EmulatorThread(emulator)
     thread.start()
-    ctrl = controller_of(s, name)
+    ctrl = scenario_controller(s, name)
 
     async def control() -> LoopResult:
         ctrl_bus = can.Bus(interface="virtual", channel=channel)
@@ -243,7 +243,7 @@ async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, 
         try:
             emu.wait_ready(ready_timeout_s)
             ctrl_bus = open_bus("socketcan", channel)
-            ctrl = controller_of(s, name)  # before the link: nothing to close if this fails
+            ctrl = scenario_controller(s, name)  # before the link: nothing to close if this fails
             link = ControllerLink(ctrl_bus, rig_of(s, seed).ids, asyncio.get_running_loop(),
                                   capture=capture)
             try:

@@ -12,7 +12,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_sim.plant import EncoderParams, Encoders, Plant, PlantParams
-from sdc_hil.core.controller import Controller
 from sdc_hil.errors import ConfigError
 from sdc_hil.schema.scenario import Channel, Scenario, scenario_controller
 
@@ -59,12 +58,8 @@ def encoders_of(s: Scenario, seed: int) -> Encoders:
     return Encoders(params, s.ts, seed=seed)
 
 
-def controller_of(s: Scenario, name: str) -> Controller:
-    return scenario_controller(s, name)
-
-
 def run(s: Scenario, name: str, seed: int) -> Trace:
-    plant, enc, ctrl = plant_of(s), encoders_of(s, seed), controller_of(s, name)
+    plant, enc, ctrl = plant_of(s), encoders_of(s, seed), scenario_controller(s, name)
     n = s.steps
     t = np.arange(n) * s.ts
     ref = s.reference(t)

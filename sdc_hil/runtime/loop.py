@@ -34,7 +34,6 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
@@ -42,6 +41,7 @@ from sdc_hil.bus.frames import COUNTER_FIRST, ControlWord, StatusBits, next_coun
 from sdc_hil.bus.link import ControllerLink, Feedback
 from sdc_hil.core.controller import Controller
 
+from .cycle_row import CycleRecorder, CycleRow
 from .idle import IdleTime
 from .jitter import JitterLog, format_summary
 from .references import Hold, Scripted
@@ -200,16 +200,6 @@ class _Fade:
     def next(self) -> float:
         self.k += 1
         return ramp_torque(1.0, self.k, self.n)
-
-
-class CycleRecorder(Protocol):
-    """Where each cycle goes besides the loop's own record (telemetry.Recorder): cheap, never
-    blocking, never raising."""
-
-    def append(self, t: float, x: np.ndarray, reference: float, lower: float, upper: float,
-               u: float, d_hat: np.ndarray, h_upper: float, h_lower: float, slack: float,
-               margin: float, wake_us: float, feedback_us: float, compute_us: float,
-               total_us: float, valid: bool, mode: int) -> None: ...
 
 
 class ControlLoop:
@@ -448,10 +438,10 @@ class ControlLoop:
         rec.total_us[j] = total_us
         self.jitter.record(wake_us, latency, compute, total_us)
         if self.recorder is not None:
-            self.recorder.append(
+            self.recorder.append(CycleRow(
                 t, rec.x[j], ref, sup.limits.lower, sup.limits.upper, u, info.d_hat,
                 info.h_upper, info.h_lower, info.slack, info.margin, wake_us, latency, compute,
-                total_us, fb is not None, int(sup.mode))
+                total_us, fb is not None, int(sup.mode)))
 
     def _command(self, i: int, x: np.ndarray | None, ref: float,
                  fault_bit: bool) -> tuple[ControlWord, float]:

@@ -1,7 +1,7 @@
 """Rerun recordings of the control loop (a .rrd file and/or a live viewer), off the control path.
 
 `Recorder.append` runs on the loop's hot path: it copies one cycle into a row of a
-preallocated block (2-3 us; the only allocation is the row's tuple) and never blocks or
+preallocated block (the only allocation is the block row's tuple) and never blocks or
 raises. Full blocks go through a queue to a writer thread, which sends each series with one
 `rr.send_columns` on the timelines "cycle" and "time" (the loop's t, seconds) and then
 flushes, so an interrupted run leaves a readable file of every block written so far. When the
@@ -25,12 +25,13 @@ import numpy as np
 import rerun as rr
 
 from sdc_hil.errors import ConfigError, SdcError
+from sdc_hil.runtime.cycle_row import CycleRow
 from sdc_hil.runtime.realtime import background_thread
 
 log = logging.getLogger(__name__)
 
 # Entity path and legend of each series, in the order `append` writes them after the cycle
-# number and t (row columns 2, 3, ...).
+# number and t (block columns 2, 3, ...).
 SERIES: tuple[tuple[str, str], ...] = (
     ("joint/angle/motor", "motor angle theta (rad)"),
     ("joint/velocity/motor", "motor velocity (rad/s)"),
@@ -134,11 +135,8 @@ class Recorder:
                                         daemon=True)
         self._writer.start()
 
-    def append(self, t: float, x: np.ndarray, reference: float, lower: float, upper: float,
-               u: float, d_hat: np.ndarray, h_upper: float, h_lower: float, slack: float,
-               margin: float, wake_us: float, feedback_us: float, compute_us: float,
-               total_us: float, valid: bool, mode: int) -> None:
-        """One cycle. x = [theta, theta_dot, q, q_dot]; NaN is recorded as NaN."""
+    def append(self, row: CycleRow) -> None:
+        """One cycle; NaN is recorded as NaN."""
         cycle = self._cycle
         self._cycle = cycle + 1
         data = self._data
@@ -153,9 +151,11 @@ class Recorder:
                 return
         n = self._n
         try:
-            data[n] = (cycle, t, x[0], x[1], x[2], x[3], reference, lower, upper, u, d_hat[0],
-                       d_hat[1], h_upper, h_lower, slack, margin, wake_us, feedback_us,
-                       compute_us, total_us, valid, mode)
+            x, d = row.x, row.d_hat
+            data[n] = (cycle, row.t, x[0], x[1], x[2], x[3], row.reference, row.lower,
+                       row.upper, row.u, d[0], d[1], row.h_upper, row.h_lower, row.slack,
+                       row.margin, row.wake_us, row.feedback_us, row.compute_us, row.total_us,
+                       row.valid, row.mode)
         except Exception as exc:  # a malformed input loses its row, never the loop
             self._dropped += 1
             self._error(f"append: {exc!r}")

@@ -66,9 +66,9 @@ from sdc_hil.errors import FrameError
 from sdc_hil.experiments.bus_runner import EmulatorProcess
 from sdc_hil.experiments.metrics import compute
 from sdc_hil.experiments.reproduce import load_named
-from sdc_hil.experiments.runner import Trace, controller_of, run
+from sdc_hil.experiments.runner import Trace, run
 from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
-from sdc_hil.schema.scenario import Scenario
+from sdc_hil.schema.scenario import Scenario, scenario_controller
 
 VCAN_CHANNEL = "vcan0"  # the conftest skips this module's tests when it is missing
 SCENARIO = "table2_group1"  # hold 0.47 rad: the reference rises from 0.2 s to 0.8 s
@@ -249,7 +249,7 @@ async def _loop_against(s: Scenario, settings: LoopSettings,
     ctrl_bus = open_bus("socketcan", VCAN_CHANNEL)
     try:
         link = ControllerLink(ctrl_bus, IDS, asyncio.get_running_loop())
-        ctrl = controller_of(s, CONTROLLER)
+        ctrl = scenario_controller(s, CONTROLLER)
         try:
             # the reference as bus_runner and the daemon pass it
             result = await ControlLoop(link, ctrl, lambda t: float(s.reference(t)),  # type: ignore[arg-type]

@@ -112,8 +112,7 @@ class Operator:
         return joint_angle(self.loop.controller, x) if x is not None else None
 
     def status(self) -> dict[str, Any]:
-        """The reply of `status` (schema: command/protocol.py), plus fault, faults, slack and
-        realtime."""
+        """The reply of `status` (schema: command/wire.py)."""
         loop, sup = self.loop, self._sup
         fb, x = loop.last_feedback, loop.x_last
         d_hat = loop.controller.info.d_hat

@@ -34,9 +34,6 @@ EXIT_REFUSED, EXIT_USAGE, EXIT_UNREACHABLE = 1, 2, 3
 Reply = dict[str, Any]
 
 
-
-
-
 def _f(value: Any, spec: str) -> str:
     return "-" if not isinstance(value, int | float) else format(value, spec)
 
@@ -48,25 +45,9 @@ def _pair(value: Any) -> str:
 
 
 def describe_reference(ref: Any) -> str:
-    if not isinstance(ref, dict):
-        return "-"
-    if ref.get("text"):
-        return str(ref["text"])
-    kind = ref.get("kind")
-    if kind == "jog":
-        return f"jog to {_f(ref.get('target'), '.4f')} rad at {_f(ref.get('speed'), '.2f')} rad/s"
-    if kind == "hold":
-        return f"hold at {_f(ref.get('value'), '.4f')} rad"
-    if kind == "step":
-        return f"step to {_f(ref.get('value'), '.4f')} rad"
-    if kind == "sine":
-        return (f"sine {_f(ref.get('amplitude'), '.4f')} rad at {_f(ref.get('frequency'), 'g')} "
-                f"Hz about {_f(ref.get('offset'), '.4f')} rad")
-    if kind == "file":
-        return f"file {ref.get('path', '-')} ({_f(ref.get('duration'), 'g')} s)"
-    if kind == "scenario":
-        return f"scenario {ref.get('name', '-')}"
-    return " ".join(f"{k}={v}" for k, v in ref.items())
+    """The status reply's reference: its one-line text."""
+    text = ref.get("text") if isinstance(ref, dict) else None
+    return str(text) if text else "-"
 
 
 def _limits_line(reply: Reply) -> str:
@@ -79,7 +60,7 @@ def _limits_reply(reply: Reply) -> str:
 
 
 def format_status(r: Reply) -> str:
-    """The status reply (schema in protocol.py) as systemctl status would show it."""
+    """The status reply (schema in wire.py) as systemctl status would show it."""
     def part(key: str) -> dict[str, Any]:
         value = r.get(key)
         return value if isinstance(value, dict) else {}

@@ -21,25 +21,28 @@ verb's reply may carry ``"message"``: one line for the operator. ``limits`` (sho
 replies ``soft`` and ``hard``, each ``[lower, upper]`` in rad. ``status`` replies (null where
 not known, e.g. before the first feedback):
 
-    service     str    the daemon's phase: "starting", "running", "safe stop", "stopping"
+    service     str    "running", or "safe stop" from a safe stop until `reset`
     controller  str    controller name, e.g. "sdc_mpc"
     rate_hz     float  loop rate
     bus         str    "interface:channel", e.g. "socketcan:can0"
-    state       str    what the operator asked for: "enabled", "disabled", "quick stop"
-    drive       {"state": str, "fault": str | null}   as the drive reports it
+    state       str    the supervisor's mode: "disabled", "enabled", "disabling", "fault",
+                       "stopping"
+    fault       str    the cause of the present safe stop
+    faults      int    safe stops since the daemon started
+    drive       {"state": "enabled" | "disabled" | "fault", "fault": str | null}   as the
+                drive reports it
     joint       {"link": rad, "motor": rad (motor angle / gear ratio), "velocity": rad/s (link)}
-    reference   {"kind": "jog", "target": rad, "speed": rad/s} | {"kind": "hold", "value": rad}
-                | {"kind": "step", "value": rad} | {"kind": "sine", "amplitude": rad,
-                "frequency": Hz, "offset": rad} | {"kind": "file", "path": str, "duration": s}
-                | {"kind": "scenario", "name": str}; a "text" (one line) in any of them is
-                shown as it is, e.g. {"kind": "jog", ..., "text": "jog to 0.2000 rad at ..."}
+    reference   {"text": str, "value": rad}   what the joint follows, as one line (e.g. "jog to
+                0.2000 rad at 0.50 rad/s"), and its value at the next cycle
     limits      {"soft": [rad, rad], "hard": [rad, rad]}
     torque      N m    the last commanded motor torque
     disturbance {"motor": rad/s^2, "link": rad/s^2}   the DOB's estimate d_hat = [d1, d2]
+    slack       float  the CBF slack of the last step
     loop        {"cycles": int, "deadline_misses": int, "deadline_miss_ratio": float,
                  "feedback_misses": int,            as in jitter.JitterLog.summary()
                  "commands_without_idle": int}      pieces of command work that found no idle
                                                     time in the loop (idle.py) and ran anyway
+    realtime    str    the real-time settings in effect, e.g. "SCHED_FIFO 80, CPU 1, mlockall"
 """
 
 from __future__ import annotations
