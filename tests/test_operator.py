@@ -386,7 +386,8 @@ def test_enabling_away_from_zero_holds_without_a_kick():
 
 
 def test_a_flag_turns_off_what_the_config_file_turns_on(tmp_path):
-    from sdc_hil.cli import _service_config, build_parser
+    from sdc_hil.cli import build_parser
+    from sdc_hil.service.cli import _service_config
 
     cfg = tmp_path / "daemon.yaml"
     cfg.write_text("scenario: table2_group1\nstart: scenario\n"

@@ -14,16 +14,13 @@ from typing import TYPE_CHECKING, TextIO
 
 from sdc_hil.schema.argtypes import node_id, positive_float
 
-from .file import Calibration, load_calibration, write_calibration
-
 if TYPE_CHECKING:
     from sdc_hil.schema.scenario import Scenario
 
+    from .file import Calibration
     from .session import IdentifyRun, Target, ZeroReading
 
 DEFAULT_OUT = "out/calibration.yaml"
-
-
 
 
 def _target(args: argparse.Namespace, s: Scenario) -> Target:
@@ -40,15 +37,18 @@ def _target(args: argparse.Namespace, s: Scenario) -> Target:
 
 def _base(path: Path, s: Scenario) -> Calibration:
     """The existing calibration file (its other step is kept), else the scenario's nominal."""
+    from .file import Calibration, load_calibration
+
     return load_calibration(path) if path.exists() else Calibration.nominal_of(s)
 
 
 def cmd_zero(args: argparse.Namespace) -> int:
-    from sdc_hil.cli import _scenario  # a file or a built-in name, as the other commands take it
+    from sdc_hil.schema.scenario import find_scenario  # a file or a built-in name
 
+    from .file import write_calibration
     from .session import measure_zero
 
-    s = _scenario(args.scenario)
+    s = find_scenario(args.scenario)
     out = Path(args.out)
     base = _base(out, s)
     z = measure_zero(_target(args, s), s, seconds=args.seconds, at=args.at)
@@ -59,12 +59,13 @@ def cmd_zero(args: argparse.Namespace) -> int:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    from sdc_hil.cli import _scenario
+    from sdc_hil.schema.scenario import find_scenario
 
     from .excitation import ExcitationSettings
+    from .file import write_calibration
     from .session import run_identify
 
-    s = _scenario(args.scenario)
+    s = find_scenario(args.scenario)
     out = Path(args.out)
     base = _base(out, s)
     run = run_identify(_target(args, s), s, base, seconds=args.seconds,
@@ -125,7 +126,7 @@ def _common(p: argparse.ArgumentParser, seconds: float, what: str) -> None:
                     help="encoder noise of the emulated rig; for identify also the dither")
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add `calibrate` with `zero` and `identify` to the `sdc-hil` subcommands."""
     c = sub.add_parser("calibrate", help="encoder zeros and model identification: a "
                        "calibration file the controller uses as its nominal model")

@@ -1,0 +1,163 @@
+"""`sdc-hil experiment | reproduce | bench | demo | replay`: the offline and emulated runs.
+
+Building the parsers imports nothing of the controller stack; each handler imports what it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from sdc_hil.cli_args import capture_path, controller, controllers
+from sdc_hil.errors import SdcError
+from sdc_hil.schema.argtypes import node_id, positive_float, positive_int
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from sdc_hil.fileio import write_json_atomic
+    from sdc_hil.schema.scenario import load_scenario
+
+    from .experiment import as_json, print_table, run_experiment
+
+    s = load_scenario(args.scenario)
+    if args.trials:
+        from dataclasses import replace
+
+        s = replace(s, trials=args.trials)
+    results = run_experiment(s, args.controllers)
+    print_table(s, results, sys.stdout)
+    if args.json:
+        write_json_atomic(args.json, as_json(s, results))
+        print(f"wrote {args.json}")
+    if args.plot:
+        from .plots import plot_scenario
+
+        print(f"wrote {plot_scenario(s, results, args.plot)}")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from sdc_hil.fileio import write_json_atomic
+
+    from .reproduce import reproduce
+
+    plots = Path(args.plots) if args.plots else None
+    report = reproduce(sys.stdout, plots=plots, trials=args.trials)
+    if args.json:
+        write_json_atomic(args.json, report)
+        print(f"wrote {args.json}")
+    if plots is not None:
+        print(f"wrote plots to {plots}/")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.loop and args.passes is not None:
+        raise SdcError("bench: --passes is for the solver bench, not --loop (one real-time run)")
+    if args.loop:
+        from .loop_bench import run_loop_bench
+
+        run_loop_bench(seconds=args.seconds, json_path=args.json, out=sys.stdout)
+        return 0
+    from .bench import PASSES, run_bench
+
+    run_bench(horizons=tuple(args.horizons), json_path=args.json, out=sys.stdout,
+              passes=args.passes or PASSES)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from firmware_sim.emulator import Clock
+    from sdc_hil.schema.scenario import find_scenario
+
+    from .demo import run_demo
+
+    s = find_scenario(args.scenario)
+    seconds = args.seconds if args.seconds is not None else s.duration
+    return run_demo(s, args.controller, seconds, sys.stdout,
+                    Path(args.plot) if args.plot else None,
+                    Path(args.json) if args.json else None, force_virtual=args.virtual,
+                    clock=Clock(args.clock), capture=args.capture)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from sdc_hil.bus.frames import FrameIds
+    from sdc_hil.fileio import write_json_atomic
+    from sdc_hil.schema.scenario import find_scenario
+
+    from .replay import Timing, as_json, replay_capture, replay_metrics, report
+
+    s = find_scenario(args.scenario)
+    r = replay_capture(args.capture, s, args.controller, ids=FrameIds(args.node),
+                       timing=Timing(args.timing), stop_ramp_s=args.stop_ramp_s)
+    metrics = replay_metrics(s, r)
+    sys.stdout.write(report(s, r, metrics))
+    if args.json:
+        write_json_atomic(args.json, as_json(s, r, metrics))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add experiment, reproduce, bench, demo and replay to the `sdc-hil` subcommands."""
+    e = sub.add_parser("experiment", help="run a scenario file and print its metrics")
+    e.add_argument("scenario", help="scenario YAML (see config/scenarios)")
+    e.add_argument("--controllers", type=controllers, default=None,
+                   help="comma-separated names (default: the scenario's list)")
+    e.add_argument("--trials", type=positive_int, default=None, help="override the trial count")
+    e.add_argument("--json", metavar="OUT", help="write the metrics as JSON")
+    e.add_argument("--plot", metavar="OUT.png", help="write angle/zoom/velocity plot")
+    e.set_defaults(func=cmd_experiment)
+
+    r = sub.add_parser("reproduce", help="Tables 1-3 of the paper, ablations and Figures 3-8")
+    r.add_argument("--json", metavar="OUT", help="write every figure as JSON")
+    r.add_argument("--plots", metavar="DIR", help="write the PNG figures into DIR")
+    r.add_argument("--trials", type=positive_int, default=None,
+                   help="override the trial count (the paper averages 3)")
+    r.set_defaults(func=cmd_reproduce)
+
+    b = sub.add_parser("bench", help="controller step time against bare solvers")
+    b.add_argument("--json", metavar="OUT", help="write the figures as JSON")
+    b.add_argument("--horizons", type=positive_int, nargs="+", default=[5, 10, 20, 40],
+                   metavar="N", help="horizons to measure (default 5 10 20 40)")
+    b.add_argument("--passes", type=positive_int, default=None, metavar="K",
+                   help="timed passes over the same steps; each step's best is kept (default 5)")
+    b.add_argument("--loop", action="store_true",
+                   help="instead: the 1 kHz loop in real time against the emulator")
+    b.add_argument("--seconds", type=positive_float, default=10.0,
+                   help="with --loop: how long (default 10 s)")
+    b.set_defaults(func=cmd_bench)
+
+    d = sub.add_parser("demo", help="emulator + controller loop, Table 2 scenario at 1 kHz")
+    d.add_argument("--scenario", default="table2_group1", help="file or built-in name")
+    d.add_argument("--controller", type=controller, default="sdc_mpc")
+    d.add_argument("--seconds", type=positive_float, default=None,
+                   help="run time (default: the scenario's duration)")
+    d.add_argument("--plot", metavar="OUT.png", default="out/demo.png")
+    d.add_argument("--json", metavar="OUT", default="out/demo.json")
+    d.add_argument("--virtual", action="store_true",
+                   help="in-process virtual bus even where vcan0 exists")
+    d.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                   help="the emulator's plant: one period per SYNC (default) or the wall clock")
+    d.add_argument("--capture", type=capture_path, default=None, metavar="OUT.blf|OUT.asc",
+                   help="write every CAN frame of the controller's bus (python-can's BLF or "
+                   "ASC writer, by the suffix); `sdc-hil replay` re-runs the controller on it")
+    d.set_defaults(func=cmd_demo)
+
+    y = sub.add_parser("replay", help="re-run the controller offline on a CAN capture and "
+                       "report the metrics of `experiment` on the measured angles")
+    y.add_argument("capture", type=Path, metavar="CAPTURE",
+                   help="an .asc or .blf capture (demo/run --capture, or any CAN logger's)")
+    y.add_argument("--scenario", default="table2_group1",
+                   help="file or built-in name: the live run's (default table2_group1)")
+    y.add_argument("--controller", type=controller, default="sdc_mpc")
+    y.add_argument("--node", type=node_id, default=1, help="CANopen node id of the drive")
+    y.add_argument("--timing", choices=("auto", "cycles", "capture"), default="auto",
+                   help="cycle times: i*Ts (cycles), the period index from the SYNC "
+                   "timestamps (capture), or lockstep runs by cycles and paced by capture "
+                   "(auto, the default)")
+    y.add_argument("--stop-ramp-s", type=float, default=0.2, metavar="S",
+                   help="the live run's stop ramp (`run --stop-ramp-s`, default 0.2)")
+    y.add_argument("--json", metavar="OUT", help="write the metrics and agreement as JSON")
+    y.set_defaults(func=cmd_replay)

@@ -1,0 +1,164 @@
+"""`sdc-hil run`: the controller daemon, its configuration file overridden by the flags.
+
+Building the parser imports nothing of the daemon; the handler imports it when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from sdc_hil.cli_args import capture_path, controller
+from sdc_hil.errors import SdcError
+from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
+
+if TYPE_CHECKING:
+    from .config import ServiceConfig
+
+
+def _fifo_priority(text: str) -> int:
+    import os
+
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    value = positive_int(text)
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(f"SCHED_FIFO priority must lie in {lo}..{hi}, "
+                                         f"got {value}")
+    return value
+
+
+def _cpus(text: str) -> tuple[int, ...]:
+    try:
+        cpus = tuple(sorted({int(c) for c in text.split(",") if c.strip()}))
+    except ValueError:
+        cpus = ()
+    if not cpus or cpus[0] < 0:
+        raise argparse.ArgumentTypeError(f"expected CPU numbers like 1 or 2,3, got {text!r}")
+    return cpus
+
+
+def _service_config(args: argparse.Namespace) -> ServiceConfig:
+    """The configuration file's settings (or, without one, a scenario run), with every flag
+    given on the command line in place of its key."""
+    from dataclasses import replace
+
+    from sdc_hil.schema.scenario import find_scenario
+
+    from .config import ServiceConfig, SocketSettings, Start, load_service_config
+
+    def given(**kw: Any) -> dict[str, Any]:  # None: not on the command line
+        return {k: v for k, v in kw.items() if v is not None}
+
+    if args.config is not None:
+        cfg = load_service_config(args.config)
+        cfg = replace(cfg, **given(scenario=args.scenario))
+    elif args.scenario is not None:
+        # A scenario named on the command line is asked to run: enabled from the start, for
+        # the scenario's duration unless --seconds says otherwise.
+        cfg = ServiceConfig(scenario=args.scenario, start=Start.SCENARIO,
+                            seconds=find_scenario(args.scenario).duration)
+    else:
+        raise SdcError("run: give --config FILE (see config/daemon.yaml) or --scenario NAME")
+    return replace(
+        cfg, **given(controller=args.controller, seconds=args.seconds, json=args.json,
+                     calibration=args.calibration,
+                     start=Start(args.start) if args.start else None),
+        bus=replace(cfg.bus, **given(interface=args.interface, channel=args.channel,
+                                     node_id=args.node)),
+        loop=replace(cfg.loop, **given(
+            period_ms=args.period_ms, lockstep=args.lockstep,
+            feedback_timeout_ms=args.feedback_timeout_ms, watchdog_cycles=args.watchdog_cycles,
+            startup_timeout_s=args.startup_timeout_s, stop_ramp_s=args.stop_ramp_s)),
+        realtime=replace(cfg.realtime, **given(
+            fifo_priority=args.sched_fifo, cpus=args.cpu, mlockall=args.mlockall,
+            freeze_gc=args.freeze_gc)),
+        socket=replace(cfg.socket or SocketSettings(), path=args.socket) if args.socket
+        else cfg.socket,
+        recording=replace(cfg.recording, **given(
+            rrd=args.record, live=args.live, summary_png=args.summary,
+            capture=str(args.capture) if args.capture else None)),
+    )
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .daemon import ServiceOptions, run_daemon
+    from .logs import setup_logging
+
+    setup_logging(verbose=args.verbose)
+    options = ServiceOptions(
+        emulate=args.emulate, emulate_trace=Path(args.emulate_trace) if args.emulate_trace
+        else None, emulate_watchdog_s=args.emulate_watchdog_ms / 1e3
+        if args.emulate_watchdog_ms is not None else None, stall_after_s=args.stall_after)
+    return run_daemon(_service_config(args), sys.stdout, options)
+
+
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add `run` to the `sdc-hil` subcommands."""
+    u = sub.add_parser("run", help="the controller daemon against the drive on the bus",
+                       description="Flags override the keys of --config FILE.")
+    u.add_argument("--config", metavar="FILE", help="daemon configuration (config/daemon.yaml)")
+    u.add_argument("--scenario", help="file or built-in name: controller settings, nominal "
+                   "model, limits and reference (without --config: run it, enabled at once)")
+    u.add_argument("--controller", type=controller, default=None, help="default sdc_mpc")
+    u.add_argument("--start", choices=("disabled", "scenario"), default=None,
+                   help="disabled: wait for `sdc-hil enable` (the --config default); scenario: "
+                   "follow the scenario's reference at once")
+    u.add_argument("--interface", default=None, help="python-can interface (socketcan)")
+    u.add_argument("--channel", default=None, help="CAN channel (vcan0)")
+    u.add_argument("--node", type=node_id, default=None, help="CANopen node id (1)")
+    u.add_argument("--seconds", type=positive_float, default=None,
+                   help="run time (--config default: until stopped; with --scenario: its "
+                   "duration)")
+    u.add_argument("--period-ms", type=positive_float, default=None,
+                   help="loop period (default: the scenario's ts)")
+    u.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
+                   help="unpaced, for an emulator in lockstep: next cycle when the last is done")
+    u.add_argument("--feedback-timeout-ms", type=positive_float, default=None,
+                   help="with --lockstep: how long one feedback may take (1000)")
+    u.add_argument("--watchdog-cycles", type=positive_int, default=None,
+                   help="cycles without valid feedback before the safe stop (K, 10)")
+    u.add_argument("--startup-timeout-s", type=positive_float, default=None, metavar="S",
+                   help="the drive must answer within S s of starting (5)")
+    u.add_argument("--stop-ramp-s", type=non_negative_float, default=None, metavar="S",
+                   help="on SIGTERM/SIGINT or disable: torque to zero over S s (0.2; a second "
+                   "signal disables at once)")
+    u.add_argument("--calibration", metavar="FILE",
+                   help="nominal model and encoder zeros from `sdc-hil calibrate`")
+    u.add_argument("--socket", metavar="PATH", help="command socket (status, enable, jog, ...)")
+    u.add_argument("--json", metavar="OUT", help="write the run's figures as JSON")
+    u.add_argument("--verbose", "-v", action="store_true", help="debug logging")
+    tm = u.add_argument_group("telemetry")
+    tm.add_argument("--record", metavar="OUT.rrd", help="Rerun recording of every cycle")
+    tm.add_argument("--live", metavar="URL", help="stream to a Rerun viewer instead (e.g. "
+                    "rerun+http://127.0.0.1:9876/proxy, or 'spawn')")
+    tm.add_argument("--summary", metavar="OUT.png", help="summary plot at the end of the run")
+    tm.add_argument("--capture", type=capture_path, default=None, metavar="OUT.blf|OUT.asc",
+                    help="every CAN frame of the bus (python-can's BLF or ASC writer)")
+    rt = u.add_argument_group("real time (each applied when permitted, else a warning)")
+    rt.add_argument("--sched-fifo", type=_fifo_priority, default=None, metavar="PRIO",
+                    help="SCHED_FIFO at this priority (1..99)")
+    rt.add_argument("--cpu", type=_cpus, default=None, metavar="N[,M]",
+                    help="pin the loop to these CPUs")
+    rt.add_argument("--mlockall", action=argparse.BooleanOptionalAction, default=None,
+                    help="lock all current and future memory (no page faults in the loop)")
+    rt.add_argument("--freeze-gc", action=argparse.BooleanOptionalAction, default=None,
+                    help="no garbage collection at all during the loop (setup's objects "
+                    "are frozen out of it in any case: a full collection over them took "
+                    "36-55 ms, past the drive's 50 ms command watchdog)")
+    em = u.add_argument_group("without a drive")
+    em.add_argument("--emulate", action="store_true",
+                    help="run firmware_sim's drive emulator in this process on a virtual bus "
+                    "(replaces --interface/--channel)")
+    em.add_argument("--emulate-trace", metavar="OUT.npz",
+                    help="with --emulate: write the emulated rig's true trace at exit")
+    em.add_argument("--emulate-watchdog-ms", type=positive_float, default=None, metavar="MS",
+                    help="with --emulate: the emulated drive's command watchdog (default: the "
+                    "rig's, 50 ms; sharing this process, it trips on a loaded machine)")
+    # Testing only: the controller step hangs after S s, so the loop stops pinging the
+    # watchdog (tests/test_service.py). Not for operators, hence hidden.
+    u.add_argument("--stall-after", type=positive_float, default=None, help=argparse.SUPPRESS)
+    u.set_defaults(func=cmd_run)
