@@ -7,6 +7,7 @@ from typing import TextIO
 
 from sdc_hil.core.registry import SHORT
 from sdc_hil.schema.scenario import Scenario
+from sdc_hil.tables import Column, Table
 
 from .metrics import summarize
 from .runner import Trace, run
@@ -62,16 +63,18 @@ def print_table(s: Scenario, results: list[ControllerResult], out: TextIO) -> No
     disturbed = any(r.summary.get("mad") is not None for r in results)
     cols = [c for c in COLUMNS if disturbed or c[0] not in ("mad", "msf", "settling_time")]
     out.write(f"{s.name}: {s.description} ({s.trials} trials, {s.discretization.value})\n")
-    head = f"{'controller':<20}"
-    head += "".join(f"{c[1] + (' ' + c[2] if c[2] else ''):>13}" for c in cols)
-    out.write(head + f"{'step p50/p99 us':>18}\n")
-    for r in results:
-        row = f"{SHORT.get(r.name, r.name):<20}"
-        for key, _, _, scale in cols:
-            row += f"{fmt(r.summary[key], scale, 'never' if key == 'settling_time' else '-'):>13}"
-        st = r.summary["step_time_us"]
-        assert isinstance(st, dict)
-        row += f"{st['p50']:>9.0f}/{st['p99']:<8.0f}"
-        out.write(row + "\n")
+    titles = (label + (" " + unit if unit else "") for _, label, unit, _ in cols)
+    table = Table((Column("controller", 20, "<"), *(Column(t, 13) for t in titles),
+                   Column("step p50/p99 us", 18)))
+    table.write(out, ([SHORT.get(r.name, r.name),
+                       *(fmt(r.summary[key], scale, "never" if key == "settling_time" else "-")
+                         for key, _, _, scale in cols),
+                       _step_times(r.summary)] for r in results))
     if disturbed:
         out.write("ST 'never': the error did not stay within the settling band to the end.\n")
+
+
+def _step_times(summary: dict[str, object]) -> str:
+    st = summary["step_time_us"]
+    assert isinstance(st, dict)
+    return f"{st['p50']:>9.0f}/{st['p99']:<8.0f}"

@@ -162,104 +162,141 @@ class CapturedRun:
         return int(self.counter.size)
 
 
+@dataclass(frozen=True)
+class _Cycle:
+    """One command as read: its counter, its own SYNC's time (NaN: none), the sample that
+    answered that SYNC (both frames, or neither: a miss) and the command itself."""
+
+    counter: int
+    sync_time: float
+    pos: FeedbackPos | None
+    vel: FeedbackVel | None
+    command: TorqueCommand
+
+
+class _CycleReader:
+    """The link's wait and the loop's startup, replayed frame by frame (the rules are the
+    module docstring's); `cycles` collects each command the loop sent."""
+
+    def __init__(self, ids: FrameIds) -> None:
+        self.ids = ids
+        self.rejects = RejectCounters()
+        self.emergencies = 0
+        self.frames = 0
+        self.waiting: int | None = None  # the SYNC counter the loop waits on, None between waits
+        self.pos: FeedbackPos | None = None
+        self.sample: tuple[int, FeedbackPos, FeedbackVel] | None = None  # the last wait's answer
+        # Arrived between waits (with their timestamps): still in the link's reader queue.
+        self.queued: list[tuple[FeedbackPos | FeedbackVel, float]] = []
+        self.sync: tuple[int, float] | None = None  # the last SYNC since the last command
+        # Before the first command: was a SYNC answered, and did SYNCs follow that answer? In
+        # lockstep the answered probe is cycle 0's SYNC; paced, cycle 0 sends one more.
+        self.answered = False
+        self.syncs_after_answer = 0
+        self.answer_time = math.nan  # of the last completed sample
+        self.start_answer_time = math.nan  # of the last sample completed before cycle 0's SYNC
+        self.cycles: list[_Cycle] = []
+
+    def read(self, msg: can.Message) -> None:
+        self.frames += 1
+        now = float(msg.timestamp)
+        try:
+            frame = decode_message(msg, self.ids)
+        except FrameError as exc:
+            self.rejects.record(exc)
+            return
+        if isinstance(frame, Sync):
+            self._sync(frame, now)
+        elif isinstance(frame, (FeedbackPos, FeedbackVel)):
+            if self.waiting is not None:
+                self._consume(frame, now)
+            else:
+                self.queued.append((frame, now))
+        elif isinstance(frame, TorqueCommand):
+            self._command(frame)
+        elif isinstance(frame, Emergency):
+            self.emergencies += 1
+        # heartbeats, LOAD_CMD and frames of other nodes play no part in a cycle
+
+    def _sync(self, frame: Sync, now: float) -> None:
+        """The loop starts a wait; what is queued is read first."""
+        if not self.cycles:
+            self.syncs_after_answer += self.answered
+            self.start_answer_time = self.answer_time
+        self.waiting, self.pos, self.sample = frame.counter, None, None
+        self.sync = (frame.counter, now)
+        backlog, self.queued = self.queued, []
+        for i, (f, when) in enumerate(backlog):
+            if self.waiting is None:  # the wait ended: the rest stays queued
+                self.queued = backlog[i:]
+                break
+            self._consume(f, when)
+
+    def _consume(self, f: FeedbackPos | FeedbackVel, when: float) -> None:
+        if isinstance(f, FeedbackPos):
+            self.pos = f
+        elif f.sync_counter != self.waiting:
+            self.rejects[Reject.SEQUENCE] += 1  # a stale answer: the link rejects it, waits on
+        else:
+            if self.pos is None:
+                self.rejects[Reject.SEQUENCE] += 1  # an incomplete sample: the wait misses
+            else:
+                self.sample = (self.waiting, self.pos, f)
+                if not self.answered:  # the drive answered the startup probes: as the loop
+                    self.rejects.clear()  # does, forget stale answers to earlier probes
+                self.answered = True
+                self.answer_time = when
+            self.waiting = None
+
+    def _command(self, frame: TorqueCommand) -> None:
+        self.waiting = None  # the wait (if still on) timed out before the loop commanded
+        c = frame.counter
+        got = self.sample if self.sample is not None and self.sample[0] == c else None
+        own = self.sync if self.sync is not None and self.sync[0] == c else None
+        self.cycles.append(_Cycle(c, own[1] if own else math.nan, got[1] if got else None,
+                                  got[2] if got else None, frame))
+        self.sample, self.sync = None, None
+
+
 def rebuild_cycles(messages: Iterable[can.Message], ids: FrameIds,
                    path: Path | None = None) -> CapturedRun:
     """The control cycles in a capture's messages (see the module docstring for the rules)."""
-    rejects = RejectCounters()
-    emergencies = 0
-    frames = 0
-    waiting: int | None = None  # the SYNC counter the loop waits on, None between waits
-    pos: FeedbackPos | None = None
-    sample: tuple[int, FeedbackPos, FeedbackVel] | None = None  # the last wait's answer
-    # Arrived between waits (with their timestamps): still in the link's reader queue.
-    queued: list[tuple[FeedbackPos | FeedbackVel, float]] = []
-    sync: tuple[int, float] | None = None  # the last SYNC since the last command
-    # Before the first command: was a SYNC answered, and did SYNCs follow that answer? In
-    # lockstep the answered probe is cycle 0's SYNC; paced, cycle 0 sends one more.
-    answered = False
-    syncs_after_answer = 0
-    answer_time = math.nan  # of the last completed sample
-    start_answer_time = math.nan  # of the last sample completed before cycle 0's SYNC
-    rows: list[tuple[int, float, FeedbackPos | None, FeedbackVel | None, TorqueCommand]] = []
-
-    def consume(f: FeedbackPos | FeedbackVel, when: float) -> None:
-        nonlocal waiting, pos, sample, answered, answer_time
-        if isinstance(f, FeedbackPos):
-            pos = f
-        elif f.sync_counter != waiting:
-            rejects[Reject.SEQUENCE] += 1  # a stale answer: the link rejects it and waits on
-        else:
-            if pos is None:
-                rejects[Reject.SEQUENCE] += 1  # an incomplete sample: the wait ends in a miss
-            else:
-                sample = (waiting, pos, f)
-                if not answered:  # the drive answered the startup probes: as the loop does,
-                    rejects.clear()  # forget stale answers to earlier probes
-                answered = True
-                answer_time = when
-            waiting = None
-
+    reader = _CycleReader(ids)
     for msg in messages:
-        frames += 1
-        now = float(msg.timestamp)
-        try:
-            frame = decode_message(msg, ids)
-        except FrameError as exc:
-            rejects.record(exc)
-            continue
-        if isinstance(frame, Sync):  # the loop starts a wait; what is queued is read first
-            if not rows:
-                syncs_after_answer += answered
-                start_answer_time = answer_time
-            waiting, pos, sample = frame.counter, None, None
-            sync = (frame.counter, now)
-            backlog, queued = queued, []
-            for i, (f, when) in enumerate(backlog):
-                if waiting is None:
-                    queued = backlog[i:]
-                    break
-                consume(f, when)
-        elif isinstance(frame, (FeedbackPos, FeedbackVel)):
-            if waiting is not None:
-                consume(frame, now)
-            else:
-                queued.append((frame, now))
-        elif isinstance(frame, TorqueCommand):
-            waiting = None  # the wait (if still on) timed out before the loop commanded
-            c = frame.counter
-            got = sample if sample is not None and sample[0] == c else None
-            own = sync if sync is not None and sync[0] == c else None
-            rows.append((c, own[1] if own else math.nan, got[1] if got else None,
-                         got[2] if got else None, frame))
-            sample, sync = None, None
-        elif isinstance(frame, Emergency):
-            emergencies += 1
-        # heartbeats, LOAD_CMD and frames of other nodes play no part in a cycle
-
+        reader.read(msg)
+    cycles = reader.cycles
     # The loop's final DISABLE (after the last cycle, with no SYNC of its own) is no cycle.
-    if rows and math.isnan(rows[-1][1]) and rows[-1][4].control_word is not ControlWord.ENABLE:
-        rows.pop()
-    if not rows:
+    if (cycles and math.isnan(cycles[-1].sync_time)
+            and cycles[-1].command.control_word is not ControlWord.ENABLE):
+        cycles.pop()
+    if not cycles:
         raise CaptureError(f"{path or 'capture'}: no control cycles (no TORQUE_CMD of node "
-                           f"{ids.node_id} answering a SYNC) among its {frames} frames")
-    n = len(rows)
+                           f"{ids.node_id} answering a SYNC) among its {reader.frames} frames")
+    return _captured_run(cycles, reader, path)
+
+
+def _captured_run(cycles: list[_Cycle], reader: _CycleReader, path: Path | None) -> CapturedRun:
+    n = len(cycles)
     x = np.full((n, 4), np.nan)
     valid = np.zeros(n, dtype=bool)
     fault = np.zeros(n, dtype=bool)
-    for i, (_, _, p, v, _) in enumerate(rows):
+    for i, cy in enumerate(cycles):
+        p, v = cy.pos, cy.vel
         if p is not None and v is not None:
             x[i] = (p.motor_position, v.motor_velocity, p.link_position, v.link_velocity)
             valid[i] = True
             fault[i] = bool(v.status & StatusBits.FAULT)
-    counter = np.array([r[0] for r in rows])
+    counter = np.array([cy.counter for cy in cycles])
     gaps = sum(int(b != next_counter(int(a))) for a, b in zip(counter[:-1], counter[1:],
                                                                 strict=True))
     return CapturedRun(
-        path=path, frames=frames, counter=counter, sync_time=np.array([r[1] for r in rows]),
-        x=x, valid=valid, fault=fault, torque=np.array([r[4].torque for r in rows]),
-        control=np.array([int(r[4].control_word) for r in rows]),
-        paced=syncs_after_answer > 0, start_answer_time=start_answer_time, counter_gaps=gaps,
-        rejects={r.value: k for r, k in rejects.items()}, emergencies=emergencies,
+        path=path, frames=reader.frames, counter=counter,
+        sync_time=np.array([cy.sync_time for cy in cycles]), x=x, valid=valid, fault=fault,
+        torque=np.array([cy.command.torque for cy in cycles]),
+        control=np.array([int(cy.command.control_word) for cy in cycles]),
+        paced=reader.syncs_after_answer > 0, start_answer_time=reader.start_answer_time,
+        counter_gaps=gaps, rejects={r.value: k for r, k in reader.rejects.items()},
+        emergencies=reader.emergencies,
     )
 
 

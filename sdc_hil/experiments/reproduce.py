@@ -12,6 +12,7 @@ from typing import Any, TextIO
 from sdc_hil.core.model import Discretization
 from sdc_hil.core.registry import SHORT
 from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_dir
+from sdc_hil.tables import Column, Table
 
 from .experiment import ControllerResult, as_json, fmt, print_table, run_experiment
 from .plots import plot_scenario
@@ -54,85 +55,113 @@ def _summary(results: list[ControllerResult], name: str) -> dict[str, object]:
 
 
 def reproduce(out: TextIO, plots: Path | None = None, trials: int | None = None) -> dict:
-    report: dict[str, object] = {}
-    runs: dict[str, list[ControllerResult]] = {}
-
+    """Print every table to `out` (and the figures into `plots`); returns the figures by table,
+    as `sdc-hil reproduce --json` writes them."""
     out.write("== Table 1: parametric uncertainty ==\n")
+    baselines = _baselines(trials, plots)
+    report: dict[str, object] = {name: as_json(s, res) for name, (s, res) in baselines.items()}
+    out.write("cells: ours (paper); the paper gives figures for the 0.5 rad limit only\n")
+    runs = {name: res for name, (_, res) in baselines.items()}
+    _table1(runs, out)
+    out.write("\n== Table 2: external disturbance (6.66 N m at t = 1.6 s) ==\n")
+    _table2(runs, out)
+    out.write("\n== Table 3: sensitivity of SDC-MPC (table1_limit_0.50) ==\n")
+    report["table3"] = _table3(trials, out)
+    out.write("\n== Ablations ==\n")
+    report["ablations"] = _ablations(trials, out)
+    out.write("\n== Soft vs hard CBF where a hard CBF is infeasible ==\n")
+    report[INFEASIBLE] = _infeasible(trials, out, plots)
+    return report
+
+
+def _baselines(trials: int | None,
+               plots: Path | None) -> dict[str, tuple[Scenario, list[ControllerResult]]]:
+    """The paper's three methods on the Table 1 and 2 scenarios, with Figures 3-8."""
+    runs = {}
     for name in TABLE1 + TABLE2:
         s = load_named(name, trials)
-        runs[name] = run_experiment(s, BASELINES)
-        report[name] = as_json(s, runs[name])
+        res = runs[name] = s, run_experiment(s, BASELINES)
         if plots is not None:
             fig, vel = FIGURES[name]
-            plot_scenario(s, runs[name], plots / f"{fig}_{name}.png")
-            plot_scenario(s, runs[name], plots / f"{vel}_{name}_velocity.png",
+            plot_scenario(s, res[1], plots / f"{fig}_{name}.png")
+            plot_scenario(s, res[1], plots / f"{vel}_{name}_velocity.png",
                           title=f"{s.name}: velocity")
-    out.write("cells: ours (paper); the paper gives figures for the 0.5 rad limit only\n")
+    return runs
+
+
+def _table1(runs: dict[str, list[ControllerResult]], out: TextIO) -> None:
+    table = Table((Column("method", 12, "<"), Column("RMSE rad", 18), Column("MAE rad", 18),
+                   Column("IAE rad s", 18), Column("MVF rad/s", 18), Column("viol mrad", 11)))
     for name in TABLE1:
         out.write(f"-- {name} --\n")
-        out.write(f"{'method':<12}{'RMSE rad':>18}{'MAE rad':>18}{'IAE rad s':>18}"
-                  f"{'MVF rad/s':>18}{'viol mrad':>11}\n")
+        rows = []
         for c in BASELINES:
             m = _summary(runs[name], c)
             paper = PAPER_T1[c] if name == TABLE1[0] else (None,) * 4
             keys = ("rmse", "mae", "iae", "mvf")
-            cells = [_pair(m[k], p) for k, p in zip(keys, paper, strict=True)]
-            out.write(f"{SHORT[c]:<12}" + "".join(f"{x:>18}" for x in cells)
-                      + f"{fmt(m['max_violation'], 1e3):>11}\n")
+            rows.append([SHORT[c], *(_pair(m[k], p) for k, p in zip(keys, paper, strict=True)),
+                         fmt(m["max_violation"], 1e3)])
+        table.write(out, rows)
 
-    out.write("\n== Table 2: external disturbance (6.66 N m at t = 1.6 s) ==\n")
+
+def _table2(runs: dict[str, list[ControllerResult]], out: TextIO) -> None:
+    table = Table((Column("method", 12, "<"), Column("MAD rad", 18), Column("MSF rad/s", 18),
+                   Column("ST s", 18), Column("SSE mrad", 11), Column("viol mrad", 11)))
     for name in TABLE2:
         out.write(f"-- {name}: ours (paper) --\n")
-        out.write(f"{'method':<12}{'MAD rad':>18}{'MSF rad/s':>18}{'ST s':>18}{'SSE mrad':>11}"
-                  f"{'viol mrad':>11}\n")
+        rows = []
         for c in BASELINES:
             m = _summary(runs[name], c)
             p = PAPER_T2[name][c]
-            out.write(f"{SHORT[c]:<12}{_pair(m['mad'], p[0]):>18}{_pair(m['msf'], p[1]):>18}"
-                      f"{_pair(m['settling_time'], p[2]):>18}"
-                      f"{fmt(m['steady_state_error'], 1e3):>11}"
-                      f"{fmt(m['max_violation'], 1e3):>11}\n")
+            rows.append([SHORT[c], _pair(m["mad"], p[0]), _pair(m["msf"], p[1]),
+                         _pair(m["settling_time"], p[2]), fmt(m["steady_state_error"], 1e3),
+                         fmt(m["max_violation"], 1e3)])
+        table.write(out, rows)
         out.write("ST 'never': the error did not stay inside the settling band to the end\n")
 
-    out.write("\n== Table 3: sensitivity of SDC-MPC (table1_limit_0.50) ==\n")
-    out.write(f"{'setting':<12}{'RMSE rad':>18}{'MVF rad/s':>18}{'step p50 us (paper ms)':>26}\n")
+
+def _table3(trials: int | None, out: TextIO) -> dict[str, object]:
+    """SDC-MPC on table1_limit_0.50 over the paper's horizons and observer poles."""
     base = load_named(TABLE1[0], trials)
-    t3: dict[str, object] = {}
-    t3_rows: list[tuple[str, dict[str, Any], tuple[float, float, float]]] = [
+    settings: list[tuple[str, dict[str, Any], tuple[float, float, float]]] = [
         *((f"N = {n}", {"horizon": n}, PAPER_T3_N[n]) for n in (5, 10, 20)),
         *((f"p = {p:g}", {"pole": p}, PAPER_T3_P[p]) for p in (-50.0, -100.0, -200.0)),
     ]
-    for label, changes, pt in t3_rows:
+    figures: dict[str, object] = {}
+    rows = []
+    for label, changes, pt in settings:
         s = replace(base, controller=replace(base.controller, **changes))
-        m = run_experiment(s, ("sdc_mpc",))[0].summary
-        t3[label] = m
+        m = figures[label] = run_experiment(s, ("sdc_mpc",))[0].summary
         st = m["step_time_us"]
         assert isinstance(st, dict)
-        timing = f"{st['p50']:.0f} ({pt[2]} ms)"
-        out.write(f"{label:<12}{_pair(m['rmse'], pt[0]):>18}{_pair(m['mvf'], pt[1]):>18}"
-                  f"{timing:>26}\n")
-    report["table3"] = t3
+        rows.append([label, _pair(m["rmse"], pt[0]), _pair(m["mvf"], pt[1]),
+                     f"{st['p50']:.0f} ({pt[2]} ms)"])
+    Table((Column("setting", 12, "<"), Column("RMSE rad", 18), Column("MVF rad/s", 18),
+           Column("step p50 us (paper ms)", 26))).write(out, rows)
+    return figures
 
-    out.write("\n== Ablations ==\n")
-    abl: dict[str, object] = {}
+
+def _ablations(trials: int | None, out: TextIO) -> dict[str, object]:
+    """The Table 4 rows, SDC-MPC without the margin, and Euler against ZOH, per scenario."""
+    figures: dict[str, object] = {}
     for name in TABLE1 + TABLE2:
         s = load_named(name, trials)
         s = replace(s, controller=replace(s.controller, robust_d1_max=ROBUST_D1_MAX,
                                           robust_d2_max=ROBUST_D2_MAX))
         res = run_experiment(s, TABLE4 + ("sdc_mpc_nomargin",))
         euler = replace(s, discretization=Discretization.EULER)
-        res_e = run_experiment(euler, ("sdc_mpc", "mpc"))
-        res_e = [ControllerResult(r.name + "@euler", r.summary, r.traces) for r in res_e]
+        res_e = [ControllerResult(r.name + "@euler", r.summary, r.traces)
+                 for r in run_experiment(euler, ("sdc_mpc", "mpc"))]
         out.write("\n")
         print_table(s, res + res_e, out)
-        abl[name] = as_json(s, res + res_e)
-    report["ablations"] = abl
+        figures[name] = as_json(s, res + res_e)
+    return figures
 
-    out.write("\n== Soft vs hard CBF where a hard CBF is infeasible ==\n")
+
+def _infeasible(trials: int | None, out: TextIO, plots: Path | None) -> dict[str, object]:
     s = load_named(INFEASIBLE, trials)
     res = run_experiment(s, ("sdc_mpc", "sdc_mpc_hard"))
     print_table(s, res, out)
-    report[INFEASIBLE] = as_json(s, res)
     if plots is not None:
         plot_scenario(s, res, plots / f"{INFEASIBLE}.png")
-    return report
+    return as_json(s, res)
