@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Literal, TextIO
+from typing import IO, Literal
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,7 @@ class Table:
     def header(self) -> str:
         return self.line(c.title for c in self.columns)
 
-    def write(self, out: TextIO, rows: Iterable[Iterable[object]]) -> None:
+    def write(self, out: IO[str], rows: Iterable[Iterable[object]]) -> None:
         """The header line, then each row's."""
         out.write(self.header() + "\n")
         for row in rows:

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
 from sdc_hil.schema.argtypes import node_id, positive_float
+from sdc_hil.tables import Column, Table
 
 if TYPE_CHECKING:
     from sdc_hil.schema.scenario import Scenario
@@ -21,6 +22,8 @@ if TYPE_CHECKING:
     from .session import IdentifyRun, Target, ZeroReading
 
 DEFAULT_OUT = "out/calibration.yaml"
+IDENTIFIED = Table((Column("", 14, "<"), Column("identified", 11), Column("std err", 9),
+                    Column("before", 11), Column("change", 8)), sep=" ", indent="  ")
 
 
 def _target(args: argparse.Namespace, s: Scenario) -> Target:
@@ -91,14 +94,14 @@ def print_identify(s: Scenario, base: Calibration, run: IdentifyRun, out: TextIO
     lo, hi = run.y_range
     out.write(f"{cal.excitation_s:g} s excitation on {s.name}: joint angle {lo:+.3f} .. "
               f"{hi:+.3f} rad (limits {s.limits.lower:+g} .. {s.limits.upper:+g})\n")
-    out.write(f"  {'':<14} {'identified':>11} {'std err':>9} {'before':>11} {'change':>8}\n")
+    out.write(IDENTIFIED.header() + "\n")
     for name, unit in (("J_m", "kg m^2"), ("I_m", "kg m^2"), ("K_m", "N m/rad"),
                        ("coulomb_motor", "N m"), ("viscous_motor", "N m s"),
                        ("coulomb_link", "N m"), ("viscous_link", "N m s")):
         value, before = getattr(found, name), getattr(base, name)
         change = f"{(value / before - 1) * 100:+.1f} %" if before > 0 else "-"
-        out.write(f"  {name:<14} {value:>11.4g} {found.stderr[name]:>9.2g} {before:>11.4g} "
-                  f"{change:>8}  {unit}\n")
+        row = (name, f"{value:.4g}", f"{found.stderr[name]:.2g}", f"{before:.4g}", change)
+        out.write(f"{IDENTIFIED.line(row)}  {unit}\n")
     out.write(f"  fit: residual {found.residual_rms:.3g} N m rms, condition number "
               f"{found.condition_number:.3g}, {found.samples} rows\n")
 

@@ -43,6 +43,7 @@ from sdc_hil.core.mpc import MpcController, new_solver
 from sdc_hil.fileio import finite_or_null, write_json_atomic
 from sdc_hil.schema.controller import ControllerSettings
 from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_controller, scenario_dir
+from sdc_hil.tables import Column, Table
 
 from .runner import drive_plant, encoders_of, plant_of
 
@@ -604,7 +605,23 @@ def run_bench(
     return report
 
 
+# One row per timing: the label, p50/p99/max, the passes, solved/timed and the agreement with
+# bare PIQP; rows without some of these leave their cells blank.
+TIMES = Table((Column("", 38, "<"), Column("p50 us", 9), Column("p99 us", 9), Column("max us", 9),
+               Column("passes", 7), Column("solved", 12), Column("obj rel", 10),
+               Column("|du0| Nm", 10), Column("viol", 9)), strip=True)
+
+
 def _print(report: dict[str, Any], per_n: dict[int, dict[str, Any]], out: IO[str]) -> None:
+    _print_context(report, out)
+    for n, r in per_n.items():
+        _print_horizon(n, r, out)
+    _print_notes(report, per_n, out)
+    _print_targets(report, out)
+    out.write(f"runtime {report['context']['runtime_s']:.1f} s\n")
+
+
+def _print_context(report: dict[str, Any], out: IO[str]) -> None:
     ctx = report["context"]
     w = out.write
     w(f"sdc-hil bench: {ctx['controller']} on {Path(ctx['scenario']).name}, "
@@ -623,28 +640,31 @@ def _print(report: dict[str, Any], per_n: dict[int, dict[str, Any]], out: IO[str
         w(f"OPENBLAS_CORETYPE={ctx['OPENBLAS_CORETYPE']}\n")
     if report["skipped_solvers"]:
         w(f"not installed, skipped: {', '.join(report['skipped_solvers'])}\n")
-    head = (f"{'':38s}{'p50 us':>9s}{'p99 us':>9s}{'max us':>9s}{'passes':>7s}{'solved':>12s}"
-            f"{'obj rel':>10s}{'|du0| Nm':>10s}{'viol':>9s}\n")
-    for n, r in per_n.items():
-        w(f"\nN = {n}: {r['nv']} variables, {r['rows']} CBF rows; {r['steps']} steps after "
-          f"{r['warmup']} warm-up; CBF active {r['cbf_active_steps']}, slack "
-          f"{r['slack_steps']}, fallbacks {r['fallbacks']}\n")
-        w(head)
-        rows = [("controller step (whole)", r["step"])]
-        rows.append(("  in-loop PIQP update+solve", {**r["in_loop_solve"], "solved": None}))
-        rows.append(("  step, first pass alone", {**r["step_first_pass"], "solved": None}))
-        rows += [(s["label"], s) for s in r["solvers"].values()]
-        for label, s in rows:
-            solved = "" if s.get("solved") is None else f"{s['solved']}/{s['timed_steps']}"
-            agree = ""
-            if "obj_rel_max" in s:
-                agree = (f"{s['obj_rel_max']:10.1e}{s['du0_max']:10.1e}"
-                         f"{s['violation_max']:9.1e}")
-            runs = f"{s['passes']:7d}" if "passes" in s else " " * 7
-            line = (f"{label:38s}{s['p50_us']:9.1f}{s['p99_us']:9.1f}{s['max_us']:9.1f}"
-                    f"{runs}{solved:>12s}{agree}")
-            w(line.rstrip() + "\n")
-        w(f"step p99 / bare PIQP p99 = {r['step_p99_over_piqp_p99']:.2f}\n")
+
+
+def _print_horizon(n: int, r: dict[str, Any], out: IO[str]) -> None:
+    out.write(f"\nN = {n}: {r['nv']} variables, {r['rows']} CBF rows; {r['steps']} steps after "
+              f"{r['warmup']} warm-up; CBF active {r['cbf_active_steps']}, slack "
+              f"{r['slack_steps']}, fallbacks {r['fallbacks']}\n")
+    rows = [("controller step (whole)", r["step"]),
+            ("  in-loop PIQP update+solve", {**r["in_loop_solve"], "solved": None}),
+            ("  step, first pass alone", {**r["step_first_pass"], "solved": None}),
+            *((s["label"], s) for s in r["solvers"].values())]
+    TIMES.write(out, (_times_row(label, s) for label, s in rows))
+    out.write(f"step p99 / bare PIQP p99 = {r['step_p99_over_piqp_p99']:.2f}\n")
+
+
+def _times_row(label: str, s: dict[str, Any]) -> list[str]:
+    solved = "" if s.get("solved") is None else f"{s['solved']}/{s['timed_steps']}"
+    agree = ([f"{s['obj_rel_max']:.1e}", f"{s['du0_max']:.1e}", f"{s['violation_max']:.1e}"]
+             if "obj_rel_max" in s else [])
+    return [label, f"{s['p50_us']:.1f}", f"{s['p99_us']:.1f}", f"{s['max_us']:.1f}",
+            f"{s['passes']:d}" if "passes" in s else "", solved, *agree]
+
+
+def _print_notes(report: dict[str, Any], per_n: dict[int, dict[str, Any]], out: IO[str]) -> None:
+    """What the columns mean, and the figures not measured here beside ours."""
+    w = out.write
     w("\nTimes: per step the best of the passes (each pass the same steps), then p50/p99/max "
       "over the steps;\n'first pass alone' is the step time as it ran once, preemptions and "
       "host stalls included.\n")
@@ -663,12 +683,14 @@ def _print(report: dict[str, Any], per_n: dict[int, dict[str, Any]], out: IO[str
     mine = [f"N={n}: {per_n[n]['step']['p50_us'] / 1e3:.3f} ms" for n in PAPER_MS if n in per_n]
     if mine:
         w("This controller (median step): " + ", ".join(mine) + "\n")
-    w("\nTargets:\n")
+
+
+def _print_targets(report: dict[str, Any], out: IO[str]) -> None:
+    out.write("\nTargets:\n")
     for t in report["targets"]:
         alone = (f"; first pass alone {t['first_pass_alone']:.2f}" if "first_pass_alone" in t
                  else "")
-        w(f"  {'PASS' if t['pass'] else 'MISS'}  {t['name']}  (measured {t['value']:.2f}"
-          f"{alone})\n")
+        out.write(f"  {'PASS' if t['pass'] else 'MISS'}  {t['name']}  (measured "
+                  f"{t['value']:.2f}{alone})\n")
     if not report["targets"]:
-        w(f"  N={TARGET_N} not in the horizons: targets not evaluated\n")
-    w(f"runtime {ctx['runtime_s']:.1f} s\n")
+        out.write(f"  N={TARGET_N} not in the horizons: targets not evaluated\n")

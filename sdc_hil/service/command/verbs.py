@@ -25,6 +25,7 @@ from typing import Any
 
 from sdc_hil.errors import ConfigError
 from sdc_hil.schema.argtypes import finite_float, non_negative_float, positive_float
+from sdc_hil.tables import Column, Table
 
 from .client import ClientError, request
 from .wire import RequestError
@@ -32,6 +33,7 @@ from .wire import RequestError
 DEFAULT_SOCKET = "/run/sdc-hil/sdc-hil.sock"
 EXIT_REFUSED, EXIT_USAGE, EXIT_UNREACHABLE = 1, 2, 3
 Reply = dict[str, Any]
+STATUS_ROWS = Table((Column("", 10), Column("", 0, "<")), sep=": ")  # label: text
 
 
 def _f(value: Any, spec: str) -> str:
@@ -88,7 +90,7 @@ def format_status(r: Reply) -> str:
     ]
     head = (f"● sdc-hil — {r.get('service') or '-'}: {r.get('controller') or '-'} at "
             f"{_f(r.get('rate_hz'), 'g')} Hz on {r.get('bus') or '-'}")
-    return "\n".join([head] + [f"{label:>10}: {text}" for label, text in rows])
+    return "\n".join([head] + [STATUS_ROWS.line(row) for row in rows])
 
 
 def _percent(ratio: Any) -> Any:
