@@ -45,7 +45,7 @@ def hand_continuous(N: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 @SAMPLE_TIMES
 @GEAR_RATIOS
 def test_euler_matrices_are_eq16_entry_by_entry(ts: float, N: float) -> None:
-    # Eq. (16) prints J_m; the controller's model must use the nominal J_0 (paper-notes 2).
+    # Eq. (16) prints J_m; the controller's model must use the nominal J_0.
     J, I, K = J_0, I_M, K_M
     A = np.array(
         [
@@ -119,7 +119,7 @@ def test_zoh_input_is_the_constant_input_response(ts: float) -> None:
     assert_allclose(m.B, x_ref, rtol=1e-12, atol=0.0)
 
 
-# --- eigenvalues (paper-notes 1) ---------------------------------------------------------------
+# --- eigenvalues ---------------------------------------------------------------------------------
 
 
 def split_modes(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -68,7 +68,7 @@ def test_terminal_weight_solves_the_dare(method: Discretization, ts: float) -> N
     assert np.linalg.norm(residual) / np.linalg.norm(F) < 1e-8
     assert_allclose(F, F.T, rtol=0.0, atol=1e-9 * np.abs(F).max())
     assert np.linalg.eigvalsh(0.5 * (F + F.T)).min() > 0.0
-    # The stabilizing solution: A - B K is Schur even for Euler's unstable A (paper-notes 1).
+    # The stabilizing solution: A - B K is Schur even for Euler's unstable A.
     K = np.linalg.solve(B.T @ F @ B + R, B.T @ F @ A)
     assert np.abs(np.linalg.eigvals(A - B @ K)).max() < 1.0
 
@@ -427,7 +427,7 @@ def test_cbf_invariance_with_default_rates_from_rest() -> None:
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "Euler prediction model grows 4.6 %/step (paper-notes 1): with the CBF restricting the "
+    "Euler prediction model grows 4.6 %/step: with the CBF restricting the "
     "motor the MPC cannot also hold the fictitious unstable flexible mode with |u| <= 12, the "
     "QP turns infeasible after ~100 steps and the trajectory diverges (seen for gamma 0.02-0.5)."))
 def test_cbf_invariance_under_euler() -> None:

@@ -48,7 +48,7 @@ def test_error_dynamics_eigenvalues_are_exp_p_ts(method: Discretization, pole: f
     m = model(method)
     L = observer_gain(m, pole)
     assert L.shape == (2, 4)
-    E = np.eye(2) - L @ m.Bd  # e(t+1) = (I - L Bd) e(t), paper-notes 4
+    E = np.eye(2) - L @ m.Bd  # e(t+1) = (I - L Bd) e(t)
     lam = math.exp(pole * TS)
     assert_allclose(np.linalg.eigvals(E), [lam, lam], rtol=0.0, atol=1e-12)
     obs = DisturbanceObserver(m, pole)
@@ -69,7 +69,7 @@ def test_estimate_converges_to_a_constant_disturbance(
 ) -> None:
     m = model(method)
     d_true = np.array(d)
-    # Euler's model grows ~5 %/step (paper-notes 1): 150 steps keep |x| moderate.
+    # Euler's model grows ~5 %/step: 150 steps keep |x| moderate.
     steps = 150
     x, u = simulate_nominal(m, d_true, steps, seed=3)
     obs = DisturbanceObserver(m, pole)

@@ -1,8 +1,8 @@
 """Discrete high-order control barrier function on the joint angle, both limits.
 
 Barriers h_up(x) = y_max - m - C x and h_lo(x) = C x - y_min - m, with m >= 0 a margin.
-Following Zeng, Zhang & Sreenath (ACC 2021) rather than the single bound (30) of the paper
-(paper-notes 9), the second-order condition is imposed along the horizon on predicted outputs:
+Following Zeng, Zhang & Sreenath (ACC 2021) rather than the single bound (30) of the paper,
+the second-order condition is imposed along the horizon on predicted outputs:
 
     psi_1(k) = h(k+1) - (1 - g1) h(k)
     psi_2(k) = psi_1(k+1) - (1 - g2) psi_1(k)
@@ -10,10 +10,10 @@ Following Zeng, Zhang & Sreenath (ACC 2021) rather than the single bound (30) of
     and psi_1(0) >= -s when u_0 enters h(1) (ZOH; see psi_matrix)
 
 With Y = Ox x0 + Ou U + Od d_hat each row is affine in the stacked inputs U, so the CBF stays a
-QP whatever the discretization: with ZOH, CB != 0 and u_1 enters h(1) (paper-notes 7); the
+QP whatever the discretization: with ZOH, CB != 0 and u_1 enters h(1); the
 stacked form keeps that term instead of dropping it. s >= 0 is the slack of the soft variant.
 
-Disturbance-aware margin (the paper claims one but gives no formula, paper-notes 10): a first
+Disturbance-aware margin (the paper claims one but gives no formula): a first
 order observer with eigenvalue lam has error e(t) = lam^t e(0), so the present error can be
 estimated from the last increment of the estimate, e_hat = lam / (1 - lam) |d_hat(t) -
 d_hat(t-1)|. Its effect on the predicted output k steps ahead is bounded by |Od_k| e_hat,

@@ -7,7 +7,7 @@ The controller only ever sees the *nominal* parameters (J_0, I_m, K_m, N_m); the
 belong to the plant in firmware_sim. The output is the gear-output angle y = theta / N_m, so
 limits and references are joint angles whatever the gear ratio (for N_m = 1 this is the
 paper's C = [1 0 0 0]). The link angle q would have relative degree 4, too high for a
-second-order CBF (paper-notes 7).
+second-order CBF.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from scipy.linalg import expm
 
 
 class Discretization(str, Enum):
-    EULER = "euler"  # eq. (16): reproduces the paper, unstable for this plant (paper-notes 1)
+    EULER = "euler"  # eq. (16): reproduces the paper, unstable for this plant
     ZOH = "zoh"  # exact zero-order hold: neutral, the default
 
 

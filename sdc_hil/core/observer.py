@@ -4,9 +4,9 @@
     d_hat(t) = z(t) + L x(t)
 
 Working (19)-(20) through gives the error dynamics e(t+1) = (I - L Bd) e(t) (the paper prints
-the opposite sign, paper-notes 4). L = (1 - lambda) pinv(Bd) places both eigenvalues of
+the opposite sign). L = (1 - lambda) pinv(Bd) places both eigenvalues of
 (I - L Bd) at lambda = exp(p Ts) for the continuous pole p. The observer needs the full state
-x(t) (paper-notes 5): positions from the encoders, velocities from the drive's estimate.
+x(t): positions from the encoders, velocities from the drive's estimate.
 """
 
 from __future__ import annotations

@@ -225,8 +225,8 @@ class Recorder:
         for k, (path, _) in enumerate(SERIES, start=2):
             rr.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=cols[k]),
                             recording=self._rec)
-            # Hand the GIL to a waiting loop thread between series: a block's 20 calls hold
-            # it ~2 ms in all (measured: a waiting thread's p99 delay 1.9 ms -> 0.5 ms).
+            # Hand the GIL to a waiting loop thread between series: a block's 20 calls would
+            # otherwise hold it for milliseconds at a stretch.
             time.sleep(0)
         self._rec.flush(timeout_sec=5.0)  # on disk now: an interrupted run keeps this block
 
