@@ -159,20 +159,11 @@ def test_cbf_rows_are_the_discrete_hocbf_along_the_horizon(method: Discretizatio
 
 def qp_problem(c: MpcController) -> tuple[np.ndarray, np.ndarray, np.ndarray | None,
                                            np.ndarray | None, np.ndarray, np.ndarray]:
-    """(P, c, G, h_u, x_l, x_u) of the QP the controller handed to PIQP at its last step.
-
-    In original units: PIQP is given v' = v / S with the CBF rows times r (mpc.solver_scaling),
-    undone here; P is rebuilt from the condensed Hessian and the settings, not read back.
-    """
-    N, nv = c.settings.horizon, c._nv
-    S, r = c._S, c._row_scale
-    P = np.zeros((nv, nv))
-    P[:N, :N] = c.qp.P
-    if nv > N:  # the soft variants' slack s
-        P[N, N] = 2.0 * c.settings.slack_quadratic
-    G = c._G / r / S if c.qp.cbf is not None else None
-    h = c._h_u / r if c.qp.cbf is not None else None
-    return P, c._c / S, G, h, c._x_l * S, c._x_u * S
+    """(P, c, G, h_u, x_l, x_u) of the QP the controller handed to PIQP at its last step, in
+    original units (its snapshot: PIQP's scaling undone)."""
+    q = c.snapshot()
+    cbf = c.qp.cbf is not None
+    return q.P, q.c, q.G if cbf else None, q.h_u if cbf else None, q.x_l, q.x_u
 
 
 def solve_with_quadprog(P: np.ndarray, c: np.ndarray, G: np.ndarray | None,
@@ -236,7 +227,7 @@ def test_qp_solution_agrees_with_quadprog(method: Discretization, name: str) -> 
                 assert name == "sdc_mpc_hard" and not solved, c.info.status
                 continue
             assert solved, f"PIQP: {c.info.status}, quadprog solved it"
-            v = c._solver.result.x * c._S  # back to original units
+            v = c.snapshot().v  # PIQP's solution, in original units
             f, f_ref = 0.5 * v @ P @ v + lin @ v, 0.5 * v_ref @ P @ v_ref + lin @ v_ref
             assert abs(f - f_ref) <= 1e-6 * max(abs(f_ref), 1.0), (f, f_ref)
             # PIQP's point is feasible (to its tolerance) and its first input is the torque.
