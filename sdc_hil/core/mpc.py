@@ -38,9 +38,9 @@ from .model import DiscreteModel, steady_state_map
 from .observer import DisturbanceObserver
 from .prediction import condense
 
-# Solver scaling (see the module docstring): CBF rows times a power of two in 10..30 and the
-# slack scale of `solver_scaling` give PIQP the fewest iterations on the closed-loop QPs of every
-# scenario and horizon; its Ruiz equilibration, on top of that scaling, only adds iterations.
+# Solver scaling (see the module docstring): CBF rows scaled by 10..30 with the slack scale of
+# `solver_scaling` took PIQP the fewest iterations on the closed-loop QPs of every scenario and
+# horizon (32: a power of two keeps it exact); its Ruiz equilibration on top only added more.
 ROW_SCALE = 32.0
 PRECONDITIONER_ITER = 0
 

@@ -1,8 +1,8 @@
 """Rerun recordings of the control loop (a .rrd file and/or a live viewer), off the control path.
 
-`Recorder.append` runs on the loop's hot path: it copies one cycle into a row of a
-preallocated block (the only allocation is the block row's tuple) and never blocks or
-raises. Full blocks go through a queue to a writer thread, which sends each series with one
+`Recorder.append` runs on the loop's hot path: it copies one cycle's CycleRow into a row of a
+preallocated block (allocating only the tuple it assigns) and never blocks or raises. Full
+blocks go through a queue to a writer thread, which sends each series with one
 `rr.send_columns` on the timelines "cycle" and "time" (the loop's t, seconds) and then
 flushes, so an interrupted run leaves a readable file of every block written so far. When the
 writer falls behind and no free block is left, rows are counted as dropped: the loop never
