@@ -129,7 +129,9 @@ class QpSnapshot:
 
     v = [U; s] (s, the CBF slack, only with `slack`). PIQP is given v' = v / var_scale and the
     rows times row_scale (`solver_scaling`); the arrays here are unscaled copies, exact because
-    both scales are powers of two. `v` is PIQP's last result, also when it did not solve.
+    both scales are powers of two. `v` is PIQP's last result, also when it did not solve. The
+    constant arrays (P, G, the bounds, var_scale) are shared between snapshots: do not change
+    them.
     """
 
     P: np.ndarray
@@ -194,6 +196,7 @@ class MpcController(Controller):
         self._slack_scale = float(self._S[-1]) if self._soft else 1.0
         self._setup_vectors(margin_fixed)
         self._setup_solver()
+        self._fixed: tuple[np.ndarray, ...] | None = None  # of snapshot(), made on first use
         self.reset()
 
     # -- QP and per-step vectors: set up once -----------------------------------------------
@@ -273,17 +276,25 @@ class MpcController(Controller):
 
     def snapshot(self) -> QpSnapshot:
         """The QP of the last step (the constant part as set up, c and h_u as last updated)."""
+        if self._fixed is None:
+            self._fixed = self._fixed_part()
+        P, G, x_l, x_u, S = self._fixed
+        r = self._row_scale
+        return QpSnapshot(P=P, G=G, x_l=x_l, x_u=x_u, c=self._c / S,
+                          h_u=self._h_u / r if G.shape[0] else np.zeros(0),
+                          v=self._solver.result.x * S, var_scale=S, row_scale=r,
+                          slack=self._soft)
+
+    def _fixed_part(self) -> tuple[np.ndarray, ...]:
+        """(P, G, x_l, x_u, S) of `snapshot`: made once, shared by every snapshot."""
         N, nv = self._n_u, self._nv
-        S, r = self._S, self._row_scale
+        S, r = self._S.copy(), self._row_scale
         P = np.zeros((nv, nv))
         P[:N, :N] = self.qp.P
         if self._soft:
             P[N, N] = 2.0 * self.settings.slack_quadratic
-        cbf = self.qp.cbf is not None
-        return QpSnapshot(
-            P=P, G=self._G / r / S if cbf else np.zeros((0, nv)), x_l=self._x_l * S,
-            x_u=self._x_u * S, c=self._c / S, h_u=self._h_u / r if cbf else np.zeros(0),
-            v=self._solver.result.x * S, var_scale=S.copy(), row_scale=r, slack=self._soft)
+        G = self._G / r / S if self.qp.cbf is not None else np.zeros((0, nv))
+        return P, G, self._x_l * S, self._x_u * S, S
 
     def set_angle_limits(self, lower: float, upper: float) -> None:
         super().set_angle_limits(lower, upper)
