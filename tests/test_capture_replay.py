@@ -45,9 +45,8 @@ from sdc_hil.experiments.replay import (
     replay_metrics,
 )
 from sdc_hil.experiments.reproduce import load_named
-from sdc_hil.experiments.runner import controller_of
 from sdc_hil.runtime.loop import ControlLoop, LoopSettings
-from sdc_hil.schema.scenario import Scenario, scenario_dir
+from sdc_hil.schema.scenario import Scenario, scenario_controller, scenario_dir
 from tests.harness import emulated
 
 pytestmark = pytest.mark.timeout(240)
@@ -216,7 +215,7 @@ def test_a_stopped_run_is_replayed_with_its_stop_ramp(tmp_path: Path) -> None:
         async with emulated(rig, capture=path) as session:  # lockstep
             assert session.emulated is not None
             emulator = session.emulated.emulator
-            loop = ControlLoop(session.link, controller_of(s, "sdc_mpc"),
+            loop = ControlLoop(session.link, scenario_controller(s, "sdc_mpc"),
                                lambda t: float(s.reference(t)), settings, cycles=100_000)
             stop = asyncio.Event()
             task = asyncio.create_task(loop.run(stop))

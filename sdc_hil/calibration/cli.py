@@ -13,17 +13,17 @@ from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
 from sdc_hil.schema.argtypes import node_id, positive_float
-
-from .file import Calibration, load_calibration, write_calibration
+from sdc_hil.tables import Column, Table
 
 if TYPE_CHECKING:
     from sdc_hil.schema.scenario import Scenario
 
+    from .file import Calibration
     from .session import IdentifyRun, Target, ZeroReading
 
 DEFAULT_OUT = "out/calibration.yaml"
-
-
+IDENTIFIED = Table((Column("", 14, "<"), Column("identified", 11), Column("std err", 9),
+                    Column("before", 11), Column("change", 8)), sep=" ", indent="  ")
 
 
 def _target(args: argparse.Namespace, s: Scenario) -> Target:
@@ -40,15 +40,18 @@ def _target(args: argparse.Namespace, s: Scenario) -> Target:
 
 def _base(path: Path, s: Scenario) -> Calibration:
     """The existing calibration file (its other step is kept), else the scenario's nominal."""
+    from .file import Calibration, load_calibration
+
     return load_calibration(path) if path.exists() else Calibration.nominal_of(s)
 
 
 def cmd_zero(args: argparse.Namespace) -> int:
-    from sdc_hil.cli import _scenario  # a file or a built-in name, as the other commands take it
+    from sdc_hil.schema.scenario import find_scenario  # a file or a built-in name
 
+    from .file import write_calibration
     from .session import measure_zero
 
-    s = _scenario(args.scenario)
+    s = find_scenario(args.scenario)
     out = Path(args.out)
     base = _base(out, s)
     z = measure_zero(_target(args, s), s, seconds=args.seconds, at=args.at)
@@ -59,12 +62,13 @@ def cmd_zero(args: argparse.Namespace) -> int:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    from sdc_hil.cli import _scenario
+    from sdc_hil.schema.scenario import find_scenario
 
     from .excitation import ExcitationSettings
+    from .file import write_calibration
     from .session import run_identify
 
-    s = _scenario(args.scenario)
+    s = find_scenario(args.scenario)
     out = Path(args.out)
     base = _base(out, s)
     run = run_identify(_target(args, s), s, base, seconds=args.seconds,
@@ -90,14 +94,14 @@ def print_identify(s: Scenario, base: Calibration, run: IdentifyRun, out: TextIO
     lo, hi = run.y_range
     out.write(f"{cal.excitation_s:g} s excitation on {s.name}: joint angle {lo:+.3f} .. "
               f"{hi:+.3f} rad (limits {s.limits.lower:+g} .. {s.limits.upper:+g})\n")
-    out.write(f"  {'':<14} {'identified':>11} {'std err':>9} {'before':>11} {'change':>8}\n")
+    out.write(IDENTIFIED.header() + "\n")
     for name, unit in (("J_m", "kg m^2"), ("I_m", "kg m^2"), ("K_m", "N m/rad"),
                        ("coulomb_motor", "N m"), ("viscous_motor", "N m s"),
                        ("coulomb_link", "N m"), ("viscous_link", "N m s")):
         value, before = getattr(found, name), getattr(base, name)
         change = f"{(value / before - 1) * 100:+.1f} %" if before > 0 else "-"
-        out.write(f"  {name:<14} {value:>11.4g} {found.stderr[name]:>9.2g} {before:>11.4g} "
-                  f"{change:>8}  {unit}\n")
+        row = (name, f"{value:.4g}", f"{found.stderr[name]:.2g}", f"{before:.4g}", change)
+        out.write(f"{IDENTIFIED.line(row)}  {unit}\n")
     out.write(f"  fit: residual {found.residual_rms:.3g} N m rms, condition number "
               f"{found.condition_number:.3g}, {found.samples} rows\n")
 
@@ -125,7 +129,7 @@ def _common(p: argparse.ArgumentParser, seconds: float, what: str) -> None:
                     help="encoder noise of the emulated rig; for identify also the dither")
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add `calibrate` with `zero` and `identify` to the `sdc-hil` subcommands."""
     c = sub.add_parser("calibrate", help="encoder zeros and model identification: a "
                        "calibration file the controller uses as its nominal model")

@@ -17,9 +17,8 @@ whenever the hard problem is feasible, and the QP is always feasible.
 PIQP is handed the same QP in scaled units (`solver_scaling`): v = S v' with S = 1 on the
 torques and a power of two on the slack, and every CBF row times ROW_SCALE, with PIQP's own
 Ruiz equilibration off. Both are exact in floating point (powers of two) and change nothing but
-the conditioning: on the closed-loop QPs of the bench (N = 10) PIQP needs 7.6 interior-point
-iterations on average, at most 12, instead of 12.1 and 18 with its equilibration on the QP as
-given, with the same accuracy against a 1e-10 solve (measured, README "Benchmark").
+the conditioning: PIQP needs about a third fewer interior-point iterations than with its own
+equilibration on the QP as given, at the same accuracy (README, "Benchmark").
 """
 
 from __future__ import annotations
@@ -29,23 +28,19 @@ from dataclasses import dataclass
 
 import numpy as np
 import piqp
-from scipy.linalg import solve_discrete_are
 
 from sdc_hil.schema.controller import ControllerSettings, Limits, Margin
 
 from .cbf import AdaptiveMargin, CbfRows, fixed_margin, horizon_rows
 from .controller import Controller, StepInfo
+from .lqr import feedback_gain, state_weight, terminal_weight
 from .model import DiscreteModel, steady_state_map
 from .observer import DisturbanceObserver
 from .prediction import condense
 
-# Solver scaling (see the module docstring). Measured over the closed-loop QP sequences of every
-# scenario and MPC variant at N = 5..40 (2000 steps each): rows x 10..30 and a slack scale that
-# brings its Hessian entry to the torques' mean give the fewest iterations. PIQP's own Ruiz
-# equilibration (10 passes, its default, on the QP as given) took 40-80 % more iterations
-# (N = 10 bench: 12.1 mean, 18 max vs 7.6 and 12); 1 or 3 passes on top of this scaling ~20 %
-# more. With the slack active for long (infeasible_load) the worst case is not better: up to 27
-# iterations vs 18 at N = 10 (29 vs 22 at N = 40), though the mean still drops from 13.5 to 7.4.
+# Solver scaling (see the module docstring): CBF rows scaled by 10..30 with the slack scale of
+# `solver_scaling` took PIQP the fewest iterations on the closed-loop QPs of every scenario and
+# horizon (32: a power of two keeps it exact); its Ruiz equilibration on top only added more.
 ROW_SCALE = 32.0
 PRECONDITIONER_ITER = 0
 
@@ -85,29 +80,6 @@ def new_solver(settings: ControllerSettings) -> piqp.DenseSolver:
     return solver
 
 
-def state_weight(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
-    """Q = q_angle C^T C + small velocity weights (paper-notes 3)."""
-    Q = s.q_angle * np.outer(m.C, m.C)
-    Q[1, 1] += s.q_velocity
-    Q[3, 3] += s.q_velocity
-    return Q
-
-
-def terminal_weight(m: DiscreteModel, Q: np.ndarray, r: float) -> np.ndarray:
-    """F of the DARE (38)."""
-    return solve_discrete_are(m.A, m.B[:, None], Q, np.array([[r]]))
-
-
-def _gain(m: DiscreteModel, F: np.ndarray, r: float) -> np.ndarray:
-    B = m.B[:, None]
-    return np.linalg.solve(r + B.T @ F @ B, B.T @ F @ m.A).ravel()
-
-
-def lqr_gain(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
-    """K of u = u_bar - K (x - x_bar), the infinite-horizon law behind F (eq. (47))."""
-    return _gain(m, terminal_weight(m, state_weight(m, s), s.r), s.r)
-
-
 @dataclass(frozen=True)
 class QpData:
     """The condensed QP and the affine maps from (x0, d_hat, y_r) to its vectors."""
@@ -145,7 +117,33 @@ def build_qp(m: DiscreteModel, s: ControllerSettings, with_cbf: bool) -> QpData:
     c_d = -Gx @ x_bar_d - np.outer(p1, u_bar_d)
     c_r = -Gx @ x_bar_r - p1 * u_bar_r
     cbf = horizon_rows(pred, s.gamma1, s.gamma2) if with_cbf and N >= 2 else None
-    return QpData(P, Gx, c_d, c_r, x_bar_d, x_bar_r, u_bar_d, u_bar_r, cbf, _gain(m, F, s.r))
+    return QpData(P, Gx, c_d, c_r, x_bar_d, x_bar_r, u_bar_d, u_bar_r, cbf,
+                  feedback_gain(m, F, s.r))
+
+
+@dataclass(frozen=True)
+class QpSnapshot:
+    """The QP of one step as the controller handed it to PIQP, in original units:
+
+        min 0.5 v'Pv + c'v  s.t.  x_l <= v <= x_u,  G v <= h_u
+
+    v = [U; s] (s, the CBF slack, only with `slack`). PIQP is given v' = v / var_scale and the
+    rows times row_scale (`solver_scaling`); the arrays here are unscaled copies, exact because
+    both scales are powers of two. `v` is PIQP's last result, also when it did not solve. The
+    constant arrays (P, G, the bounds, var_scale) are shared between snapshots: do not change
+    them.
+    """
+
+    P: np.ndarray
+    G: np.ndarray  # (rows, nv): 0 rows without the CBF
+    x_l: np.ndarray
+    x_u: np.ndarray
+    c: np.ndarray
+    h_u: np.ndarray
+    v: np.ndarray
+    var_scale: np.ndarray
+    row_scale: float
+    slack: bool
 
 
 @dataclass(frozen=True)
@@ -160,6 +158,9 @@ class MpcFeatures:
 
 class MpcController(Controller):
     """SDC-MPC and its ablations behind `step(measurement, reference) -> torque`."""
+
+    model: DiscreteModel
+    limits: Limits
 
     def __init__(
         self,
@@ -195,6 +196,7 @@ class MpcController(Controller):
         self._slack_scale = float(self._S[-1]) if self._soft else 1.0
         self._setup_vectors(margin_fixed)
         self._setup_solver()
+        self._fixed: tuple[np.ndarray, ...] | None = None  # of snapshot(), made on first use
         self.reset()
 
     # -- QP and per-step vectors: set up once -----------------------------------------------
@@ -271,6 +273,28 @@ class MpcController(Controller):
             kwargs = {"G": np.asfortranarray(G), "h_u": np.zeros(cbf.rows)}
         solver.setup(P=np.asfortranarray(P), c=c, x_l=self._x_l, x_u=self._x_u, **kwargs)
         self._solver = solver
+
+    def snapshot(self) -> QpSnapshot:
+        """The QP of the last step (the constant part as set up, c and h_u as last updated)."""
+        if self._fixed is None:
+            self._fixed = self._fixed_part()
+        P, G, x_l, x_u, S = self._fixed
+        r = self._row_scale
+        return QpSnapshot(P=P, G=G, x_l=x_l, x_u=x_u, c=self._c / S,
+                          h_u=self._h_u / r if G.shape[0] else np.zeros(0),
+                          v=self._solver.result.x * S, var_scale=S, row_scale=r,
+                          slack=self._soft)
+
+    def _fixed_part(self) -> tuple[np.ndarray, ...]:
+        """(P, G, x_l, x_u, S) of `snapshot`: made once, shared by every snapshot."""
+        N, nv = self._n_u, self._nv
+        S, r = self._S.copy(), self._row_scale
+        P = np.zeros((nv, nv))
+        P[:N, :N] = self.qp.P
+        if self._soft:
+            P[N, N] = 2.0 * self.settings.slack_quadratic
+        G = self._G / r / S if self.qp.cbf is not None else np.zeros((0, nv))
+        return P, G, self._x_l * S, self._x_u * S, S
 
     def set_angle_limits(self, lower: float, upper: float) -> None:
         super().set_angle_limits(lower, upper)

@@ -32,9 +32,9 @@ from sdc_hil.core.controller import Controller
 from sdc_hil.errors import BusError
 from sdc_hil.runtime.foreground import run_in_foreground
 from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
-from sdc_hil.schema.scenario import Scenario
+from sdc_hil.schema.scenario import Scenario, scenario_controller
 
-from .runner import Trace, controller_of
+from .runner import Trace
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,7 @@ def _bus_run(name: str, seed: int, loop: LoopResult, rig: RigTrace, ctrl: Contro
 async def _in_process(s: Scenario, name: str, seed: int, drive: EmulatedDrive,
                       settings: LoopSettings, cycles: int, capture: Path | None) -> BusRun:
     # The controller first: an emulator's fault times (silent_after) count from its start.
-    ctrl = controller_of(s, name)
+    ctrl = scenario_controller(s, name)
     session = DriveSession(InProcess(), drive.rig.ids, emulate=drive, capture=capture)
     async with session:
         result = await run_in_foreground(
@@ -156,7 +156,7 @@ async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, 
         emu = EmulatorProcess(rig_file, channel, clock, Path(tmp) / "trace.npz", extra)
         try:
             emu.wait_ready(ready_timeout_s)
-            ctrl = controller_of(s, name)
+            ctrl = scenario_controller(s, name)
             async with DriveSession(BusChannel("socketcan", channel), rig.ids,
                                     capture=capture) as session:
                 result = await run_in_foreground(ControlLoop(

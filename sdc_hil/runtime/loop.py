@@ -34,15 +34,14 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
 from sdc_hil.bus.frames import COUNTER_FIRST, ControlWord, StatusBits, next_counter
 from sdc_hil.bus.link import ControllerLink, Feedback
 from sdc_hil.core.controller import Controller
-from sdc_hil.schema.controller import Limits
 
+from .cycle_row import CycleRecorder, CycleRow
 from .idle import IdleTime
 from .jitter import JitterLog, format_summary
 from .references import Hold, Scripted
@@ -63,7 +62,7 @@ def predict(controller: Controller, x_last: np.ndarray | None, u_last: float,
     state and torque (replay.py uses the same rule). With an input delay, u_before, the torque
     still in flight at the last sample, acts first."""
     x = x_last if x_last is not None else np.zeros(4)
-    m = getattr(controller, "model", None)
+    m = controller.model
     if m is None:
         return x
     if m.delayed:
@@ -209,16 +208,6 @@ class _Fade:
         return ramp_torque(1.0, self.k, self.n)
 
 
-class CycleRecorder(Protocol):
-    """Where each cycle goes besides the loop's own record (telemetry.Recorder): cheap, never
-    blocking, never raising."""
-
-    def append(self, t: float, x: np.ndarray, reference: float, lower: float, upper: float,
-               u: float, d_hat: np.ndarray, h_upper: float, h_lower: float, slack: float,
-               margin: float, wake_us: float, feedback_us: float, compute_us: float,
-               total_us: float, valid: bool, mode: int) -> None: ...
-
-
 class ControlLoop:
     def __init__(
         self,
@@ -240,7 +229,7 @@ class ControlLoop:
         self.settings = settings
         self.cycles = cycles
         self.events = events or LoopEvents()
-        lim: Limits | None = getattr(controller, "limits", None)
+        lim = controller.limits
         bounds = (lim.y_min, lim.y_max) if lim is not None else (-math.inf, math.inf)
         self.supervisor = supervisor or Supervisor(SoftLimits(*bounds),
                                                    Scripted(reference, "reference"))
@@ -462,10 +451,10 @@ class ControlLoop:
         command_us = (done - sent) / 1e3 if stepped and sent else math.nan
         self.jitter.record(wake_us, latency, compute, total_us, command_us)
         if self.recorder is not None:
-            self.recorder.append(
+            self.recorder.append(CycleRow(
                 t, rec.x[j], ref, sup.limits.lower, sup.limits.upper, u, info.d_hat,
                 info.h_upper, info.h_lower, info.slack, info.margin, wake_us, latency, compute,
-                total_us, fb is not None, int(sup.mode))
+                total_us, fb is not None, int(sup.mode)))
 
     def _command(self, i: int, x: np.ndarray | None, ref: float,
                  fault_bit: bool) -> tuple[ControlWord, float]:
@@ -589,5 +578,5 @@ class ControlLoop:
 
 def joint_angle(controller: Controller, x: np.ndarray) -> float:
     """The limited angle y = C x of the controller's model (the link angle without one)."""
-    m = getattr(controller, "model", None)
+    m = controller.model
     return float(m.C @ x) if m is not None else float(x[2])

@@ -104,7 +104,7 @@ class Operator:
         return self.loop.t + self.loop.settings.period_s
 
     def _gear(self) -> float:
-        m = getattr(self.loop.controller, "model", None)
+        m = self.loop.controller.model
         return 1.0 / float(m.C[0]) if m is not None else 1.0  # C = [1/N_m, 0, 0, 0]
 
     def _angle(self) -> float | None:
@@ -112,8 +112,7 @@ class Operator:
         return joint_angle(self.loop.controller, x) if x is not None else None
 
     def status(self) -> dict[str, Any]:
-        """The reply of `status` (schema: command/protocol.py), plus fault, faults, slack and
-        realtime."""
+        """The reply of `status` (schema: command/wire.py)."""
         loop, sup = self.loop, self._sup
         fb, x = loop.last_feedback, loop.x_last
         d_hat = loop.controller.info.d_hat
