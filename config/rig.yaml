@@ -41,3 +41,7 @@ drive:
   torque_limit: 12.0   # N m: commands beyond it are clipped, TORQUE_LIMITED set
   watchdog_s: 0.05     # s without a valid TORQUE_CMD while enabled -> WATCHDOG_TIMEOUT fault
   heartbeat_s: 0.1     # s between heartbeats, 0 = none
+  application: on_receipt   # on_receipt: a torque acts when its command arrives (moteus, ODrive);
+                            # synchronous: at the next SYNC (CiA 402 CST), one period of delay
+  latency_s: 0.0       # s, on_receipt under the lockstep clock: where in the period (0..ts) the
+                       # command lands; realtime measures it; must be 0 with synchronous

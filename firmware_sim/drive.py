@@ -23,6 +23,25 @@ Choices where the spec is silent (each one is what a careful drive does, and is 
   it is the newest thing the controller said) and counted as stale. A SYNC that arrives before
   the command for the previous SYNC raises STALE_COMMAND in the feedback of that SYNC: the
   previous torque was held over a whole period.
+
+When a setpoint takes effect (``DriveConfig.application``):
+
+* ``on_receipt`` (default; moteus, ODrive): an ENABLE command's torque acts the moment the
+  command arrives, held until the next one. The emulator integrates the plant up to that
+  instant first (realtime clock), or lets it land ``latency_s`` into the period (lockstep).
+* ``synchronous`` (CiA 402 cyclic synchronous torque, a synchronous RPDO): an ENABLE command
+  is latched on receipt and takes effect at the next SYNC, so the command answering SYNC k acts
+  from SYNC k+1 on: exactly one period of delay, wherever in the period it arrived. A newer
+  command arriving before that SYNC replaces the latched one. A command that arrives after its
+  deadline (its counter is not the latest SYNC's: the next SYNC came first) is *late*: counted
+  (``late_commands``), it raises LATE_COMMAND in the next SYNC's feedback, and it is applied at
+  that next SYNC, one period late, unless a newer command superseded it. It is never applied in
+  the middle of a period. That is what CiA 301 prescribes for a synchronous RPDO (its data is
+  actuated at the SYNC after reception, whenever it came), and the late setpoint is still the
+  newest thing the controller said: dropping it would hold an even older torque instead.
+  DISABLE, QUICK_STOP and FAULT_RESET act on receipt in both modes (stopping never waits for a
+  SYNC) and discard a latched setpoint; the watchdog counts from the receipt of any valid
+  command.
 * FAULT_RESET outside FAULT and DISABLE in DISABLED change nothing but refresh the watchdog.
 * Entering FAULT sends one EMCY with the fault; FAULT_RESET sends the error-reset EMCY
   (error code 0x0000), as CiA 301 drives do.
@@ -35,6 +54,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
+from enum import Enum
 
 from sdc_hil.bus.frames import (
     ControlWord,
@@ -52,6 +72,13 @@ from sdc_hil.bus.frames import (
 from sdc_hil.errors import FrameError
 
 
+class Application(str, Enum):
+    """When a torque setpoint takes effect (see the module docstring)."""
+
+    ON_RECEIPT = "on_receipt"  # when the command arrives (moteus, ODrive)
+    SYNCHRONOUS = "synchronous"  # at the next SYNC (CiA 402 cyclic synchronous torque)
+
+
 @dataclass(frozen=True)
 class DriveConfig:
     """Drive settings (the ``drive:`` section of a rig file)."""
@@ -59,6 +86,12 @@ class DriveConfig:
     torque_limit: float = 12.0  # N m, symmetric
     watchdog_s: float = 0.05  # s without a valid TORQUE_CMD while enabled -> fault
     heartbeat_s: float = 0.1  # s between heartbeats; 0 disables them
+    application: Application = Application.ON_RECEIPT
+    # on_receipt under the lockstep clock: where in the period the command lands, 0..ts (the
+    # rig checks the bound): the previous torque acts for latency_s, the new one for the rest.
+    # 0 (the default) is the no-bus runner's order. The realtime clock measures the arrival
+    # instead and ignores it; synchronous needs none (it must stay 0 there).
+    latency_s: float = 0.0
 
     def __post_init__(self) -> None:
         # Messages start with the field name: sdc_hil.schema.loader.build maps them to the YAML key.
@@ -68,6 +101,20 @@ class DriveConfig:
                 raise ValueError(f"{name} must be finite and > 0, got {value!r}")
         if not (math.isfinite(self.heartbeat_s) and self.heartbeat_s >= 0.0):
             raise ValueError(f"heartbeat_s must be finite and >= 0, got {self.heartbeat_s!r}")
+        try:  # a plain string from code is accepted; the loader already converts rig files
+            object.__setattr__(self, "application", Application(self.application))
+        except ValueError:
+            allowed = ", ".join(a.value for a in Application)
+            raise ValueError(
+                f"application must be one of: {allowed}, got {self.application!r}"
+            ) from None
+        if not (math.isfinite(self.latency_s) and self.latency_s >= 0.0):
+            raise ValueError(f"latency_s must be finite and >= 0, got {self.latency_s!r}")
+        if self.application is Application.SYNCHRONOUS and self.latency_s != 0.0:
+            raise ValueError(
+                "latency_s must be 0 with application synchronous (the setpoint acts at the "
+                f"next SYNC, wherever it arrived), got {self.latency_s!r}"
+            )
 
 
 class DriveState(enum.Enum):
@@ -82,6 +129,7 @@ class DriveCounters:
 
     commands: int = 0  # valid TORQUE_CMD frames
     stale_commands: int = 0  # valid, but answering another SYNC than the latest
+    late_commands: int = 0  # synchronous: setpoints latched after their deadline, a period late
     missed_commands: int = 0  # SYNC periods that ended without a command for their SYNC
     ignored_in_fault: int = 0  # commands other than FAULT_RESET while faulted
     clipped_commands: int = 0
@@ -101,6 +149,9 @@ class DriveFirmware:
         self._torque = 0.0
         self._limited = False
         self._stale = False
+        self._late = False  # LATE_COMMAND in the feedback of the latest SYNC
+        self._late_latched = False  # a late setpoint was latched since the latest SYNC
+        self._pending: float | None = None  # synchronous: the setpoint for the next SYNC
         self._last_command: float | None = None  # time of the last valid command
         self._sync_counter = 0  # latest SYNC, 0 before the first
         self._answered = True  # a command for the latest SYNC has arrived
@@ -140,17 +191,32 @@ class DriveFirmware:
             bits |= StatusBits.QUICK_STOP
         if self._stale:
             bits |= StatusBits.STALE_COMMAND
+        if self._late:
+            bits |= StatusBits.LATE_COMMAND
         return bits
+
+    @property
+    def pending_torque(self) -> float | None:
+        """Synchronous: the latched setpoint that takes effect at the next SYNC (unclipped)."""
+        return self._pending
 
     # --- inputs ---------------------------------------------------------------------------
 
     def on_sync(self, counter: int, now: float) -> list[Frame]:
-        """A SYNC arrived: check the watchdog, note whether the last period got its command."""
+        """A SYNC arrived: check the watchdog, note whether the last period got its command.
+
+        Synchronous application: the latched setpoint takes effect now, at the SYNC.
+        """
         out = self._check_watchdog(now)
         # Only an enabled drive waits for commands; a disabled one holding 0 N m is not stale.
         self._stale = self._state is DriveState.ENABLED and not self._answered
         if self._stale:
             self.counters.missed_commands += 1
+        self._late, self._late_latched = self._late_latched, False
+        if self._pending is not None:  # only latched outside FAULT, discarded on entering it
+            self._state = DriveState.ENABLED
+            self._apply(self._pending)
+            self._pending = None
         self._sync_counter = counter
         self._answered = False
         return out
@@ -175,7 +241,8 @@ class DriveFirmware:
         # would have tripped on the tick in between on real firmware.
         out = self._check_watchdog(now)
         self.counters.commands += 1
-        if cmd.counter == self._sync_counter:
+        on_time = cmd.counter == self._sync_counter
+        if on_time:
             self._answered = True
         else:
             self.counters.stale_commands += 1
@@ -193,9 +260,16 @@ class DriveFirmware:
             out += self._enter_fault(FaultCode.QUICK_STOP)
         elif word is ControlWord.DISABLE:
             self._state, self._torque, self._limited = DriveState.DISABLED, 0.0, False
+            self._pending = None
         elif word is ControlWord.ENABLE:
-            self._state = DriveState.ENABLED
-            self._apply(cmd.torque)
+            if self.config.application is Application.SYNCHRONOUS:
+                self._pending = cmd.torque  # takes effect at the next SYNC
+                if not on_time:
+                    self.counters.late_commands += 1
+                    self._late_latched = True
+            else:
+                self._state = DriveState.ENABLED
+                self._apply(cmd.torque)
         # FAULT_RESET without a fault: nothing to reset, the torque is held.
         return out
 
@@ -234,5 +308,6 @@ class DriveFirmware:
     def _enter_fault(self, fault: FaultCode) -> list[Frame]:
         self._state, self._fault = DriveState.FAULT, fault
         self._torque, self._limited = 0.0, False
+        self._pending = None
         self.counters.faults += 1
         return [emergency_for(fault, self._sync_counter)]

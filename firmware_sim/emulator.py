@@ -3,18 +3,25 @@
 Receiving goes through python-can's own machinery (``can.Notifier(bus, [reader], loop=...)``
 feeding a ``can.AsyncBufferedReader``); every frame is built and parsed by
 :mod:`sdc_hil.bus.frames`. Per SYNC the emulator answers with FEEDBACK_POS then FEEDBACK_VEL
-(echoing the SYNC counter, status and fault code); TORQUE_CMD goes to the drive logic and is
-applied on receipt, held until the next one; LOAD_CMD overrides the rig's load profile.
+(echoing the SYNC counter, status and fault code); TORQUE_CMD goes to the drive logic, whose
+``application`` says when its torque takes effect (on receipt, or at the next SYNC: see
+:mod:`firmware_sim.drive`), held until the next one; LOAD_CMD overrides the rig's load profile.
 
 Two clocks:
 
-* ``LOCKSTEP``: plant time advances by exactly ``ts`` per SYNC (not on the first), with the torque
-  held and the load due at the plant time, *before* the encoders sample. This is the order of
-  :func:`sdc_hil.experiments.runner.run` (``x = plant.state``; measure; torque; ``plant.step``),
-  so a bus run reproduces the no-bus run up to frame quantization.
-* ``REALTIME``: plant time follows the wall clock: before any event (SYNC, command, tick) the
-  plant integrates in steps of ``ts`` up to ``now``, the fraction of a step left over carried to
-  the next event. The controller then feels its own jitter and latency.
+* ``LOCKSTEP``: plant time advances by exactly ``ts`` per SYNC (not on the first), with the load
+  due at the plant time, *before* the encoders sample. On receipt with ``drive.latency_s`` = 0
+  (the default) the torque of the command that answered the previous SYNC acts over the whole
+  period: the order of :func:`sdc_hil.experiments.runner.run` (``x = plant.state``; measure;
+  torque; ``plant.step``), so a bus run reproduces the no-bus run up to frame quantization. With
+  latency_s = d the torque held at the previous SYNC acts for d, the new one for the rest
+  (``Plant.step(delay=d)``). Synchronous application: the torque applied at the previous SYNC
+  acts over the whole period, which is the command that answered the SYNC before it.
+* ``REALTIME``: plant time follows the wall clock: before any event (SYNC, frame, tick) the
+  plant integrates exactly up to the event's time (``Plant.advance_to``, sub-steps plus one
+  shorter piece) with what acted until then, and only then does the event act. A torque applied
+  on receipt switches at the arrival instant, not on a grid; the plant advances between two
+  SYNCs by exactly their spacing. The controller then feels its own jitter and latency.
 
 The drive watchdog and heartbeat always run on the wall clock (``time_fn``), in both modes.
 """
@@ -33,7 +40,7 @@ from typing import Any
 
 import can
 
-from firmware_sim.drive import DriveCounters, DriveFirmware
+from firmware_sim.drive import Application, DriveCounters, DriveFirmware
 from firmware_sim.faults import FaultInjection, FaultInjector
 from firmware_sim.rig import LoadChannel, RigConfig
 from firmware_sim.trace import RigTrace, TraceRecorder
@@ -69,7 +76,7 @@ class EmulatorStats:
     ignored: int = 0  # valid frames that are not for the drive (e.g. another node's)
     syncs: int = 0
     load_commands: int = 0
-    plant_steps: int = 0
+    plant_steps: int = 0  # plant integrations: lockstep, one per period; realtime, one per event
     feedback_sent: int = 0
     feedback_dropped: int = 0  # by fault injection
     malformed_sent: int = 0
@@ -91,7 +98,8 @@ class EmulatorStats:
         d = self.drive
         return (
             f"received {self.received} ({self.rejected}), syncs {self.syncs}, commands "
-            f"{d.commands} (stale {d.stale_commands}, missed {d.missed_commands}, malformed "
+            f"{d.commands} (stale {d.stale_commands}, late {d.late_commands}, missed "
+            f"{d.missed_commands}, malformed "
             f"{sum(d.malformed.values())}), faults {d.faults}, feedback sent "
             f"{self.feedback_sent} dropped {self.feedback_dropped}, malformed sent "
             f"{self.malformed_sent}, emcy {self.emcy_sent}, heartbeats {self.heartbeats_sent}, "
@@ -134,6 +142,13 @@ class Emulator:
         self._trace = TraceRecorder()
         self._load_override: float | None = None  # latest LOAD_CMD, N m
         self._last_load = 0.0  # the load of the last plant step
+        self._period_torque = 0.0  # lockstep: the drive's torque right after the latest SYNC
+        drive = rig.drive
+        # Lockstep, on receipt: where in the period a command lands (0 = at its start).
+        self._latency = drive.latency_s if drive.application is Application.ON_RECEIPT else 0.0
+        if self.clock is Clock.REALTIME and self._latency > 0.0:
+            log.warning("drive.latency_s = %g s is ignored under the realtime clock: a command "
+                        "lands when it arrives", self._latency)
         self._start: float | None = None  # wall-clock origin: run() start, else first event
         self._closed = False  # the bus is shut down: delayed feedback is not sent any more
         self._notifier: can.Notifier | None = None
@@ -244,6 +259,7 @@ class Emulator:
             self._step()  # the period of the previous SYNC ends now
         self._trace.close(self.drive.applied_torque, self._last_load)
         emcy = self.drive.on_sync(counter, now)
+        self._period_torque = self.drive.applied_torque
         x = self.plant.state
         theta, theta_dot, q, q_dot = self.encoders.measure(x)
         status, fault = self.drive.status_bits, self.drive.fault_code
@@ -267,23 +283,39 @@ class Emulator:
             return self._load_override
         return self.rig.load.torque(self.plant.time)
 
-    def _step(self) -> None:
-        u, load = self.drive.applied_torque, self._load_now()
+    def _torques(self, motor: float, load: float) -> tuple[float, float]:
+        """(motor, link) torques for the plant: the load goes where the rig's channel says."""
         if self.rig.load.channel is LoadChannel.LINK:
-            self.plant.step(u, load)
+            return motor, load
+        return motor + load, 0.0
+
+    def _step(self) -> None:
+        """Lockstep: the period of the previous SYNC ends now."""
+        load = self._load_now()
+        u, w = self._torques(self.drive.applied_torque, load)
+        if self._latency > 0.0:
+            u0, _ = self._torques(self._period_torque, load)
+            self.plant.step(u, w, delay=self._latency, previous_torque=u0)
         else:
-            self.plant.step(u + load, 0.0)
+            self.plant.step(u, w)
         self._last_load = load
         self.stats.plant_steps += 1
 
     def _follow_wall_clock(self, now: float) -> None:
+        """Realtime: integrate exactly up to the event at ``now``, with what acted until then.
+
+        Plant time is set to the elapsed wall-clock time, not summed, so nothing drifts; an
+        event stamped before the plant's time (a clock that stepped back) advances nothing.
+        """
         if self.clock is not Clock.REALTIME:
             return
-        # Counting whole steps since the start keeps the fraction of a step for the next call
-        # (plant time is steps * ts, so nothing drifts by summation).
-        due = int(self._elapsed(now) / self.plant.ts)
-        for _ in range(due - self.stats.plant_steps):
-            self._step()
+        target = self._elapsed(now)
+        if not target > self.plant.time:
+            return
+        load = self._load_now()
+        self.plant.advance_to(target, *self._torques(self.drive.applied_torque, load))
+        self._last_load = load
+        self.stats.plant_steps += 1
 
     # --- sending ----------------------------------------------------------------------------
 

@@ -24,6 +24,9 @@ import numpy as np
 # Largest h*lambda on the negative real axis where classical RK4 is stable is about 2.785;
 # keep a margin so the smoothed friction decays monotonically instead of ringing.
 _RK4_REAL_LIMIT = 2.5
+# Plant.advance_to: a remainder this close (relative to the sub-step) to 0 or to a whole
+# sub-step is the rounding of duration / h, not a piece of its own.
+_PIECE_TOLERANCE = 1e-9
 
 
 def _require(condition: bool, message: str) -> None:
@@ -126,7 +129,8 @@ class Plant:
         if x0 is not None:
             self._x0 = _as_state(x0)
         self._th, self._thd, self._q, self._qd = self._x0
-        self._steps = 0
+        self._origin = 0.0  # plant time of the last advance_to, exact
+        self._steps = 0  # whole periods stepped since then
 
     @property
     def state(self) -> np.ndarray:
@@ -134,8 +138,12 @@ class Plant:
 
     @property
     def time(self) -> float:
-        """Simulated time, s (counted in steps so it does not drift by summation)."""
-        return self._steps * self.ts
+        """Simulated time, s.
+
+        Counted in steps from the last :meth:`advance_to` target (0 if none), so it does not
+        drift by summation: a plant only ever stepped has time ``steps * ts`` exactly.
+        """
+        return self._origin + self._steps * self.ts
 
     @property
     def elastic_torque(self) -> float:
@@ -143,8 +151,59 @@ class Plant:
         p = self.params
         return p.K_m * (self._th / p.N_m - self._q)
 
-    def step(self, motor_torque: float, load_torque: float = 0.0) -> None:
-        """Advance by exactly ts; load_torque is the external torque on the link (in Gamma_q)."""
+    def step(
+        self,
+        motor_torque: float,
+        load_torque: float = 0.0,
+        *,
+        delay: float = 0.0,
+        previous_torque: float = 0.0,
+    ) -> None:
+        """Advance by exactly ts; load_torque is the external torque on the link (in Gamma_q).
+
+        With ``delay`` > 0 (at most ts) the motor torque is ``previous_torque`` for the first
+        ``delay`` s of the period and ``motor_torque`` for the rest: the zero-order hold of a
+        command that lands ``delay`` s after the sample. Each piece is integrated as
+        :meth:`advance_to` does; delay 0 is the plain ZOH step, bit for bit.
+        """
+        d = float(delay)
+        _require(0.0 <= d <= self.ts, f"delay must be in [0, ts], got {delay!r}")
+        if d == 0.0:
+            self._integrate(motor_torque, load_torque, self.params.substeps, 0.0)
+        else:
+            self._integrate_for(previous_torque, load_torque, d)
+            self._integrate_for(motor_torque, load_torque, self.ts - d)
+        self._steps += 1
+
+    def advance_to(self, t: float, motor_torque: float, load_torque: float = 0.0) -> None:
+        """Integrate from :attr:`time` to plant time ``t`` with the torques held; time becomes t.
+
+        Any duration: RK4 sub-steps of the nominal length ts/substeps, plus one shorter last
+        piece for the remainder, so an input that switches at an arbitrary instant is integrated
+        as a ZOH with its edge exactly there (not on the step grid). ``t`` equal to the current
+        time changes nothing.
+        """
+        t = float(t)
+        now = self.time
+        _require(math.isfinite(t) and t >= now, f"t must be finite and >= time {now!r}, got {t!r}")
+        self._integrate_for(motor_torque, load_torque, t - now)
+        self._origin, self._steps = t, 0
+
+    def _integrate_for(self, motor_torque: float, load_torque: float, duration: float) -> None:
+        """Integrate ``duration`` s: whole sub-steps of h, then the remainder as one piece."""
+        h = self._h
+        n = int(duration / h)
+        if duration - n * h > h * (1.0 - _PIECE_TOLERANCE):  # the division rounded down
+            n += 1
+        last = duration - n * h
+        # A remainder within rounding noise of the division (|last| <= 1e-9 h) is not a piece:
+        # a whole period split this way is integrated with exactly the nominal sub-steps.
+        if abs(last) <= _PIECE_TOLERANCE * h:
+            last = 0.0
+        self._integrate(motor_torque, load_torque, n, last)
+
+    def _integrate(self, motor_torque: float, load_torque: float, n: int, last: float) -> None:
+        """n classical RK4 steps of h, then one of ``last`` s if it is > 0; torques held."""
         u = float(motor_torque)
         w = float(load_torque)
         _require(math.isfinite(u) and math.isfinite(w), f"torques must be finite: {u}, {w}")
@@ -165,24 +224,23 @@ class Plant:
             qdd = (w + tau + stop - fcl * tanh(qd * inv_eps) - bl * qd) * inv_i
             return thdd, qdd
 
-        h = self._h
-        h2 = 0.5 * h
-        h6 = h / 6.0
         th, thd, q, qd = self._th, self._thd, self._q, self._qd
-        for _ in range(p.substeps):
-            a1, b1 = accel(th, thd, q, qd)
-            v2, r2 = thd + h2 * a1, qd + h2 * b1
-            a2, b2 = accel(th + h2 * thd, v2, q + h2 * qd, r2)
-            v3, r3 = thd + h2 * a2, qd + h2 * b2
-            a3, b3 = accel(th + h2 * v2, v3, q + h2 * r2, r3)
-            v4, r4 = thd + h * a3, qd + h * b3
-            a4, b4 = accel(th + h * v3, v4, q + h * r3, r4)
-            th += h6 * (thd + 2.0 * (v2 + v3) + v4)
-            q += h6 * (qd + 2.0 * (r2 + r3) + r4)
-            thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
-            qd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
+        for h, count in ((self._h, n), (last, 1 if last > 0.0 else 0)):
+            h2 = 0.5 * h
+            h6 = h / 6.0
+            for _ in range(count):
+                a1, b1 = accel(th, thd, q, qd)
+                v2, r2 = thd + h2 * a1, qd + h2 * b1
+                a2, b2 = accel(th + h2 * thd, v2, q + h2 * qd, r2)
+                v3, r3 = thd + h2 * a2, qd + h2 * b2
+                a3, b3 = accel(th + h2 * v2, v3, q + h2 * r2, r3)
+                v4, r4 = thd + h * a3, qd + h * b3
+                a4, b4 = accel(th + h * v3, v4, q + h * r3, r4)
+                th += h6 * (thd + 2.0 * (v2 + v3) + v4)
+                q += h6 * (qd + 2.0 * (r2 + r3) + r4)
+                thd += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+                qd += h6 * (b1 + 2.0 * (b2 + b3) + b4)
         self._th, self._thd, self._q, self._qd = th, thd, q, qd
-        self._steps += 1
 
 
 @dataclass(frozen=True)

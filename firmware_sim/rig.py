@@ -101,6 +101,10 @@ class RigConfig:
             raise ValueError(f"ts must be finite and > 0, got {self.ts!r}")
         if isinstance(self.node_id, bool) or not 1 <= self.node_id <= 127:
             raise ValueError(f"node_id must be in 1..127, got {self.node_id!r}")
+        if self.drive.latency_s > self.ts:  # where in the period a command lands
+            raise ValueError(
+                f"drive: latency_s must be <= ts ({self.ts!r} s), got {self.drive.latency_s!r}"
+            )
         try:
             self.make_plant()  # friction stiffness against the step depends on ts
         except ValueError as exc:

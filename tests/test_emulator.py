@@ -561,16 +561,18 @@ def test_heartbeat_period_on_the_bus() -> None:
 # --- realtime clock --------------------------------------------------------------------------
 
 
-def test_realtime_plant_keeps_the_fraction_of_a_step() -> None:
+def test_realtime_plant_advances_exactly_to_each_event() -> None:
     bus = can.Bus(interface="virtual", channel=f"test-emulator-{next(_channels)}")
     try:
         emu = Emulator(rig_with(ts=1e-3, drive_heartbeat_s=0.0), bus, clock=Clock.REALTIME)
-        steps = []
+        times = []
         for now in (100.0, 100.0025, 100.0034, 100.0041, 100.0099):
             emu.tick(now)
-            steps.append(emu.stats.plant_steps)
-        assert steps == [0, 2, 3, 4, 9]
-        assert emu.plant.time == pytest.approx(9e-3, abs=1e-15)
+            times.append(emu.plant.time)
+        # not whole steps: the time elapsed since the first event, to the last bit
+        assert times == [now - 100.0 for now in (100.0, 100.0025, 100.0034, 100.0041, 100.0099)]
+        emu.tick(100.0050)  # a clock that stepped back advances nothing
+        assert emu.plant.time == times[-1]
     finally:
         bus.shutdown()
 
@@ -587,8 +589,8 @@ def test_realtime_plant_follows_the_wall_clock() -> None:
         lag = (time.monotonic() - emu._start) - emu.plant.time  # type: ignore[operator]
         assert -1e-9 <= lag <= rig.ts + TICK + 0.02, lag
         trace = emu.trace()
-        assert np.all(np.diff(trace.t) > 5e-3)  # several plant steps between SYNCs
-        assert emu.stats.plant_steps > 10 * emu.stats.syncs / 2
+        assert np.all(np.diff(trace.t) > 5e-3)  # several periods between SYNCs
+        assert_array_equal(trace.t, trace.wall)  # sampled exactly at each SYNC's arrival
 
     with_rig(rig, body, clock=Clock.REALTIME)
 

@@ -78,7 +78,7 @@ class ControlWord(enum.IntEnum):
 
 
 class StatusBits(enum.IntFlag):
-    """FEEDBACK_VEL status byte; bits 6 and 7 are reserved."""
+    """FEEDBACK_VEL status byte; bit 7 is reserved."""
 
     ENABLED = 0x01
     FAULT = 0x02  # latched, see fault_code
@@ -86,9 +86,12 @@ class StatusBits(enum.IntFlag):
     TORQUE_LIMITED = 0x08
     QUICK_STOP = 0x10
     STALE_COMMAND = 0x20  # no command for the current SYNC arrived in time: previous torque held
+    # Synchronous application only: a setpoint arrived after the SYNC that was its deadline, in
+    # the period before this SYNC; it acts from this SYNC on, a period late (if not superseded).
+    LATE_COMMAND = 0x40
 
 
-_STATUS_MASK: Final = 0x3F
+_STATUS_MASK: Final = 0x7F
 
 
 class FaultCode(enum.IntEnum):
