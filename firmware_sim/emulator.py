@@ -20,8 +20,8 @@ Two clocks:
 * ``REALTIME``: plant time follows the wall clock: before any event (SYNC, frame, tick) the
   plant integrates exactly up to the event's time (``Plant.advance_to``, sub-steps plus one
   shorter piece) with what acted until then, and only then does the event act. A torque applied
-  on receipt switches at the arrival instant, not on a grid; the plant advances between two
-  SYNCs by exactly their spacing. The controller then feels its own jitter and latency.
+  on receipt switches at the arrival instant, not on a grid, and the load profile's step at its
+  own plant time; the plant advances between two SYNCs by exactly their spacing. The controller then feels its own jitter and latency.
 
 The drive watchdog and heartbeat always run on the wall clock (``time_fn``), in both modes.
 """
@@ -42,7 +42,7 @@ import can
 
 from firmware_sim.drive import Application, DriveCounters, DriveFirmware
 from firmware_sim.faults import FaultInjection, FaultInjector
-from firmware_sim.rig import LoadChannel, RigConfig
+from firmware_sim.rig import LoadChannel, LoadKind, RigConfig
 from firmware_sim.trace import RigTrace, TraceRecorder
 from sdc_hil.bus.frames import (
     POSITION,
@@ -143,6 +143,12 @@ class Emulator:
         self._load_override: float | None = None  # latest LOAD_CMD, N m
         self._last_load = 0.0  # the load of the last plant step
         self._period_torque = 0.0  # lockstep: the drive's torque right after the latest SYNC
+        # Realtime: plant times where the load profile switches (a LOAD_CMD overrides it).
+        profile = rig.load
+        self._load_edges: tuple[float, ...] = ()
+        if profile.kind is LoadKind.STEP:
+            end = (profile.time + profile.duration,) if profile.duration > 0.0 else ()
+            self._load_edges = (profile.time, *end)
         drive = rig.drive
         # Lockstep, on receipt: where in the period a command lands (0 = at its start).
         self._latency = drive.latency_s if drive.application is Application.ON_RECEIPT else 0.0
@@ -312,10 +318,15 @@ class Emulator:
         target = self._elapsed(now)
         if not target > self.plant.time:
             return
-        load = self._load_now()
-        self.plant.advance_to(target, *self._torques(self.drive.applied_torque, load))
-        self._last_load = load
-        self.stats.plant_steps += 1
+        # The load profile's edges are events too: the plant stops there and the load switches.
+        edges = [] if self._load_override is not None else [
+            t for t in self._load_edges if self.plant.time < t < target
+        ]
+        for t in [*edges, target]:
+            load = self._load_now()
+            self.plant.advance_to(t, *self._torques(self.drive.applied_torque, load))
+            self._last_load = load
+            self.stats.plant_steps += 1
 
     # --- sending ----------------------------------------------------------------------------
 

@@ -166,11 +166,12 @@ class Plant:
         command that lands ``delay`` s after the sample. Each piece is integrated as
         :meth:`advance_to` does; delay 0 is the plain ZOH step, bit for bit.
         """
-        d = float(delay)
-        _require(0.0 <= d <= self.ts, f"delay must be in [0, ts], got {delay!r}")
-        if d == 0.0:
+        if delay == 0.0:  # the 1 kHz path: no more work than a plain step
             self._integrate(motor_torque, load_torque, self.params.substeps, 0.0)
         else:
+            d = float(delay)
+            if not 0.0 <= d <= self.ts:
+                raise ValueError(f"delay must be in [0, ts], got {delay!r}")
             self._integrate_for(previous_torque, load_torque, d)
             self._integrate_for(motor_torque, load_torque, self.ts - d)
         self._steps += 1

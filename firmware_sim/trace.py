@@ -6,8 +6,11 @@ that follows it. The drive learns that torque only after the feedback for SYNC k
 *opened* at its SYNC and *closed* at the next one; the row still open when :meth:`snapshot` is
 called carries the torque held and the load due at that moment.
 
-In realtime mode the torque can change inside a period (it is applied on receipt); the row then
-carries the value held when the next SYNC arrived, i.e. the command that answered SYNC k.
+When the drive applies commands on receipt, the torque changes inside a period (at the arrival
+instant in realtime mode, ``drive.latency_s`` into it in lockstep); the row then carries the
+value held when the next SYNC arrived, i.e. the command that answered SYNC k. A synchronous
+drive changes torque only at SYNCs: the row carries the torque applied at SYNC k, which is the
+command that answered SYNC k-1 (0 for the first row).
 """
 
 from __future__ import annotations

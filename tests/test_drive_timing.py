@@ -22,7 +22,7 @@ from numpy.testing import assert_array_equal
 from firmware_sim.drive import Application, DriveConfig, DriveFirmware, DriveState
 from firmware_sim.emulator import Clock, Emulator
 from firmware_sim.plant import Plant, PlantParams
-from firmware_sim.rig import PlantConfig, RigConfig
+from firmware_sim.rig import LoadKind, LoadProfile, PlantConfig, RigConfig
 from sdc_hil.bus.frames import (
     ControlWord,
     FeedbackVel,
@@ -73,7 +73,9 @@ def linear_model(p: PlantParams) -> tuple[np.ndarray, np.ndarray]:
 
 
 def exact_zoh(
-    p: PlantParams, x0: Sequence[float], pieces: Sequence[tuple[float, float, float]]
+    p: PlantParams,
+    x0: Sequence[float] | np.ndarray,
+    pieces: Sequence[tuple[float, float, float]],
 ) -> np.ndarray:
     """x after the (duration, motor torque, load torque) pieces, each held: per piece of length
     tau, x <- e^{A tau} x + Gamma(tau) [u, w] (the two-piece case is the brief's formula)."""
@@ -180,8 +182,8 @@ def test_plant_time_never_goes_back_and_delay_stays_in_the_period() -> None:
 
 
 def sync_drive(**changes: Any) -> DriveFirmware:
-    settings = {"watchdog_s": 0.05, "heartbeat_s": 0.0, "application": "synchronous"} | changes
-    return DriveFirmware(IDS, DriveConfig(**settings))
+    settings: dict[str, Any] = {"watchdog_s": 0.05, "heartbeat_s": 0.0} | changes
+    return DriveFirmware(IDS, DriveConfig(application=Application.SYNCHRONOUS, **settings))
 
 
 def enable(torque: float, counter: int) -> TorqueCommand:
@@ -329,11 +331,12 @@ class Bench:
     def __init__(self, rig: RigConfig, clock: Clock, t0: float = 50.0) -> None:
         channel = f"test-drive-timing-{next(_channels)}"
         self.rx = can.Bus(interface="virtual", channel=channel)
-        self.emu = Emulator(rig, can.Bus(interface="virtual", channel=channel), clock=clock)
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.emu = Emulator(rig, self.bus, clock=clock)
         self.t0 = t0
 
     def close(self) -> None:
-        self.emu._bus.shutdown()
+        self.bus.shutdown()
         self.rx.shutdown()
 
     def send(self, frame: Frame, at: float) -> None:
@@ -540,3 +543,15 @@ def test_synchronous_late_command_over_the_emulator(bench_of: Any) -> None:
     assert_array_equal(bench.emu.trace().status, status)
     assert bench.emu.stats.drive.late_commands == 1
     assert "late 1" in str(bench.emu.stats)
+
+
+def test_realtime_load_profile_switches_at_its_own_time(bench_of: Any) -> None:
+    load = LoadProfile(LoadKind.STEP, time=0.45e-3, magnitude=0.3, duration=1.1e-3)
+    bench = bench_of(replace(make_rig(), load=load), Clock.REALTIME)
+    bench.send(Sync(1), 0.0)
+    bench.emu.tick(bench.t0 + 2.0e-3)  # both edges inside one advance
+    bench.send(Sync(2), 2.2e-3)
+    end = arrival(2.2)
+    want = exact_zoh(PARAMS, X0, [(0.45e-3, 0.0, 0.0), (1.1e-3, 0.0, 0.3),
+                                  (end - 1.55e-3, 0.0, 0.0)])
+    assert_close_scaled(bench.emu.trace().x[1], want)
