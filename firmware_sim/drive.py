@@ -20,9 +20,14 @@ Choices where the spec is silent (each one is what a careful drive does, and is 
   not refresh the watchdog, so a stream of them ends in WATCHDOG_TIMEOUT rather than in a
   separate MALFORMED_COMMAND fault.
 * A command whose counter is not the latest SYNC's is applied anyway (CAN does not reorder, so
-  it is the newest thing the controller said) and counted as stale. A SYNC that arrives before
-  the command for the previous SYNC raises STALE_COMMAND in the feedback of that SYNC: the
-  previous torque was held over a whole period.
+  it is the newest thing the controller said; when, see below) and counted as stale. A SYNC that
+  arrives before the command for the previous SYNC raises STALE_COMMAND in the feedback of that
+  SYNC: the previous torque was held over a whole period.
+* FAULT_RESET outside FAULT and DISABLE in DISABLED change nothing but refresh the watchdog.
+* Entering FAULT sends one EMCY with the fault; FAULT_RESET sends the error-reset EMCY
+  (error code 0x0000), as CiA 301 drives do.
+* Heartbeats report OPERATIONAL from the first tick on, every ``heartbeat_s`` (0 = never),
+  scheduled on a fixed grid so they do not drift with tick jitter.
 
 When a setpoint takes effect (``DriveConfig.application``):
 
@@ -42,11 +47,6 @@ When a setpoint takes effect (``DriveConfig.application``):
   DISABLE, QUICK_STOP and FAULT_RESET act on receipt in both modes (stopping never waits for a
   SYNC) and discard a latched setpoint; the watchdog counts from the receipt of any valid
   command.
-* FAULT_RESET outside FAULT and DISABLE in DISABLED change nothing but refresh the watchdog.
-* Entering FAULT sends one EMCY with the fault; FAULT_RESET sends the error-reset EMCY
-  (error code 0x0000), as CiA 301 drives do.
-* Heartbeats report OPERATIONAL from the first tick on, every ``heartbeat_s`` (0 = never),
-  scheduled on a fixed grid so they do not drift with tick jitter.
 """
 
 from __future__ import annotations
@@ -54,7 +54,6 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from enum import Enum
 
 from sdc_hil.bus.frames import (
     ControlWord,
@@ -72,7 +71,7 @@ from sdc_hil.bus.frames import (
 from sdc_hil.errors import FrameError
 
 
-class Application(str, Enum):
+class Application(str, enum.Enum):
     """When a torque setpoint takes effect (see the module docstring)."""
 
     ON_RECEIPT = "on_receipt"  # when the command arrives (moteus, ODrive)

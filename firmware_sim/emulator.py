@@ -21,7 +21,8 @@ Two clocks:
   plant integrates exactly up to the event's time (``Plant.advance_to``, sub-steps plus one
   shorter piece) with what acted until then, and only then does the event act. A torque applied
   on receipt switches at the arrival instant, not on a grid, and the load profile's step at its
-  own plant time; the plant advances between two SYNCs by exactly their spacing. The controller then feels its own jitter and latency.
+  own plant time; the plant advances between two SYNCs by exactly their spacing. The controller
+  then feels its own jitter and latency.
 
 The drive watchdog and heartbeat always run on the wall clock (``time_fn``), in both modes.
 """

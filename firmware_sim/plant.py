@@ -90,7 +90,11 @@ def _as_state(x: Sequence[float] | np.ndarray) -> tuple[float, float, float, flo
 
 
 class Plant:
-    """Flexible joint integrated by classical RK4 with the inputs held over each period (ZOH)."""
+    """Flexible joint integrated by classical RK4 with the inputs held (ZOH).
+
+    :meth:`step` advances one period ts; :meth:`advance_to` any duration, so an input can
+    switch at an arbitrary instant (the realtime emulator's command arrivals).
+    """
 
     def __init__(
         self, params: PlantParams, ts: float, x0: Sequence[float] | np.ndarray | None = None
