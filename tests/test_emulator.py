@@ -320,6 +320,41 @@ def test_lockstep_reproduces_the_direct_plant_run(channel: LoadChannel) -> None:
     assert np.all(emu_trace.status[1:] & StatusBits.ENABLED)
 
 
+@pytest.mark.timeout(60)
+def test_lockstep_synchronous_drive_is_the_direct_run_one_sample_late() -> None:
+    n = 100
+    rig = rig_with(seed=7, drive_application="synchronous",
+                   plant=PlantConfig(initial_state=(0.01, 0.0, 0.0, 0.0)))
+
+    async def body(h: Harness, emu: Emulator) -> list[tuple[FeedbackPos, FeedbackVel]]:
+        seen = []
+        for k in range(n):
+            h.sync()
+            pos, vel = await h.feedback()
+            seen.append((pos, vel))
+            h.command(ControlWord.ENABLE, control_law(pos, vel, k))
+        await eventually(lambda: emu.stats.commands == n)
+        return seen
+
+    seen, emu = with_rig(rig, body)
+    plant, enc, ids = rig.make_plant(), rig.make_encoders(), rig.ids
+    x, held = np.zeros((n, 4)), 0.0  # the command of SYNC k acts from SYNC k+1 on
+    for k in range(n):
+        x[k] = plant.state
+        theta, theta_dot, q, q_dot = enc.measure(x[k])
+        pos = quantized(FeedbackPos(theta, q), ids)
+        vel = quantized(FeedbackVel(theta_dot, q_dot, StatusBits(0), FaultCode.NONE, 1), ids)
+        assert isinstance(pos, FeedbackPos) and isinstance(vel, FeedbackVel)
+        cmd = quantized(TorqueCommand(control_law(pos, vel, k), ControlWord.ENABLE, 1), ids)
+        assert isinstance(cmd, TorqueCommand)
+        plant.step(held)
+        held = cmd.torque
+    assert_array_equal(emu.trace().x, x)
+    status = [v.status for _, v in seen]
+    assert status == [StatusBits(0)] + [StatusBits.ENABLED] * (n - 1)  # enabled at SYNC 2
+    assert emu.drive.counters.late_commands == emu.drive.counters.missed_commands == 0
+
+
 @pytest.mark.timeout(30)
 def test_load_command_overrides_the_profile() -> None:
     rig = rig_with(load=LoadProfile(LoadKind.STEP, time=0.0, magnitude=0.3))
