@@ -26,9 +26,9 @@ from sdc_hil.experiments.metrics import compute
 from sdc_hil.experiments.replay import read_messages
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.runner import run
-from sdc_hil.schema.scenario import scenario_controller
 from sdc_hil.runtime.foreground import Interrupted
 from sdc_hil.runtime.loop import ControlLoop, LoopSettings
+from sdc_hil.schema.scenario import scenario_controller
 from tests.harness import emulated
 
 pytestmark = pytest.mark.timeout(240)

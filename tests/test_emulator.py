@@ -320,6 +320,41 @@ def test_lockstep_reproduces_the_direct_plant_run(channel: LoadChannel) -> None:
     assert np.all(emu_trace.status[1:] & StatusBits.ENABLED)
 
 
+@pytest.mark.timeout(60)
+def test_lockstep_synchronous_drive_is_the_direct_run_one_sample_late() -> None:
+    n = 100
+    rig = rig_with(seed=7, drive_application="synchronous",
+                   plant=PlantConfig(initial_state=(0.01, 0.0, 0.0, 0.0)))
+
+    async def body(h: Harness, emu: Emulator) -> list[tuple[FeedbackPos, FeedbackVel]]:
+        seen = []
+        for k in range(n):
+            h.sync()
+            pos, vel = await h.feedback()
+            seen.append((pos, vel))
+            h.command(ControlWord.ENABLE, control_law(pos, vel, k))
+        await eventually(lambda: emu.stats.commands == n)
+        return seen
+
+    seen, emu = with_rig(rig, body)
+    plant, enc, ids = rig.make_plant(), rig.make_encoders(), rig.ids
+    x, held = np.zeros((n, 4)), 0.0  # the command of SYNC k acts from SYNC k+1 on
+    for k in range(n):
+        x[k] = plant.state
+        theta, theta_dot, q, q_dot = enc.measure(x[k])
+        pos = quantized(FeedbackPos(theta, q), ids)
+        vel = quantized(FeedbackVel(theta_dot, q_dot, StatusBits(0), FaultCode.NONE, 1), ids)
+        assert isinstance(pos, FeedbackPos) and isinstance(vel, FeedbackVel)
+        cmd = quantized(TorqueCommand(control_law(pos, vel, k), ControlWord.ENABLE, 1), ids)
+        assert isinstance(cmd, TorqueCommand)
+        plant.step(held)
+        held = cmd.torque
+    assert_array_equal(emu.trace().x, x)
+    status = [v.status for _, v in seen]
+    assert status == [StatusBits(0)] + [StatusBits.ENABLED] * (n - 1)  # enabled at SYNC 2
+    assert emu.drive.counters.late_commands == emu.drive.counters.missed_commands == 0
+
+
 @pytest.mark.timeout(30)
 def test_load_command_overrides_the_profile() -> None:
     rig = rig_with(load=LoadProfile(LoadKind.STEP, time=0.0, magnitude=0.3))
@@ -561,16 +596,18 @@ def test_heartbeat_period_on_the_bus() -> None:
 # --- realtime clock --------------------------------------------------------------------------
 
 
-def test_realtime_plant_keeps_the_fraction_of_a_step() -> None:
+def test_realtime_plant_advances_exactly_to_each_event() -> None:
     bus = can.Bus(interface="virtual", channel=f"test-emulator-{next(_channels)}")
     try:
         emu = Emulator(rig_with(ts=1e-3, drive_heartbeat_s=0.0), bus, clock=Clock.REALTIME)
-        steps = []
+        times = []
         for now in (100.0, 100.0025, 100.0034, 100.0041, 100.0099):
             emu.tick(now)
-            steps.append(emu.stats.plant_steps)
-        assert steps == [0, 2, 3, 4, 9]
-        assert emu.plant.time == pytest.approx(9e-3, abs=1e-15)
+            times.append(emu.plant.time)
+        # not whole steps: the time elapsed since the first event, to the last bit
+        assert times == [now - 100.0 for now in (100.0, 100.0025, 100.0034, 100.0041, 100.0099)]
+        emu.tick(100.0050)  # a clock that stepped back advances nothing
+        assert emu.plant.time == times[-1]
     finally:
         bus.shutdown()
 
@@ -587,8 +624,8 @@ def test_realtime_plant_follows_the_wall_clock() -> None:
         lag = (time.monotonic() - emu._start) - emu.plant.time  # type: ignore[operator]
         assert -1e-9 <= lag <= rig.ts + TICK + 0.02, lag
         trace = emu.trace()
-        assert np.all(np.diff(trace.t) > 5e-3)  # several plant steps between SYNCs
-        assert emu.stats.plant_steps > 10 * emu.stats.syncs / 2
+        assert np.all(np.diff(trace.t) > 5e-3)  # several periods between SYNCs
+        assert_array_equal(trace.t, trace.wall)  # sampled exactly at each SYNC's arrival
 
     with_rig(rig, body, clock=Clock.REALTIME)
 
@@ -599,7 +636,7 @@ def test_realtime_plant_follows_the_wall_clock() -> None:
 def test_example_rig_file_loads() -> None:
     rig = RigConfig.from_file(RIG_FILE)
     assert rig.ts == 1e-3 and rig.node_id == 1 and rig.seed == 1
-    assert rig.drive == DriveConfig(12.0, 0.05, 0.1)
+    assert rig.drive == DriveConfig(torque_limit=12.0, watchdog_s=0.05, heartbeat_s=0.1)
     assert rig.encoders.velocity_source == "tracking"
     assert rig.plant.params() == PlantConfig().params()
 

@@ -50,6 +50,7 @@ RANK = {
     "sdc_hil.telemetry": 5,
     "sdc_hil.calibration": 5,
     "sdc_hil.experiments": 5,
+    "sdc_hil.cli_args": 5,  # argument types of the top layer's command modules
     "sdc_hil.cli": 6,
 }
 ONLY_FROM_CLI = "sdc_hil.experiments"  # a peer of the top layer that only the entry point uses
@@ -65,17 +66,9 @@ KNOWN_LAYER_VIOLATIONS = {
         "to be removed: Scenario builds controllers and discretizes (core) inside the schema",
     ("sdc_hil.bus.capture", "sdc_hil.runtime.realtime"):
         "to be removed: the capture's writer thread uses runtime's background_thread",
-    ("sdc_hil.calibration.cli", "sdc_hil.cli"):
-        "to be removed: calibrate resolves a scenario with the entry point's _scenario()",
-    ("sdc_hil.calibration.session", "sdc_hil.experiments.bus_runner"):
-        "to be removed: --emulate takes EmulatorThread from the experiments",
-    ("sdc_hil.service.daemon", "sdc_hil.experiments.bus_runner"):
-        "to be removed: --emulate takes EmulatorThread from the experiments",
 }
 # (importing module, imported module or package): known violations of rule 2, to be removed.
 KNOWN_FIRMWARE_IMPORTS = {
-    ("sdc_hil.cli", "firmware_sim.emulator"): "to be removed: the Clock enum of --clock",
-    ("sdc_hil.service.daemon", "firmware_sim"): "to be removed: --emulate builds the emulator",
     ("sdc_hil.calibration.cli", "firmware_sim.rig"): "to be removed: --emulate-rig loads a rig",
     ("sdc_hil.calibration.session", "firmware_sim"): "to be removed: --emulate builds the emulator",
 }
@@ -180,7 +173,7 @@ def test_the_import_parser_sees_the_known_edges() -> None:
     found = set(edges())
     assert ("sdc_hil.core.mpc", "sdc_hil.schema.controller") in found  # module level, absolute
     assert ("sdc_hil.core.mpc", "sdc_hil.core.cbf") in found  # relative
-    assert ("sdc_hil.cli", "sdc_hil.experiments.demo") in found  # inside a function
+    assert ("sdc_hil.cli", "sdc_hil.experiments.cli") in found  # inside a function
 
 
 def test_every_sdc_hil_package_has_a_layer() -> None:

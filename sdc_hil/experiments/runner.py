@@ -90,9 +90,11 @@ def drive_plant(plant: Plant, s: Scenario, torque: float, t: float, held: float 
     load = s.disturbance.torque(t)
     link = s.disturbance.channel is Channel.LINK
     delay = s.drive.input_delay(s.ts)
-    if delay == 0.0:
-        plant.step(torque if link else torque + load, load if link else 0.0)
-        return torque
+    if link:
+        plant.step(torque, load, delay=delay, previous_torque=held)
+    else:
+        plant.step(torque + load, 0.0, delay=delay, previous_torque=held + load)
+    return torque
     for duration, u in ((delay, held), (s.ts - delay, torque)):
         plant.advance(duration, u if link else u + load, load if link else 0.0)
     plant.finish_period()

@@ -242,7 +242,7 @@ class ControlLoop:
                 else int(math.ceil((settings.record_s or 60.0) / settings.period_s)))
         planned = cycles + settings.ramp_cycles if cycles is not None else None  # stop at last
         capacity = min(c for c in (kept, planned) if c is not None)
-        model = getattr(controller, "model", None)
+        model = controller.model
         # Held against a paced loop's commands only: in lockstep the plant waits for them.
         delay_us = (model.input_delay * 1e6 if model is not None else 0.0) if settings.paced \
             else None
