@@ -4,7 +4,7 @@ ts: 1.0e-3          # s, nominal sample time: one plant step per SYNC in lockste
 seed: 1             # encoder noise; fault injection uses a stream derived from it
 node_id: 1          # CANopen node id, 1..127 (identifiers 0x180+n, 0x200+n, ...)
 
-plant:              # the true rig, firmware_sim.plant.PlantParams
+plant:              # the true rig, sdc_hil.schema.plant.PlantParams (a scenario's plant: too)
   J_m: 0.54e-3      # kg m^2
   I_m: 1.0e-3       # kg m^2
   K_m: 38.5         # N m/rad
@@ -20,7 +20,8 @@ plant:              # the true rig, firmware_sim.plant.PlantParams
   end_stop_damping: 1.0      # N m/rad and N m s/rad: a contact that pushes, never pulls
   initial_state: [0.0, 0.0, 0.0, 0.0]   # theta, theta_dot, q, q_dot
 
-encoders:           # firmware_sim.plant.EncoderParams (here: as the built-in scenarios)
+encoders:           # sdc_hil.schema.encoders.EncoderParams (here: its defaults, as the scenarios;
+                    # left out, RigConfig has ideal ones: no noise, velocity by difference)
   motor_counts_per_rev: 131072
   link_counts_per_rev: 131072
   noise_counts: 0.5

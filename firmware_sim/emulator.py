@@ -35,7 +35,7 @@ import can
 
 from firmware_sim.drive import DriveCounters, DriveFirmware
 from firmware_sim.faults import FaultInjection, FaultInjector
-from firmware_sim.rig import LoadChannel, RigConfig
+from firmware_sim.rig import RigConfig
 from firmware_sim.trace import RigTrace, TraceRecorder
 from sdc_hil.bus.frames import (
     POSITION,
@@ -53,6 +53,7 @@ from sdc_hil.bus.frames import (
     encode,
 )
 from sdc_hil.errors import FrameError
+from sdc_hil.schema.load import LoadChannel
 
 log = logging.getLogger(__name__)
 

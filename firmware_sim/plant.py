@@ -9,8 +9,9 @@ State x = [theta, theta_dot, q, q_dot]: motor angle before the gear and link ang
 With end_stops set, Gamma_q also has the link's mechanical end stops: beyond one, a stiff
 spring-damper pushes the link back (never pulls it: the contact force is clipped at zero).
 
-This module holds the *true* parameters and deliberately imports nothing from sdc_hil: the
-controller knows only its nominal model, and the two must not share code by accident.
+The parameter types are the shared schema's (sdc_hil.schema.plant, .encoders: scenario and rig
+files state them); the controller knows only its nominal model, core.model.JointParams, a type
+of its own so the two are never confused.
 """
 
 from __future__ import annotations
@@ -21,62 +22,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sdc_hil.schema.encoders import EncoderParams, VelocitySource
+from sdc_hil.schema.plant import PlantParams
+from sdc_hil.schema.values import finite_positive as _finite_positive
+from sdc_hil.schema.values import require as _require
+
 # Largest h*lambda on the negative real axis where classical RK4 is stable is about 2.785;
 # keep a margin so the smoothed friction decays monotonically instead of ringing.
 _RK4_REAL_LIMIT = 2.5
-
-
-def _require(condition: bool, message: str) -> None:
-    if not condition:
-        raise ValueError(message)
-
-
-def _finite_positive(name: str, value: float) -> None:
-    _require(math.isfinite(value) and value > 0.0, f"{name} must be finite and > 0, got {value!r}")
-
-
-def _finite_non_negative(name: str, value: float) -> None:
-    _require(
-        math.isfinite(value) and value >= 0.0, f"{name} must be finite and >= 0, got {value!r}"
-    )
-
-
-@dataclass(frozen=True)
-class PlantParams:
-    """True physical parameters of the rig (SI units)."""
-
-    J_m: float  # motor rotor inertia, kg m^2
-    I_m: float  # link inertia, kg m^2
-    K_m: float  # joint stiffness, N m/rad
-    N_m: float  # gear ratio (theta = N_m q when undeflected)
-    coulomb_motor: float = 0.0  # N m
-    viscous_motor: float = 0.0  # N m s/rad
-    coulomb_link: float = 0.0  # N m
-    viscous_link: float = 0.0  # N m s/rad
-    # Coulomb friction is F_c*tanh(v/friction_smoothing), not F_c*sign(v): a fixed-step RK4 across
-    # a discontinuity loses its order and chatters around v = 0 (the sign flips every substep).
-    # The smoothing must stay above what the step can integrate; Plant checks it.
-    friction_smoothing: float = 1e-3  # rad/s
-    substeps: int = 10  # RK4 substeps per sample period
-    end_stops: tuple[float, float] | None = None  # link angles of the end stops, rad
-    end_stop_stiffness: float = 1.0e3  # N m/rad: a 10 N m push goes 10 mrad into the stop
-    end_stop_damping: float = 1.0  # N m s/rad
-
-    def __post_init__(self) -> None:
-        for name in ("J_m", "I_m", "K_m", "N_m", "friction_smoothing"):
-            _finite_positive(name, getattr(self, name))
-        for name in ("coulomb_motor", "viscous_motor", "coulomb_link", "viscous_link"):
-            _finite_non_negative(name, getattr(self, name))
-        _require(
-            isinstance(self.substeps, int) and self.substeps >= 1,
-            f"substeps must be an int >= 1, got {self.substeps!r}",
-        )
-        _finite_positive("end_stop_stiffness", self.end_stop_stiffness)
-        _finite_non_negative("end_stop_damping", self.end_stop_damping)
-        if self.end_stops is not None:
-            lo, hi = self.end_stops
-            _require(math.isfinite(lo) and math.isfinite(hi) and lo < hi,
-                     f"end_stops must be two finite angles, lower first, got {self.end_stops}")
 
 
 def _as_state(x: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
@@ -186,46 +139,6 @@ class Plant:
 
 
 @dataclass(frozen=True)
-class EncoderParams:
-    motor_counts_per_rev: int = 2**17
-    link_counts_per_rev: int = 2**17
-    noise_counts: float = 0.0  # std of Gaussian noise added in counts, before quantization
-    velocity_filter_hz: float = 0.0  # first-order low-pass on the velocity estimate; 0 = none
-    # "difference": backward difference of the sampled counts (a bare 1 kHz estimate, lags half
-    # a sample). "tracking": the drive's own high-rate estimator (a PLL at 10-40 kHz on real
-    # drives), whose lag at the 1 kHz sample is negligible: modelled as the true velocity plus
-    # Gaussian noise of std velocity_noise. Measured: with "difference" the high-gain MPC limit
-    # cycles near the angle limits.
-    velocity_source: str = "difference"
-    velocity_noise: float = 0.0  # rad/s, for "tracking"
-    # Mounting offsets of absolute encoders: the counts reported at the true angle 0. A real
-    # rig's zero is wherever the encoder disc sat on assembly; `sdc-hil calibrate zero` finds it.
-    motor_zero_counts: int = 0
-    link_zero_counts: int = 0
-
-    def __post_init__(self) -> None:
-        _require(
-            self.velocity_source in ("difference", "tracking"),
-            f"velocity_source must be 'difference' or 'tracking', got {self.velocity_source!r}",
-        )
-        _finite_non_negative("velocity_noise", self.velocity_noise)
-        for name in ("motor_counts_per_rev", "link_counts_per_rev"):
-            value = getattr(self, name)
-            _require(
-                isinstance(value, int) and value >= 1, f"{name} must be an int >= 1, got {value!r}"
-            )
-        _finite_non_negative("noise_counts", self.noise_counts)
-        _finite_non_negative("velocity_filter_hz", self.velocity_filter_hz)
-        for name, per_rev in (("motor_zero_counts", self.motor_counts_per_rev),
-                              ("link_zero_counts", self.link_counts_per_rev)):
-            value = getattr(self, name)
-            _require(
-                isinstance(value, int) and not isinstance(value, bool) and abs(value) < per_rev,
-                f"{name} must be an int within one revolution (|n| < {per_rev}), got {value!r}",
-            )
-
-
-@dataclass(frozen=True)
 class EncoderSample:
     """One reading of both encoders: the raw counts and what the drive reports from them."""
 
@@ -280,7 +193,7 @@ class Encoders:
             cl_true += nl
         cm = round(cm_true) + self.params.motor_zero_counts
         cl = round(cl_true) + self.params.link_zero_counts
-        if self.params.velocity_source == "tracking":
+        if self.params.velocity_source is VelocitySource.TRACKING:
             nv = self.params.velocity_noise
             dm, dl = self._rng.normal(0.0, nv, 2).tolist() if nv > 0.0 else (0.0, 0.0)
             raw_m, raw_l = float(state[1]) + dm, float(state[3]) + dl

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from firmware_sim.plant import EncoderParams, Encoders
+from firmware_sim.plant import Encoders
 from firmware_sim.rig import RigConfig
 from sdc_hil.bus.emulated import rig_of
 from sdc_hil.calibration.cli import register
@@ -51,6 +51,7 @@ from sdc_hil.experiments.metrics import compute
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.runner import run
 from sdc_hil.runtime.foreground import Interrupted
+from sdc_hil.schema.encoders import EncoderParams
 from sdc_hil.schema.scenario import Scenario
 
 pytestmark = pytest.mark.timeout(240)
@@ -88,8 +89,9 @@ def test_encoder_offsets_shift_positions_only() -> None:
 
 
 def test_difference_velocity_is_unaffected_by_the_offset() -> None:
-    plain = Encoders(EncoderParams(), 1e-3)
-    shifted = Encoders(EncoderParams(motor_zero_counts=-9, link_zero_counts=9), 1e-3)
+    plain = Encoders(EncoderParams.ideal(), 1e-3)
+    shifted = Encoders(replace(EncoderParams.ideal(), motor_zero_counts=-9, link_zero_counts=9),
+                       1e-3)
     for x in ([0.0, 0, 0.0, 0], [0.01, 0, 0.02, 0]):
         assert plain.sample(x).theta_dot == shifted.sample(x).theta_dot
 

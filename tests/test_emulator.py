@@ -17,6 +17,7 @@ import signal
 import subprocess
 import sys
 import time
+import typing
 from collections.abc import Awaitable, Callable
 from dataclasses import fields, replace
 from pathlib import Path
@@ -30,8 +31,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 from firmware_sim.drive import DriveConfig, DriveState
 from firmware_sim.emulator import Clock, Emulator
 from firmware_sim.faults import UNKNOWN_ID, FaultInjection, FaultInjector
-from firmware_sim.plant import EncoderParams, PlantParams
-from firmware_sim.rig import LoadChannel, LoadKind, LoadProfile, PlantConfig, RigConfig
+from firmware_sim.rig import RigConfig
 from firmware_sim.trace import RigTrace
 from sdc_hil.bus.frames import (
     ControlWord,
@@ -56,6 +56,9 @@ from sdc_hil.bus.frames import (
     next_counter,
 )
 from sdc_hil.errors import ConfigError
+from sdc_hil.schema.encoders import EncoderParams
+from sdc_hil.schema.load import LoadChannel, LoadKind, LoadProfile
+from sdc_hil.schema.plant import PlantParams
 
 REPO = Path(__file__).resolve().parents[1]
 RIG_FILE = REPO / "config" / "rig.yaml"
@@ -272,7 +275,7 @@ def test_lockstep_reproduces_the_direct_plant_run(channel: LoadChannel) -> None:
         seed=7,
         encoders=EncoderParams(noise_counts=0.5, velocity_source="tracking", velocity_noise=0.02),
         load=LoadProfile(LoadKind.STEP, time=0.1, magnitude=0.8, duration=0.1, channel=channel),
-        plant=PlantConfig(initial_state=(0.01, 0.0, 0.0, 0.0)),
+        plant=PlantParams(initial_state=(0.01, 0.0, 0.0, 0.0)),
         drive_torque_limit=0.6,  # some commands are clipped by the drive
     )
 
@@ -601,11 +604,11 @@ def test_example_rig_file_loads() -> None:
     assert rig.ts == 1e-3 and rig.node_id == 1 and rig.seed == 1
     assert rig.drive == DriveConfig(12.0, 0.05, 0.1)
     assert rig.encoders.velocity_source == "tracking"
-    assert rig.plant.params() == PlantConfig().params()
+    assert rig.plant == PlantParams()
 
 
 def test_rig_plant_section_covers_plant_params() -> None:
-    assert {f.name for f in fields(PlantParams)} <= {f.name for f in fields(PlantConfig)}
+    assert typing.get_type_hints(RigConfig)["plant"] is PlantParams
 
 
 @pytest.mark.parametrize(

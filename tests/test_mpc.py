@@ -20,14 +20,12 @@ from sdc_hil.core.mpc import MpcController, state_weight, terminal_weight
 from sdc_hil.core.registry import make_controller
 from sdc_hil.experiments.runner import run
 from sdc_hil.schema.controller import ControllerSettings, Limits
+from sdc_hil.schema.encoders import EncoderParams
+from sdc_hil.schema.load import LoadChannel, LoadKind, LoadProfile
+from sdc_hil.schema.plant import PlantParams
 from sdc_hil.schema.scenario import (
-    Channel,
-    DisturbanceKind,
-    DisturbanceSpec,
-    EncoderSpec,
     LimitsSpec,
     NominalSpec,
-    PlantSpec,
     ReferenceKind,
     ReferenceSpec,
     Scenario,
@@ -297,7 +295,7 @@ def test_soft_penalty_is_exact_when_the_hard_problem_is_feasible(method: Discret
 # --- offset-free tracking (Theorem 1) -----------------------------------------------------------
 
 
-def offset_scenario(channel: Channel, method: Discretization) -> Scenario:
+def offset_scenario(channel: LoadChannel, method: Discretization) -> Scenario:
     """Hold 0.2 rad (limits +-0.5, CBF inactive), 2 N m step from 0.5 s, J_0 != J_m.
 
     The inertia mismatch makes d1 = (1/J_m - 1/J_0) u non-zero at steady state (u balances
@@ -310,15 +308,15 @@ def offset_scenario(channel: Channel, method: Discretization) -> Scenario:
         ts=TS,
         trials=1,
         discretization=method,
-        plant=PlantSpec(J_m=0.54e-3, coulomb_motor=0.0, coulomb_link=0.0,
+        plant=PlantParams(J_m=0.54e-3, coulomb_motor=0.0, coulomb_link=0.0,
                         viscous_motor=1e-3, viscous_link=1e-3),
         nominal=NominalSpec(J_0=0.70e-3),
         limits=LimitsSpec(lower=-0.5, upper=0.5),
         reference=ReferenceSpec(kind=ReferenceKind.HOLD, offset=0.0, target=0.2, start=0.0,
                                 rise_time=0.3),
-        disturbance=DisturbanceSpec(kind=DisturbanceKind.STEP, time=0.5, magnitude=2.0,
+        disturbance=LoadProfile(kind=LoadKind.STEP, time=0.5, magnitude=2.0,
                                     channel=channel),
-        encoders=EncoderSpec(noise_counts=0.0, velocity_noise=0.0),
+        encoders=EncoderParams(noise_counts=0.0, velocity_noise=0.0),
     )
 
 
@@ -331,17 +329,17 @@ def steady_error(s: Scenario, name: str) -> float:
 
 
 @METHODS
-@pytest.mark.parametrize("channel", list(Channel))
+@pytest.mark.parametrize("channel", list(LoadChannel))
 @pytest.mark.parametrize("name", ["sdc_mpc", "mpc_dob"])
-def test_dob_controllers_are_offset_free(name: str, channel: Channel,
+def test_dob_controllers_are_offset_free(name: str, channel: LoadChannel,
                                          method: Discretization) -> None:
     # 2^17-count encoders quantize to 4.8e-5 rad: the floor of what "zero" can mean here.
     assert steady_error(offset_scenario(channel, method), name) < 1e-4
 
 
 @METHODS
-@pytest.mark.parametrize("channel", list(Channel))
-def test_mpc_without_dob_keeps_an_offset(channel: Channel, method: Discretization) -> None:
+@pytest.mark.parametrize("channel", list(LoadChannel))
+def test_mpc_without_dob_keeps_an_offset(channel: LoadChannel, method: Discretization) -> None:
     # The same scenario discriminates: without the DOB the 2 N m load leaves mrad of error.
     assert steady_error(offset_scenario(channel, method), "mpc") > 1e-3
 
@@ -508,8 +506,8 @@ def beyond_torque_scenario(method: Discretization, duration: float = 0.0) -> Sce
         limits=LimitsSpec(lower=-0.5, upper=0.5, torque_min=-12.0, torque_max=12.0),
         reference=ReferenceSpec(kind=ReferenceKind.HOLD, offset=0.0, target=0.48, start=0.0,
                                 rise_time=0.4),
-        disturbance=DisturbanceSpec(kind=DisturbanceKind.STEP, time=0.8, magnitude=15.0,
-                                    duration=duration, channel=Channel.LINK),
+        disturbance=LoadProfile(kind=LoadKind.STEP, time=0.8, magnitude=15.0,
+                                    duration=duration, channel=LoadChannel.LINK),
     )
 
 
@@ -548,12 +546,12 @@ def gear_scenario(method: Discretization, reference: ReferenceSpec) -> Scenario:
         duration=2.0,
         trials=1,
         discretization=method,
-        plant=PlantSpec(J_m=0.54e-3 / N**2, N_m=N, coulomb_motor=0.0, viscous_motor=0.0,
+        plant=PlantParams(J_m=0.54e-3 / N**2, N_m=N, coulomb_motor=0.0, viscous_motor=0.0,
                         coulomb_link=0.0, viscous_link=0.0),
         nominal=NominalSpec(J_0=0.70e-3 / N**2, N_m=N),
         limits=LimitsSpec(lower=-0.5, upper=0.5, torque_min=-12.0 / N, torque_max=12.0 / N),
         reference=reference,
-        encoders=EncoderSpec(noise_counts=0.0, velocity_noise=0.0),
+        encoders=EncoderParams(noise_counts=0.0, velocity_noise=0.0),
     )
 
 

@@ -22,7 +22,6 @@ import numpy as np
 import pytest
 
 from firmware_sim.emulator import Clock, Emulator
-from firmware_sim.rig import LoadKind, LoadProfile
 from sdc_hil.bus.emulated import rig_of
 from sdc_hil.bus.frames import ControlWord, StatusBits
 from sdc_hil.bus.link import ControllerLink
@@ -31,6 +30,7 @@ from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
 from sdc_hil.runtime.references import Jog, Sine
 from sdc_hil.runtime.supervisor import Mode, SoftLimits, Supervisor
+from sdc_hil.schema.load import LoadKind, LoadProfile
 from sdc_hil.schema.scenario import scenario_controller
 from sdc_hil.service.command import wire as proto
 from sdc_hil.service.command.operator import (

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,6 +18,18 @@ from firmware_sim.plant import EncoderParams, Encoders, Plant, PlantParams
 J_M, I_M, K_M = 0.54e-3, 1e-3, 38.5
 TS = 1e-3
 GEAR_RATIOS = pytest.mark.parametrize("N", [1.0, 5.0])
+# The parameters' defaults are the built-in scenarios' rig (with friction, noisy encoders); the
+# analytic references here start from a rig without friction and from exact encoders.
+FRICTIONLESS = {"coulomb_motor": 0.0, "viscous_motor": 0.0, "viscous_link": 0.0,
+                "friction_smoothing": 1e-3}
+
+
+def frictionless(N: float, **changes: Any) -> PlantParams:
+    return PlantParams(J_M, I_M, K_M, N, **{**FRICTIONLESS, **changes})
+
+
+def exact(**changes: Any) -> EncoderParams:
+    return replace(EncoderParams.ideal(), **changes)
 
 
 def continuous_model(N: float) -> tuple[np.ndarray, np.ndarray]:
@@ -62,7 +76,7 @@ def simulate(plant: Plant, steps: int, u: float = 0.0, load: float = 0.0) -> np.
 def rk4_error(N: float, substeps: int) -> tuple[np.ndarray, np.ndarray]:
     x0 = np.array([0.01, 0.5, -0.02, 0.1])
     u, steps = 0.2, 200
-    plant = Plant(PlantParams(J_M, I_M, K_M, N, substeps=substeps), TS, x0)
+    plant = Plant(frictionless(N, substeps=substeps), TS, x0)
     got = simulate(plant, steps, u)
     want = np.array([exact_response(N, x0, u, TS * k) for k in range(1, steps + 1)])
     return got, want
@@ -86,7 +100,7 @@ def test_rk4_error_is_fourth_order(N: float) -> None:
 @GEAR_RATIOS
 def test_energy_is_conserved_without_input_or_friction(N: float) -> None:
     x0 = np.array([0.05, 3.0, -0.01, -2.0])
-    plant = Plant(PlantParams(J_M, I_M, K_M, N), TS, x0)
+    plant = Plant(frictionless(N), TS, x0)
     e0 = energy(x0, N)
     drift = [abs(energy(x, N) - e0) / e0 for x in simulate(plant, 1000)]
     assert max(drift) < 1e-6
@@ -112,7 +126,7 @@ def test_steady_state_under_load_with_viscous_damping(N: float, u_offset: float)
     # With u = -Gamma/N the rig is static and the spring holds the load: tau = -Gamma = N u.
     gamma, b_m, b_l = 1.5, 0.05, 0.05
     u = -gamma / N + u_offset
-    params = PlantParams(J_M, I_M, K_M, N, viscous_motor=b_m, viscous_link=b_l)
+    params = frictionless(N, viscous_motor=b_m, viscous_link=b_l)
     plant = Plant(params, TS)
     simulate(plant, 2000, u, gamma)
     v = (N * u + gamma) / (N**2 * b_m + b_l)
@@ -129,7 +143,7 @@ def test_coulomb_friction_stops_a_spinning_rotor() -> None:
     # Motor-side Coulomb only: N*(8) + (9) makes the spring cancel, so the momentum
     # p = N J theta' + I q' falls at exactly N F_c while theta' > 0 (tanh saturated).
     N, f_c, eps = 2.0, 0.05, 1e-2
-    params = PlantParams(J_M, I_M, K_M, N, coulomb_motor=f_c, friction_smoothing=eps)
+    params = frictionless(N, coulomb_motor=f_c, friction_smoothing=eps)
     v0 = 2.0
     plant = Plant(params, TS, [0.0, N * v0, 0.0, v0])
     xs = np.vstack([plant.state, simulate(plant, 400)])
@@ -149,7 +163,7 @@ def test_coulomb_friction_stops_a_spinning_rotor() -> None:
 
 def test_state_is_a_copy_and_reset_restores() -> None:
     x0 = [0.1, 0.0, 0.0, 0.0]
-    plant = Plant(PlantParams(J_M, I_M, K_M, 1.0), TS, x0)
+    plant = Plant(frictionless(1.0), TS, x0)
     plant.state[0] = 99.0
     assert_allclose(plant.state, x0, rtol=0, atol=0)
     plant.step(0.3)
@@ -166,7 +180,7 @@ def test_state_is_a_copy_and_reset_restores() -> None:
 
 def test_quantization_step_is_one_count() -> None:
     counts = 2**12
-    enc = Encoders(EncoderParams(motor_counts_per_rev=counts, link_counts_per_rev=2 * counts), TS)
+    enc = Encoders(exact(motor_counts_per_rev=counts, link_counts_per_rev=2 * counts), TS)
     res = 2 * math.pi / counts
     assert_allclose(enc.motor_resolution, res, rtol=1e-15)
     assert_allclose(enc.link_resolution, res / 2, rtol=1e-15)
@@ -180,7 +194,7 @@ def test_quantization_step_is_one_count() -> None:
     q=st.floats(-100.0, 100.0, allow_nan=False),
 )
 def test_noise_free_measurement_within_half_a_count(theta: float, q: float) -> None:
-    enc = Encoders(EncoderParams(), TS)
+    enc = Encoders(exact(), TS)
     s = enc.sample([theta, 0.0, q, 0.0])
     assert abs(s.theta - theta) <= 0.5 * enc.motor_resolution * (1 + 1e-9)
     assert abs(s.q - q) <= 0.5 * enc.link_resolution * (1 + 1e-9)
@@ -189,7 +203,7 @@ def test_noise_free_measurement_within_half_a_count(theta: float, q: float) -> N
 
 
 def noisy_sequence(seed: int | None, steps: int = 50) -> list[tuple[float, float, float, float]]:
-    enc = Encoders(EncoderParams(noise_counts=2.0), TS, seed)
+    enc = Encoders(exact(noise_counts=2.0), TS, seed)
     return [enc.measure([1e-3 * k, 1.0, 2e-3 * k, 2.0]) for k in range(steps)]
 
 
@@ -199,7 +213,7 @@ def test_same_seed_same_sequence_different_seed_differs() -> None:
 
 
 def test_reset_restarts_noise_and_velocity() -> None:
-    enc = Encoders(EncoderParams(noise_counts=2.0), TS, seed=3)
+    enc = Encoders(exact(noise_counts=2.0), TS, seed=3)
     first = [enc.measure([1e-3 * k, 0.0, 0.0, 0.0]) for k in range(10)]
     enc.reset()
     again = [enc.measure([1e-3 * k, 0.0, 0.0, 0.0]) for k in range(10)]
@@ -207,7 +221,7 @@ def test_reset_restarts_noise_and_velocity() -> None:
 
 
 def test_velocity_is_the_difference_quotient() -> None:
-    enc = Encoders(EncoderParams(noise_counts=1.0), TS, seed=1)
+    enc = Encoders(exact(noise_counts=1.0), TS, seed=1)
     rng = np.random.default_rng(0)
     samples = [enc.sample([*rng.normal(size=2), *rng.normal(size=2)]) for _ in range(20)]
     assert samples[0].theta_dot == 0.0 and samples[0].q_dot == 0.0
@@ -219,7 +233,7 @@ def test_velocity_is_the_difference_quotient() -> None:
 
 def test_velocity_filter_is_first_order() -> None:
     fc, slope = 20.0, 1.0
-    enc = Encoders(EncoderParams(motor_counts_per_rev=2**22, velocity_filter_hz=fc), TS)
+    enc = Encoders(exact(motor_counts_per_rev=2**22, velocity_filter_hz=fc), TS)
     v = [enc.measure([slope * TS * k, 0.0, 0.0, 0.0])[1] for k in range(200)]
     k = np.arange(200)
     # A ramp enters as a velocity step at k = 1; quantization of the difference is res/ts.
@@ -282,7 +296,7 @@ def test_bad_plant_construction_and_inputs_raise() -> None:
     with pytest.raises(ValueError, match="finite"):
         Plant(params, TS).step(math.nan)
     with pytest.raises(ValueError, match="ts"):
-        Encoders(EncoderParams(), -1e-3)
+        Encoders(exact(), -1e-3)
 
 
 # --- end stops ---------------------------------------------------------------------------------
@@ -293,8 +307,8 @@ STOPS = (-0.6, 0.6)
 def _pushed(end_stops: tuple[float, float] | None, load: float, seconds: float,
             x0: tuple[float, float, float, float] = (0.55, 0.0, 0.55, 0.0)) -> np.ndarray:
     """The link angle each step with the motor unpowered and `load` N m on the link."""
-    plant = Plant(PlantParams(J_M, I_M, K_M, 1.0, viscous_motor=1e-3, viscous_link=1e-3,
-                              end_stops=end_stops), TS, x0)
+    plant = Plant(frictionless(1.0, viscous_motor=1e-3, viscous_link=1e-3,
+                               end_stops=end_stops), TS, x0)
     q = []
     for _ in range(int(round(seconds / TS))):
         plant.step(0.0, load)
@@ -303,7 +317,7 @@ def _pushed(end_stops: tuple[float, float] | None, load: float, seconds: float,
 
 
 def test_a_loaded_link_comes_to_rest_against_its_end_stop() -> None:
-    k = PlantParams(J_M, I_M, K_M, 1.0).end_stop_stiffness
+    k = frictionless(1.0).end_stop_stiffness
     q = _pushed(STOPS, 2.0, 2.0)
     assert q.max() < 0.6 + 0.02  # the impact at ~11 rad/s goes ~10 mrad in, then settles
     assert_allclose(q[-100:], 0.6 + 2.0 / k, atol=1e-4)  # resting: the stop carries the load
@@ -321,4 +335,4 @@ def test_an_end_stop_pushes_but_never_pulls() -> None:
 
 def test_end_stops_too_stiff_for_the_step_are_refused() -> None:
     with pytest.raises(ValueError, match="end stops too stiff"):
-        Plant(PlantParams(J_M, I_M, K_M, 1.0, end_stops=STOPS, end_stop_stiffness=1e9), TS)
+        Plant(frictionless(1.0, end_stops=STOPS, end_stop_stiffness=1e9), TS)

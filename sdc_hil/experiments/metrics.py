@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sdc_hil.schema.scenario import DisturbanceKind, ErrorReference, Scenario
+from sdc_hil.schema.load import LoadKind
+from sdc_hil.schema.scenario import ErrorReference, Scenario
 
 from .runner import Trace
 
@@ -46,7 +47,7 @@ def compute(s: Scenario, tr: Trace) -> dict[str, float | None]:
         "slack_steps": float(tr.slack_steps),
     }
     d = s.disturbance
-    if d.kind is not DisturbanceKind.NONE and d.time < tr.t[-1]:
+    if d.kind is not LoadKind.NONE and d.time < tr.t[-1]:
         after = tr.t >= d.time
         out["mad"] = float(np.max(np.abs(e[after])))
         out["msf"] = float(np.max(np.abs(v[after])))

@@ -13,14 +13,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sdc_hil.core.registry import SHORT  # noqa: E402
-from sdc_hil.schema.scenario import DisturbanceKind, Scenario  # noqa: E402
+from sdc_hil.schema.load import LoadKind  # noqa: E402
+from sdc_hil.schema.scenario import Scenario  # noqa: E402
 
 from .experiment import ControllerResult  # noqa: E402
 from .metrics import tracking_reference  # noqa: E402
 
 
 def _zoom_window(s: Scenario, results: list[ControllerResult]) -> tuple[float, float]:
-    if s.disturbance.kind is not DisturbanceKind.NONE:
+    if s.disturbance.kind is not LoadKind.NONE:
         return s.disturbance.time - 0.05, min(s.disturbance.time + 0.4, s.duration)
     tr = results[0].traces[0]
     k = int(np.argmax(tr.reference))  # first peak of the reference, where the limit binds
@@ -60,7 +61,7 @@ def plot_scenario(s: Scenario, results: list[ControllerResult], path: str | Path
     ax_b.set_title("zoom (limit in red)")
     ax_c.set_ylabel("joint velocity (rad/s)")
     ax_c.set_xlabel("time (s)")
-    if s.disturbance.kind is not DisturbanceKind.NONE:
+    if s.disturbance.kind is not LoadKind.NONE:
         for ax in (ax_a, ax_b, ax_c):
             ax.axvline(s.disturbance.time, color="k", lw=0.8, alpha=0.5)
     for ax in (ax_a, ax_b, ax_c):

@@ -11,10 +11,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.plant import EncoderParams, Encoders, Plant, PlantParams
+from firmware_sim.plant import Encoders, Plant
 from sdc_hil.core.controller import Controller
 from sdc_hil.errors import ConfigError
-from sdc_hil.schema.scenario import Channel, Scenario, scenario_controller
+from sdc_hil.schema.load import LoadChannel
+from sdc_hil.schema.scenario import Scenario, scenario_controller
 
 
 @dataclass(frozen=True)
@@ -36,27 +37,14 @@ class Trace:
 
 
 def plant_of(s: Scenario) -> Plant:
-    p = s.plant
-    params = PlantParams(
-        J_m=p.J_m, I_m=p.I_m, K_m=p.K_m, N_m=p.N_m,
-        coulomb_motor=p.coulomb_motor, viscous_motor=p.viscous_motor,
-        coulomb_link=p.coulomb_link, viscous_link=p.viscous_link,
-        friction_smoothing=p.friction_smoothing, substeps=p.substeps,
-    )
     try:
-        return Plant(params, s.ts, x0=p.initial_state)
+        return Plant(s.plant, s.ts, x0=s.plant.initial_state)
     except ValueError as exc:  # e.g. friction too stiff for this ts and substeps
         raise ConfigError(s.name, "plant", str(exc)) from None
 
 
 def encoders_of(s: Scenario, seed: int) -> Encoders:
-    e = s.encoders
-    params = EncoderParams(
-        motor_counts_per_rev=e.motor_counts_per_rev, link_counts_per_rev=e.link_counts_per_rev,
-        noise_counts=e.noise_counts, velocity_filter_hz=e.velocity_filter_hz,
-        velocity_source=e.velocity_source.value, velocity_noise=e.velocity_noise,
-    )
-    return Encoders(params, s.ts, seed=seed)
+    return Encoders(s.encoders, s.ts, seed=seed)
 
 
 def controller_of(s: Scenario, name: str) -> Controller:
@@ -89,7 +77,7 @@ def drive_plant(plant: Plant, s: Scenario, torque: float, t: float) -> float:
     the scenario's load at time t; returns the torque applied (`sdc-hil bench` uses it too)."""
     torque = min(max(torque, s.limits.torque_min), s.limits.torque_max)
     load = s.disturbance.torque(t)
-    if s.disturbance.channel is Channel.LINK:
+    if s.disturbance.channel is LoadChannel.LINK:
         plant.step(torque, load)
     else:
         plant.step(torque + load, 0.0)

@@ -8,11 +8,10 @@ Every key has a default except `name`; unknown keys are rejected (see README, "S
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from enum import Enum
 from importlib import resources
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -21,36 +20,10 @@ from sdc_hil.core.model import Discretization, JointParams, discretize
 from sdc_hil.core.registry import FACTORIES, make_controller
 
 from .controller import ControllerSettings, Limits
+from .encoders import EncoderParams
+from .load import LoadProfile
 from .loader import build, load_yaml
-
-
-@dataclass(frozen=True)
-class PlantSpec:
-    """The true rig (firmware_sim.plant.PlantParams); defaults: the paper's J_m, K_m, N_m."""
-
-    J_m: float = 0.54e-3
-    I_m: float = 1.0e-3  # not in the paper (paper-notes): same order as J_m
-    K_m: float = 38.5
-    N_m: float = 1.0
-    coulomb_motor: float = 0.01  # N m
-    viscous_motor: float = 1.0e-3  # N m s/rad
-    coulomb_link: float = 0.0
-    viscous_link: float = 1.0e-3
-    friction_smoothing: float = 1.0e-2  # rad/s, below the encoder's velocity resolution
-    substeps: int = 10
-    initial_state: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
-
-    def __post_init__(self) -> None:
-        for name in ("J_m", "I_m", "K_m", "N_m"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("coulomb_motor", "viscous_motor", "coulomb_link", "viscous_link"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
-        if not self.friction_smoothing > 0:
-            raise ValueError(f"friction_smoothing must be positive, got {self.friction_smoothing}")
-        if self.substeps < 1:
-            raise ValueError(f"substeps must be at least 1, got {self.substeps}")
+from .plant import PlantParams
 
 
 @dataclass(frozen=True)
@@ -114,57 +87,6 @@ class ReferenceSpec:
         return self.offset + (self.target - self.offset) * 0.5 * (1 - np.cos(math.pi * s))
 
 
-class DisturbanceKind(str, Enum):
-    NONE = "none"
-    STEP = "step"  # magnitude from `time` on (for `duration` seconds if > 0, else to the end)
-
-
-class Channel(str, Enum):
-    LINK = "link"  # the load motor on the link side (the paper's 6.66 N m)
-    MOTOR = "motor"
-
-
-@dataclass(frozen=True)
-class DisturbanceSpec:
-    kind: DisturbanceKind = DisturbanceKind.NONE
-    time: float = 1.6
-    magnitude: float = 0.0  # N m
-    duration: float = 0.0
-    channel: Channel = Channel.LINK
-
-    def __post_init__(self) -> None:
-        if self.time < 0 or self.duration < 0:
-            raise ValueError("disturbance time and duration must be non-negative")
-
-    def torque(self, t: float) -> float:
-        if self.kind is DisturbanceKind.NONE or t < self.time:
-            return 0.0
-        if self.duration > 0 and t >= self.time + self.duration:
-            return 0.0
-        return self.magnitude
-
-
-class VelocitySource(str, Enum):
-    TRACKING = "tracking"  # the drive's high-rate estimate (see firmware_sim.plant.EncoderParams)
-    DIFFERENCE = "difference"  # backward difference of the sampled counts
-
-
-@dataclass(frozen=True)
-class EncoderSpec:
-    motor_counts_per_rev: int = 2**17
-    link_counts_per_rev: int = 2**17
-    noise_counts: float = 0.5  # std of Gaussian noise in counts, before quantization
-    velocity_filter_hz: float = 0.0  # the drive's velocity low-pass; 0 = none
-    velocity_source: VelocitySource = VelocitySource.TRACKING
-    velocity_noise: float = 0.02  # rad/s, std of the drive's tracking estimate
-
-    def __post_init__(self) -> None:
-        if self.motor_counts_per_rev < 1 or self.link_counts_per_rev < 1:
-            raise ValueError("encoder counts per revolution must be at least 1")
-        if self.noise_counts < 0 or self.velocity_filter_hz < 0 or self.velocity_noise < 0:
-            raise ValueError("noise_counts, velocity_filter_hz, velocity_noise must be >= 0")
-
-
 class ErrorReference(str, Enum):
     CLIPPED = "clipped"  # errors against the reference clipped to the limits (the default)
     RAW = "raw"
@@ -191,12 +113,12 @@ class Scenario:
     seed: int = 1  # trial i uses seed + i
     discretization: Discretization = Discretization.ZOH
     controllers: tuple[str, ...] = ("sdc_mpc", "mpc", "lqr_cbf")
-    plant: PlantSpec = field(default_factory=PlantSpec)
+    plant: PlantParams = field(default_factory=PlantParams)
     nominal: NominalSpec = field(default_factory=NominalSpec)
     limits: LimitsSpec = field(default_factory=LimitsSpec)
     reference: ReferenceSpec = field(default_factory=ReferenceSpec)
-    disturbance: DisturbanceSpec = field(default_factory=DisturbanceSpec)
-    encoders: EncoderSpec = field(default_factory=EncoderSpec)
+    disturbance: LoadProfile = field(default_factory=LoadProfile)
+    encoders: EncoderParams = field(default_factory=EncoderParams)
     controller: ControllerSettings = field(default_factory=ControllerSettings)
     metrics: MetricsSpec = field(default_factory=MetricsSpec)
 
@@ -218,9 +140,6 @@ class Scenario:
     @property
     def steps(self) -> int:
         return int(round(self.duration / self.ts))
-
-    def with_overrides(self, **changes: Any) -> Scenario:
-        return replace(self, **changes)
 
 
 def scenario_controller(s: Scenario, name: str) -> Controller:

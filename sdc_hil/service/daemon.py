@@ -172,9 +172,9 @@ def _start_emulator(s: Scenario, node_id: int, channel: str, watchdog_s: float |
     an operator's enable is not tied to: a load step on a disabled joint would only push it
     into the end stop)."""
     from firmware_sim.emulator import Clock, Emulator
-    from firmware_sim.rig import LoadProfile
     from sdc_hil.bus.emulated import rig_of
     from sdc_hil.experiments.bus_runner import EmulatorThread
+    from sdc_hil.schema.load import LoadProfile
 
     rig = rig_of(s, s.seed, node_id=node_id)
     stops = (hard.lower - END_STOP_MARGIN, hard.upper + END_STOP_MARGIN)
