@@ -34,7 +34,8 @@ socket:
   group: sdc-hil          # members may command the joint (`usermod -aG sdc-hil NAME`)
 
 limits:
-  hard: [-0.6, 0.6]       # rad: the rig's end stops less a margin; soft limits stay inside
+  hard: {lower: -0.6, upper: 0.6}   # rad: the rig's end stops less a margin; soft limits
+                                    # stay inside
   soft_file: /var/lib/sdc-hil/limits.yaml   # `sdc-hil limits set` writes it atomically
 
 jog:

@@ -24,9 +24,10 @@ from sdc_hil.core.cbf import one_step_bounds
 from sdc_hil.core.lqr import LqrCbfController
 from sdc_hil.core.model import DiscreteModel, Discretization, JointParams, discretize
 from sdc_hil.core.registry import make_controller
-from sdc_hil.schema.controller import ControllerSettings, Limits
+from sdc_hil.schema.controller import ControllerSettings
+from sdc_hil.schema.limits import Limits
 
-LIMITS = Limits(y_min=-0.5, y_max=0.5, u_min=-12.0, u_max=12.0)
+LIMITS = Limits(lower=-0.5, upper=0.5, torque_min=-12.0, torque_max=12.0)
 J_0 = 0.70e-3
 
 
@@ -66,9 +67,9 @@ def test_one_step_bounds_are_beta_cbf_under_euler(N: float, gammas: tuple[float,
     rng = np.random.default_rng(17)
     for _ in range(50):
         x = rng.normal(0.0, [0.3 * N, 5.0 * N, 0.3, 5.0])
-        lo, hi = one_step_bounds(m.A, m.B, m.C, x, LIMITS.y_min, LIMITS.y_max, g1, g2)
-        b_hi = beta_cbf(m, x, LIMITS.y_max, rho1, rho2)
-        b_lo = beta_cbf(m, x, LIMITS.y_min, rho1, rho2)
+        lo, hi = one_step_bounds(m.A, m.B, m.C, x, LIMITS.lower, LIMITS.upper, g1, g2)
+        b_hi = beta_cbf(m, x, LIMITS.upper, rho1, rho2)
+        b_lo = beta_cbf(m, x, LIMITS.lower, rho1, rho2)
         scale = max(1.0, abs(b_hi), abs(b_lo))
         assert_allclose(hi, b_hi, rtol=1e-9, atol=1e-9 * scale)
         assert_allclose(lo, b_lo, rtol=1e-9, atol=1e-9 * scale)
@@ -84,8 +85,8 @@ def test_one_step_bound_makes_psi2_zero_on_the_boundary() -> None:
     rng = np.random.default_rng(3)
     for _ in range(20):
         x = rng.normal(0.0, [0.3, 5.0, 0.3, 5.0])
-        lo, hi = one_step_bounds(m.A, m.B, m.C, x, LIMITS.y_min, LIMITS.y_max, g1, g2)
-        for u, h_of_y in ((hi, lambda y: LIMITS.y_max - y), (lo, lambda y: y - LIMITS.y_min)):
+        lo, hi = one_step_bounds(m.A, m.B, m.C, x, LIMITS.lower, LIMITS.upper, g1, g2)
+        for u, h_of_y in ((hi, lambda y: LIMITS.upper - y), (lo, lambda y: y - LIMITS.lower)):
             x1 = m.A @ x + m.B * u
             x2 = m.A @ x1 + m.B * u
             h = [h_of_y(float(m.C @ z)) for z in (x, x1, x2)]
@@ -105,8 +106,8 @@ def test_filter_clips_the_lqr_torque_into_the_cbf_interval() -> None:
     for _ in range(50):
         x = rng.normal(0.0, [0.3, 5.0, 0.3, 5.0])
         u = c.step(x, rng.uniform(-0.8, 0.8))
-        lo, hi = one_step_bounds(m.A, m.B, m.C, x, LIMITS.y_min, LIMITS.y_max, s.gamma1, s.gamma2)
-        lo, hi = max(lo, LIMITS.u_min), min(hi, LIMITS.u_max)
+        lo, hi = one_step_bounds(m.A, m.B, m.C, x, LIMITS.lower, LIMITS.upper, s.gamma1, s.gamma2)
+        lo, hi = max(lo, LIMITS.torque_min), min(hi, LIMITS.torque_max)
         if lo <= hi:
             inside += 1
             assert lo - 1e-12 <= u <= hi + 1e-12
@@ -118,11 +119,11 @@ def test_empty_interval_brakes_away_from_the_near_limit_and_counts() -> None:
     c = make_controller("lqr_cbf", m, ControllerSettings(), LIMITS)
     # At 0.49 rad moving up at 80 rad/s: no torque in [-12, 12] satisfies psi2 >= 0.
     x = np.array([0.49, 80.0, 0.49, 80.0])
-    lo, hi = one_step_bounds(m.A, m.B, m.C, x, LIMITS.y_min, LIMITS.y_max, 0.5, 0.5)
-    assert hi < LIMITS.u_min
-    assert c.step(x, 0.0) == LIMITS.u_min
+    lo, hi = one_step_bounds(m.A, m.B, m.C, x, LIMITS.lower, LIMITS.upper, 0.5, 0.5)
+    assert hi < LIMITS.torque_min
+    assert c.step(x, 0.0) == LIMITS.torque_min
     assert c.counters.slack_steps == 1
-    assert c.step(-x, 0.0) == LIMITS.u_max
+    assert c.step(-x, 0.0) == LIMITS.torque_max
     assert c.counters.slack_steps == 2
 
 
@@ -134,11 +135,11 @@ def safe_initial_states(m: DiscreteModel, g1: float, count: int, seed: int) -> l
     rng = np.random.default_rng(seed)
     out = [np.zeros(4)]
     while len(out) < count:
-        y = rng.uniform(LIMITS.y_min, LIMITS.y_max)
+        y = rng.uniform(LIMITS.lower, LIMITS.upper)
         x = np.array([y, rng.normal(0, 2.0), y + rng.normal(0, 2e-3), rng.normal(0, 2.0)])
         y0, y1 = float(m.C @ x), float(m.C @ (m.A @ x))
-        psi1 = min((LIMITS.y_max - y1) - (1 - g1) * (LIMITS.y_max - y0),
-                   (y1 - LIMITS.y_min) - (1 - g1) * (y0 - LIMITS.y_min))
+        psi1 = min((LIMITS.upper - y1) - (1 - g1) * (LIMITS.upper - y0),
+                   (y1 - LIMITS.lower) - (1 - g1) * (y0 - LIMITS.lower))
         if psi1 >= 0.0:
             out.append(x)
     return out
@@ -156,10 +157,10 @@ def worst_violation(method: Discretization) -> float:
         phase = 0.0 if i % 2 == 0 else math.pi
         for k in range(3000):
             r = 0.8 * math.sin(2 * math.pi * k * m.ts + phase)
-            u = min(max(c.step(x, r), LIMITS.u_min), LIMITS.u_max)
+            u = min(max(c.step(x, r), LIMITS.torque_min), LIMITS.torque_max)
             x = m.A @ x + m.B * u
             y = float(m.C @ x)
-            worst = max(worst, y - LIMITS.y_max, LIMITS.y_min - y)
+            worst = max(worst, y - LIMITS.upper, LIMITS.lower - y)
         assert c.counters.slack_steps == 0  # the filter never had to relax
     return worst
 

@@ -19,12 +19,12 @@ from sdc_hil.core.model import DiscreteModel, Discretization, JointParams, discr
 from sdc_hil.core.mpc import MpcController, state_weight, terminal_weight
 from sdc_hil.core.registry import make_controller
 from sdc_hil.experiments.runner import run
-from sdc_hil.schema.controller import ControllerSettings, Limits
+from sdc_hil.schema.controller import ControllerSettings
 from sdc_hil.schema.encoders import EncoderParams
+from sdc_hil.schema.limits import Limits
 from sdc_hil.schema.load import LoadChannel, LoadKind, LoadProfile
 from sdc_hil.schema.plant import PlantParams
 from sdc_hil.schema.scenario import (
-    LimitsSpec,
     NominalSpec,
     ReferenceKind,
     ReferenceSpec,
@@ -33,7 +33,7 @@ from sdc_hil.schema.scenario import (
 
 NOMINAL = JointParams(J_0=0.70e-3, I_m=1.0e-3, K_m=38.5, N_m=1.0)
 TS = 1e-3
-LIMITS = Limits(y_min=-0.5, y_max=0.5, u_min=-12.0, u_max=12.0)
+LIMITS = Limits(lower=-0.5, upper=0.5, torque_min=-12.0, torque_max=12.0)
 METHODS = pytest.mark.parametrize("method", list(Discretization))
 MPC_NAMES = ["sdc_mpc", "mpc", "mpc_dob", "mpc_cbf", "robust_mpc", "sdc_mpc_nomargin",
              "sdc_mpc_hard"]
@@ -128,7 +128,7 @@ def psi_by_simulation(m: DiscreteModel, x0: np.ndarray, d: np.ndarray, U: np.nda
         y.append(float(m.C @ x))
     y = np.array(y)
     out = []
-    for h in (lim.y_max - y, y - lim.y_min):
+    for h in (lim.upper - y, y - lim.lower):
         psi1 = h[1:] - (1.0 - g1) * h[:-1]
         psi2 = psi1[1:] - (1.0 - g2) * psi1[:-1]
         rows = [psi1[:1]] if m.method is Discretization.ZOH else []  # CB != 0 only under ZOH
@@ -148,7 +148,7 @@ def test_cbf_rows_are_the_discrete_hocbf_along_the_horizon(method: Discretizatio
         d = rng.normal(0.0, 100.0, 2)
         U = rng.uniform(-12.0, 12.0, s.horizon)
         # Row form: Gu U <= base + Hx x0 + Hd d  <=>  psi >= 0, so the gap is psi itself.
-        gap = cbf.base(LIMITS.y_min, LIMITS.y_max, np.zeros(s.horizon + 1)) + cbf.Hx @ x0 \
+        gap = cbf.base(LIMITS.lower, LIMITS.upper, np.zeros(s.horizon + 1)) + cbf.Hx @ x0 \
             + cbf.Hd @ d - cbf.Gu @ U
         up, lo = psi_by_simulation(m, x0, d, U, LIMITS, s.gamma1, s.gamma2)
         assert_allclose(gap, np.concatenate([up, lo]), rtol=1e-9, atol=1e-12)
@@ -311,7 +311,7 @@ def offset_scenario(channel: LoadChannel, method: Discretization) -> Scenario:
         plant=PlantParams(J_m=0.54e-3, coulomb_motor=0.0, coulomb_link=0.0,
                         viscous_motor=1e-3, viscous_link=1e-3),
         nominal=NominalSpec(J_0=0.70e-3),
-        limits=LimitsSpec(lower=-0.5, upper=0.5),
+        limits=Limits(lower=-0.5, upper=0.5),
         reference=ReferenceSpec(kind=ReferenceKind.HOLD, offset=0.0, target=0.2, start=0.0,
                                 rise_time=0.3),
         disturbance=LoadProfile(kind=LoadKind.STEP, time=0.5, magnitude=2.0,
@@ -350,8 +350,8 @@ def test_mpc_without_dob_keeps_an_offset(channel: LoadChannel, method: Discretiz
 def psi1_at_zero_input(m: DiscreteModel, x: np.ndarray, lim: Limits, g1: float) -> float:
     """min over both barriers of h(1) - (1 - g1) h(0) with u = 0."""
     y0, y1 = float(m.C @ x), float(m.C @ (m.A @ x))
-    return min((lim.y_max - y1) - (1 - g1) * (lim.y_max - y0),
-               (y1 - lim.y_min) - (1 - g1) * (y0 - lim.y_min))
+    return min((lim.upper - y1) - (1 - g1) * (lim.upper - y0),
+               (y1 - lim.lower) - (1 - g1) * (y0 - lim.lower))
 
 
 def safe_initial_states(m: DiscreteModel, lim: Limits, g1: float, count: int,
@@ -360,7 +360,7 @@ def safe_initial_states(m: DiscreteModel, lim: Limits, g1: float, count: int,
     rng = np.random.default_rng(seed)
     out: list[np.ndarray] = []
     while len(out) < count:
-        y = rng.uniform(lim.y_min, lim.y_max)
+        y = rng.uniform(lim.lower, lim.upper)
         x = np.array([y, rng.normal(0, 1.0), y + rng.normal(0, 2e-3), rng.normal(0, 1.0)])
         if psi1_at_zero_input(m, x, lim, g1) >= 0.0:
             out.append(x)
@@ -375,7 +375,7 @@ def nominal_closed_loop(c: Controller, m: DiscreteModel, x0: np.ndarray, referen
     y = np.empty(steps)
     lim = c.limits
     for k in range(steps):
-        u = min(max(c.step(x, reference), lim.u_min), lim.u_max)
+        u = min(max(c.step(x, reference), lim.torque_min), lim.torque_max)
         x = m.A @ x + m.B * u
         y[k] = m.C @ x
     return y
@@ -396,7 +396,7 @@ def test_cbf_keeps_the_nominal_model_inside_the_limits(name: str) -> None:
     for i, x0 in enumerate(safe_initial_states(m, LIMITS, INVARIANT.gamma1, 8, seed=1)):
         reference = 0.8 if i % 2 else -0.8  # beyond the upper, then the lower limit
         y = nominal_closed_loop(c, m, x0, reference, 1000)
-        assert y.max() <= LIMITS.y_max + 1e-6 and y.min() >= LIMITS.y_min - 1e-6, (i, x0)
+        assert y.max() <= LIMITS.upper + 1e-6 and y.min() >= LIMITS.lower - 1e-6, (i, x0)
         assert c.counters.solver_failures == 0
         assert c.counters.slack_steps == 0
         # The CBF was needed: the joint ends up pressed against the limit it was sent past.
@@ -409,7 +409,7 @@ def _invariance_holds(method: Discretization, settings: ControllerSettings) -> N
         c = mpc(name, m, settings)
         for reference in (0.8, -0.8):
             y = nominal_closed_loop(c, m, np.zeros(4), reference, 1000)
-            assert y.max() <= LIMITS.y_max + 1e-6 and y.min() >= LIMITS.y_min - 1e-6, name
+            assert y.max() <= LIMITS.upper + 1e-6 and y.min() >= LIMITS.lower - 1e-6, name
 
 
 @pytest.mark.slow
@@ -448,11 +448,11 @@ def test_solver_failure_falls_back_to_saturated_lqr(name: str) -> None:
         assert c.info.status != "PIQP_SOLVED"
         assert c.counters.solver_failures == k
         assert c.counters.bad_measurements == 0
-        assert math.isfinite(u) and LIMITS.u_min <= u <= LIMITS.u_max
+        assert math.isfinite(u) and LIMITS.torque_min <= u <= LIMITS.torque_max
         # The documented fallback: u_bar - K (x - x_bar) on the target of the present d_hat.
         xb, ub = c.targets(c.info.d_hat, reference)
         expected = ub - float(c.qp.k_lqr @ (x - xb))
-        assert abs(expected) < LIMITS.u_max  # unsaturated, so the value is informative
+        assert abs(expected) < LIMITS.torque_max  # unsaturated, so the value is informative
         assert_allclose(u, expected, rtol=1e-9, atol=1e-9)
 
 
@@ -460,7 +460,7 @@ def test_solver_failure_torque_is_saturated() -> None:
     c = mpc("sdc_mpc", model(Discretization.ZOH), ControllerSettings(solver_max_iter=1))
     u = c.step(np.array([-0.4, 0.0, -0.4, 0.0]), 0.4)  # far from the target: LQR saturates
     assert c.info.fallback
-    assert u == LIMITS.u_max
+    assert u == LIMITS.torque_max
 
 
 @pytest.mark.parametrize("name", [*MPC_NAMES, "lqr_cbf"])
@@ -503,7 +503,7 @@ def beyond_torque_scenario(method: Discretization, duration: float = 0.0) -> Sce
         duration=1.5,
         trials=1,
         discretization=method,
-        limits=LimitsSpec(lower=-0.5, upper=0.5, torque_min=-12.0, torque_max=12.0),
+        limits=Limits(lower=-0.5, upper=0.5, torque_min=-12.0, torque_max=12.0),
         reference=ReferenceSpec(kind=ReferenceKind.HOLD, offset=0.0, target=0.48, start=0.0,
                                 rise_time=0.4),
         disturbance=LoadProfile(kind=LoadKind.STEP, time=0.8, magnitude=15.0,
@@ -549,7 +549,7 @@ def gear_scenario(method: Discretization, reference: ReferenceSpec) -> Scenario:
         plant=PlantParams(J_m=0.54e-3 / N**2, N_m=N, coulomb_motor=0.0, viscous_motor=0.0,
                         coulomb_link=0.0, viscous_link=0.0),
         nominal=NominalSpec(J_0=0.70e-3 / N**2, N_m=N),
-        limits=LimitsSpec(lower=-0.5, upper=0.5, torque_min=-12.0 / N, torque_max=12.0 / N),
+        limits=Limits(lower=-0.5, upper=0.5, torque_min=-12.0 / N, torque_max=12.0 / N),
         reference=reference,
         encoders=EncoderParams(noise_counts=0.0, velocity_noise=0.0),
     )

@@ -29,14 +29,14 @@ from sdc_hil.errors import ConfigError
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
 from sdc_hil.runtime.references import Jog, Sine
-from sdc_hil.runtime.supervisor import Mode, SoftLimits, Supervisor
+from sdc_hil.runtime.supervisor import Mode, Supervisor
+from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.load import LoadKind, LoadProfile
 from sdc_hil.schema.scenario import scenario_controller
 from sdc_hil.service.command import wire as proto
 from sdc_hil.service.command.operator import (
     CommandRefused,
     JogSettings,
-    JointLimits,
     Operator,
     ServiceInfo,
     load_soft_limits,
@@ -44,7 +44,7 @@ from sdc_hil.service.command.operator import (
 
 pytestmark = pytest.mark.timeout(120)
 
-HARD = JointLimits(-0.6, 0.6)
+HARD = AngleLimits(-0.6, 0.6)
 
 
 class Script(LoopEvents):
@@ -96,7 +96,7 @@ def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
         stop_event = script.stop
         if stop_at is not None:  # the daemon's first SIGTERM, after cycle stop_at
             actions[stop_at] = lambda op: stop_event.set()
-        sup = Supervisor(SoftLimits(s.limits.lower, s.limits.upper))
+        sup = Supervisor(s.limits.angle)
         loop = ControlLoop(link, scenario_controller(s, "sdc_mpc"), sup.reference,
                            LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05),
                            cycles, script, sup)
@@ -228,10 +228,10 @@ def test_soft_limits_move_the_cbf_bound_and_are_persisted(tmp_path):
     assert "hard limits" in str(refused.exception())
     assert pending["-0.3,0.1"].result().startswith("soft limits [-0.3, 0.1]")
     assert isinstance(script.results[400], CommandRefused)
-    assert load_soft_limits(path, HARD) == JointLimits(-0.3, 0.1)
+    assert load_soft_limits(path, HARD) == AngleLimits(-0.3, 0.1)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp")]
     # The joint goes to 0.1 and no further: the controller's CBF bound is the new limit.
-    assert loop.controller.limits.y_max == 0.1
+    assert loop.controller.limits.upper == 0.1
     assert np.max(loop.record.x[401:900, 0]) <= 0.1 + 1e-3
 
 

@@ -744,13 +744,13 @@ def test_writer_threads_drop_to_background_priority() -> None:
 def test_the_emulated_rig_has_end_stops_beyond_the_hard_limits() -> None:
     """`run --emulate`: a joint left unpowered under a load comes to rest in an end stop, as
     on a rig, instead of spinning away (firmware_sim/plant.py has the contact)."""
+    from sdc_hil.schema.limits import AngleLimits
     from sdc_hil.schema.scenario import find_scenario
     from sdc_hil.service import daemon
-    from sdc_hil.service.command.operator import JointLimits
 
     s = find_scenario("table2_group1")
     thread = daemon._start_emulator(s, 1, f"stops-{os.getpid()}", None, False,
-                                    JointLimits(-0.6, 0.55))
+                                    AngleLimits(-0.6, 0.55))
     try:
         m = daemon.END_STOP_MARGIN
         assert thread.emulator.rig.plant.end_stops == (-0.6 - m, 0.55 + m)

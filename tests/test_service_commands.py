@@ -23,8 +23,9 @@ import numpy as np
 import pytest
 
 from sdc_hil.bus.frames import ControlWord
+from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.service.command.client import request
-from sdc_hil.service.command.operator import JointLimits, load_soft_limits
+from sdc_hil.service.command.operator import load_soft_limits
 from tests.conftest import RERUN
 from tests.test_service import PERIOD_MS, REPO, Daemon, start_daemon
 from tests.test_telemetry import read_series
@@ -41,7 +42,7 @@ def write_config(tmp: Path, extra: str = "") -> Path:
           path: sdc-hil.sock
           mode: 0660
         limits:
-          hard: [-0.6, 0.6]
+          hard: {lower: -0.6, upper: 0.6}
           soft_file: limits.yaml
         jog:
           speed: 0.5
@@ -107,7 +108,7 @@ def test_the_verbs_move_and_stop_the_emulated_joint(tmp_path: Path,
 
     narrowed = cli(sock, "limits", "set", "--lower", "-0.4", "--upper", "0.3")
     assert narrowed.returncode == 0, narrowed.stderr
-    assert load_soft_limits(tmp_path / "limits.yaml", JointLimits(-0.6, 0.6)) == JointLimits(
+    assert load_soft_limits(tmp_path / "limits.yaml", AngleLimits(-0.6, 0.6)) == AngleLimits(
         -0.4, 0.3)
     assert "[-0.400, 0.300]" in cli(sock, "limits", "show").stdout
     assert cli(sock, "jog", "--to", "0.35").returncode == 1

@@ -20,7 +20,8 @@ from sdc_hil.core.controller import Controller, StepInfo
 from sdc_hil.core.lqr import cbf_filter
 from sdc_hil.core.model import DiscreteModel, steady_state_map
 from sdc_hil.core.mpc import lqr_gain
-from sdc_hil.schema.controller import ControllerSettings, Limits
+from sdc_hil.schema.controller import ControllerSettings
+from sdc_hil.schema.limits import Limits
 
 from .file import Calibration, zeroed
 
@@ -67,8 +68,8 @@ class Multisine:
         self._phi = -math.pi * k * (k - 1) / len(f)  # Schroeder
         grid = np.arange(0.0, max(seconds, 1.0 / f.min()), 1e-3)
         peak = float(np.max(np.abs(np.sin(np.outer(grid, self._w) + self._phi).sum(axis=1))))
-        self._centre = 0.5 * (limits.y_min + limits.y_max)
-        self._gain = 0.5 * settings.range_fraction * (limits.y_max - limits.y_min) / peak
+        self._centre = 0.5 * (limits.lower + limits.upper)
+        self._gain = 0.5 * settings.range_fraction * (limits.upper - limits.lower) / peak
         self._fade = settings.fade_in_s
 
     def __call__(self, t: float) -> float:
@@ -87,17 +88,17 @@ class ExcitationController(Controller):
                  zero: Calibration | None = None) -> None:
         super().__init__("excitation")
         self.model, self.settings, self.zero = model, settings, zero
-        margin = excitation.margin_fraction * (limits.y_max - limits.y_min)
-        self.y_min, self.y_max = limits.y_min + margin, limits.y_max - margin
-        self.u_min = excitation.torque_fraction * limits.u_min
-        self.u_max = excitation.torque_fraction * limits.u_max
+        margin = excitation.margin_fraction * (limits.upper - limits.lower)
+        self.y_min, self.y_max = limits.lower + margin, limits.upper - margin
+        self.u_min = excitation.torque_fraction * limits.torque_min
+        self.u_max = excitation.torque_fraction * limits.torque_max
         self.K = lqr_gain(model, replace(settings, q_angle=excitation.q_angle, r=excitation.r))
         T = steady_state_map(model)
         self._x_bar_r = T[: model.n, model.n]
         self._u_bar_r = float(T[model.n, model.n])
         rng = np.random.default_rng(excitation.seed)
         bits = rng.choice((-1.0, 1.0), size=cycles // excitation.dither_hold + 1)
-        amplitude = excitation.dither_fraction * min(-limits.u_min, limits.u_max)
+        amplitude = excitation.dither_fraction * min(-limits.torque_min, limits.torque_max)
         self.dither = amplitude * np.repeat(bits, excitation.dither_hold)[:cycles]
 
     def _compute(self, x: np.ndarray, reference: float, info: StepInfo) -> float:

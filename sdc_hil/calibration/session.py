@@ -196,7 +196,7 @@ def run_identify(target: Target, s: Scenario, base: Calibration, seconds: float 
     exc = excitation or ExcitationSettings()
     model_s = apply_calibration(s, base)
     cycles = int(round(seconds / s.ts))
-    limits = s.limits.limits()
+    limits = s.limits
     model = discretize(model_s.nominal.params(), s.ts, s.discretization)
     ctrl = ExcitationController(model, s.controller, limits, exc, cycles, zero=base)
     reference = Multisine(limits, exc, seconds)

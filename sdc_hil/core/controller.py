@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from sdc_hil.schema.controller import Limits
+from sdc_hil.schema.limits import Limits
 
 
 @dataclass(slots=True)
@@ -63,7 +63,7 @@ class Controller:
         a controller without `limits` (one that does not know the angle limits)."""
         limits: Limits | None = getattr(self, "limits", None)
         if limits is not None:
-            self.limits = replace(limits, y_min=lower, y_max=upper)
+            self.limits = replace(limits, lower=lower, upper=upper)
 
     def applied(self, u: float) -> None:
         """The loop applied u instead of the last step's torque (a stop or disable fades it): a

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sdc_hil.schema.controller import ControllerSettings, Limits
+from sdc_hil.schema.controller import ControllerSettings
+from sdc_hil.schema.limits import Limits
 
 from .cbf import one_step_bounds
 from .controller import Controller, StepInfo
@@ -31,11 +32,11 @@ class LqrCbfController(Controller):
 
     def _compute(self, x: np.ndarray, reference: float, info: StepInfo) -> float:
         m, lim, s = self.model, self.limits, self.settings
-        reference = min(max(reference, lim.y_min), lim.y_max)  # as MpcController with a CBF
+        reference = min(max(reference, lim.lower), lim.upper)  # as MpcController with a CBF
         u_nom = self._u_bar_r * reference - float(self.K @ (x - self._x_bar_r * reference))
         info.status = "filtered"
-        return cbf_filter(m, x, u_nom, lim.y_min, lim.y_max, lim.u_min, lim.u_max, s.gamma1,
-                          s.gamma2, info)
+        return cbf_filter(m, x, u_nom, lim.lower, lim.upper, lim.torque_min, lim.torque_max,
+                          s.gamma1, s.gamma2, info)
 
 
 def cbf_filter(m: DiscreteModel, x: np.ndarray, u_nom: float, y_min: float, y_max: float,

@@ -31,7 +31,8 @@ import numpy as np
 import piqp
 from scipy.linalg import solve_discrete_are
 
-from sdc_hil.schema.controller import ControllerSettings, Limits, Margin
+from sdc_hil.schema.controller import ControllerSettings, Margin
+from sdc_hil.schema.limits import Limits
 
 from .cbf import AdaptiveMargin, CbfRows, fixed_margin, horizon_rows
 from .controller import Controller, StepInfo
@@ -224,7 +225,7 @@ class MpcController(Controller):
             rows = slice(nv, nv + n_h)
             if n_m:
                 M[rows, :n_m] = cbf.margin_map()
-            M[rows, i_one] = cbf.base(self.limits.y_min, self.limits.y_max, margin_fixed)
+            M[rows, i_one] = cbf.base(self.limits.lower, self.limits.upper, margin_fixed)
             self._limit_column = (rows, i_one, margin_fixed)
             M[rows, i_x:i_d] = cbf.Hx
             M[rows, i_d:] = cbf.Hd
@@ -249,8 +250,8 @@ class MpcController(Controller):
         P = np.zeros((nv, nv))
         P[:N, :N] = self.qp.P
         c = np.zeros(nv)
-        self._x_l = np.full(nv, float(self.limits.u_min))
-        self._x_u = np.full(nv, float(self.limits.u_max))
+        self._x_l = np.full(nv, float(self.limits.torque_min))
+        self._x_u = np.full(nv, float(self.limits.torque_max))
         k, r = self._slack_scale, self._row_scale
         if self._soft:  # in the scaled slack s' = s / k (0 <= s' like 0 <= s)
             P[N, N] = 2.0 * self.settings.slack_quadratic * k * k
@@ -301,7 +302,7 @@ class MpcController(Controller):
         if cbf is not None:
             # Aim at the reference projected onto the safe set: the CBF then guards the approach
             # instead of being pushed against by a target beyond the limit (README, "Targets").
-            y_min, y_max = lim.y_min, lim.y_max
+            y_min, y_max = lim.lower, lim.upper
             reference = y_min if reference < y_min else y_max if reference > y_max else reference
         w[self._i_ref] = reference
         if self.observer is not None:
@@ -320,8 +321,8 @@ class MpcController(Controller):
         if cbf is not None:
             info.margin = self._m.item(-1) if self._margin_fn is not None else self._margin_const
             y = out.item(-1)
-            info.h_upper = lim.y_max - y
-            info.h_lower = y - lim.y_min
+            info.h_upper = lim.upper - y
+            info.h_lower = y - lim.lower
         if status == piqp.PIQP_SOLVED:
             info.status = "PIQP_SOLVED"
             v = self._solver.result.x
@@ -332,7 +333,7 @@ class MpcController(Controller):
             u = self._fallback(x, reference, d_hat)
             info.fallback = True
         if self.observer is not None:
-            u_min, u_max = lim.u_min, lim.u_max
+            u_min, u_max = lim.torque_min, lim.torque_max
             w[-1] = u_min if u < u_min else u_max if u > u_max else u  # the torque applied
             self.observer.advance_stacked(self._xdu)
         info.d_hat = d_hat
@@ -346,7 +347,7 @@ class MpcController(Controller):
         """
         x_bar, u_bar = self.targets(d_hat, reference)
         u = u_bar - float(self.qp.k_lqr @ (x - x_bar))
-        return min(max(u, self.limits.u_min), self.limits.u_max)
+        return min(max(u, self.limits.torque_min), self.limits.torque_max)
 
     def targets(self, d_hat: np.ndarray, reference: float) -> tuple[np.ndarray, float]:
         """(x_bar, u_bar) of (42) for a disturbance estimate and reference."""

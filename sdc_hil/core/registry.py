@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from sdc_hil.schema.controller import ControllerSettings, Limits, Margin
+from sdc_hil.schema.controller import ControllerSettings, Margin
+from sdc_hil.schema.limits import Limits
 
 from .controller import Controller
 from .lqr import LqrCbfController

@@ -41,12 +41,12 @@ import numpy as np
 from sdc_hil.bus.frames import COUNTER_FIRST, ControlWord, StatusBits, next_counter
 from sdc_hil.bus.link import ControllerLink, Feedback
 from sdc_hil.core.controller import Controller
-from sdc_hil.schema.controller import Limits
+from sdc_hil.schema.limits import AngleLimits, Limits
 
 from .idle import IdleTime
 from .jitter import JitterLog, format_summary
 from .references import Hold, Scripted
-from .supervisor import Mode, SoftLimits, Supervisor
+from .supervisor import Mode, Supervisor
 from .timer import PeriodicTimer
 
 log = logging.getLogger(__name__)
@@ -235,8 +235,8 @@ class ControlLoop:
         self.cycles = cycles
         self.events = events or LoopEvents()
         lim: Limits | None = getattr(controller, "limits", None)
-        bounds = (lim.y_min, lim.y_max) if lim is not None else (-math.inf, math.inf)
-        self.supervisor = supervisor or Supervisor(SoftLimits(*bounds),
+        bounds = lim.angle if lim is not None else AngleLimits(-math.inf, math.inf)
+        self.supervisor = supervisor or Supervisor(bounds,
                                                    Scripted(reference, "reference"))
         self.recorder = recorder
         self.zero = zero

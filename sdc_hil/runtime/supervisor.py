@@ -15,7 +15,8 @@ is at, so nothing moves until a jog or a reference asks for it.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+
+from sdc_hil.schema.limits import AngleLimits
 
 from .references import Hold, Reference
 
@@ -30,14 +31,8 @@ class Mode(enum.IntEnum):
     STOPPING = 4  # the daemon is stopping (SIGTERM): the torque fades, then the loop ends
 
 
-@dataclass
-class SoftLimits:
-    lower: float
-    upper: float
-
-
 class Supervisor:
-    def __init__(self, limits: SoftLimits, reference: Reference | None = None) -> None:
+    def __init__(self, limits: AngleLimits, reference: Reference | None = None) -> None:
         """Enabled from the start following `reference` when one is given, else disabled."""
         self.limits = limits
         self.mode = Mode.ENABLED if reference is not None else Mode.DISABLED
@@ -65,8 +60,8 @@ class Supervisor:
     def set_reference(self, reference: Reference) -> None:
         self.reference = reference
 
-    def set_limits(self, lower: float, upper: float) -> None:
-        self.limits = SoftLimits(lower, upper)
+    def set_limits(self, limits: AngleLimits) -> None:
+        self.limits = limits
         self.limits_changed = True
 
     # -- read by the loop -------------------------------------------------------------------

@@ -13,22 +13,6 @@ class Margin(str, Enum):
 
 
 @dataclass(frozen=True)
-class Limits:
-    """Joint-angle limits (the CBF bounds, rad) and torque bounds (N m)."""
-
-    y_min: float = -0.5
-    y_max: float = 0.5
-    u_min: float = -12.0
-    u_max: float = 12.0
-
-    def __post_init__(self) -> None:
-        if not self.y_min < self.y_max:
-            raise ValueError(f"lower limit {self.y_min} must be below upper limit {self.y_max}")
-        if not self.u_min < self.u_max:
-            raise ValueError(f"torque min {self.u_min} must be below torque max {self.u_max}")
-
-
-@dataclass(frozen=True)
 class ControllerSettings:
     """Controller tuning: the paper's N = 10, Q = 1e4, p = -100, but R = 1e-2 (see r)."""
 

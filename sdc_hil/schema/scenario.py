@@ -19,8 +19,9 @@ from sdc_hil.core.controller import Controller
 from sdc_hil.core.model import Discretization, JointParams, discretize
 from sdc_hil.core.registry import FACTORIES, make_controller
 
-from .controller import ControllerSettings, Limits
+from .controller import ControllerSettings
 from .encoders import EncoderParams
+from .limits import Limits
 from .load import LoadProfile
 from .loader import build, load_yaml
 from .plant import PlantParams
@@ -40,20 +41,6 @@ class NominalSpec:
 
     def __post_init__(self) -> None:
         self.params()  # validates
-
-
-@dataclass(frozen=True)
-class LimitsSpec:
-    lower: float = -0.5  # rad, joint (gear-output) angle
-    upper: float = 0.5
-    torque_min: float = -12.0  # N m
-    torque_max: float = 12.0
-
-    def limits(self) -> Limits:
-        return Limits(self.lower, self.upper, self.torque_min, self.torque_max)
-
-    def __post_init__(self) -> None:
-        self.limits()
 
 
 class ReferenceKind(str, Enum):
@@ -115,7 +102,7 @@ class Scenario:
     controllers: tuple[str, ...] = ("sdc_mpc", "mpc", "lqr_cbf")
     plant: PlantParams = field(default_factory=PlantParams)
     nominal: NominalSpec = field(default_factory=NominalSpec)
-    limits: LimitsSpec = field(default_factory=LimitsSpec)
+    limits: Limits = field(default_factory=Limits)
     reference: ReferenceSpec = field(default_factory=ReferenceSpec)
     disturbance: LoadProfile = field(default_factory=LoadProfile)
     encoders: EncoderParams = field(default_factory=EncoderParams)
@@ -145,7 +132,7 @@ class Scenario:
 def scenario_controller(s: Scenario, name: str) -> Controller:
     """The named controller on the scenario's nominal model, limits and settings."""
     model = discretize(s.nominal.params(), s.ts, s.discretization)
-    return make_controller(name, model, s.controller, s.limits.limits())
+    return make_controller(name, model, s.controller, s.limits)
 
 
 def load_scenario(path: str | Path) -> Scenario:

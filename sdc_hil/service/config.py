@@ -13,6 +13,7 @@ from pathlib import Path
 
 from sdc_hil.runtime.loop import LoopSettings
 from sdc_hil.runtime.realtime import RealtimeSettings
+from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.loader import build, load_yaml
 from sdc_hil.service.command.operator import JogSettings
 
@@ -47,12 +48,8 @@ class SocketSettings:
 
 @dataclass(frozen=True)
 class LimitSettings:
-    hard: tuple[float, float] | None = None  # the rig's, rad (None: the scenario's limits)
+    hard: AngleLimits | None = None  # the rig's (None: the scenario's limits)
     soft_file: str | None = None  # persisted soft limits (`sdc-hil limits set`)
-
-    def __post_init__(self) -> None:
-        if self.hard is not None and not self.hard[0] < self.hard[1]:
-            raise ValueError(f"hard: lower {self.hard[0]} must be below upper {self.hard[1]}")
 
 
 @dataclass(frozen=True)

@@ -43,9 +43,10 @@ from sdc_hil.runtime.jitter import format_summary
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopResult, LoopSettings
 from sdc_hil.runtime.realtime import RealtimeReport, apply, background_thread, gc_frozen
 from sdc_hil.runtime.references import Scripted
-from sdc_hil.runtime.supervisor import Mode, SoftLimits, Supervisor
+from sdc_hil.runtime.supervisor import Mode, Supervisor
+from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.scenario import Scenario, find_scenario, scenario_controller
-from sdc_hil.service.command.operator import JointLimits, Operator, ServiceInfo, load_soft_limits
+from sdc_hil.service.command.operator import Operator, ServiceInfo, load_soft_limits
 
 from .config import BusSpec, RecordingSettings, ServiceConfig, Start
 from .notify import SystemdNotify, WatchdogPinger, watchdog_interval
@@ -165,7 +166,7 @@ class ServeResult:
 
 
 def _start_emulator(s: Scenario, node_id: int, channel: str, watchdog_s: float | None,
-                    scripted: bool, hard: JointLimits) -> EmulatorThread:
+                    scripted: bool, hard: AngleLimits) -> EmulatorThread:
     """The scenario's rig, with end stops END_STOP_MARGIN beyond the hard limits (a joint left
     unpowered under load comes to rest there, as on a rig); its load profile only when the
     scenario runs from the start (the profile's times count from the emulator's start, which
@@ -197,8 +198,8 @@ class Plan:
     scenario: Scenario
     settings: LoopSettings
     cycles: int | None
-    hard: JointLimits
-    soft: JointLimits
+    hard: AngleLimits
+    soft: AngleLimits
     zero: np.ndarray | None  # encoder zero offsets to subtract, from the calibration
 
 
@@ -213,12 +214,12 @@ def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
     if cfg.loop.period_ms is not None:
         s = at_period(s, cfg.loop.period_ms / 1e3)
     settings = cfg.loop.settings(s.ts, emulate)
-    hard = JointLimits(*(cfg.limits.hard or (s.limits.lower, s.limits.upper)))
+    hard = cfg.limits.hard or s.limits.angle
     soft_file = Path(cfg.limits.soft_file) if cfg.limits.soft_file else None
     if soft_file is not None and soft_file.exists():
         soft = load_soft_limits(soft_file, hard)
     else:
-        soft = JointLimits(s.limits.lower, s.limits.upper)
+        soft = s.limits.angle
         if not hard.contains(soft.lower, soft.upper):
             raise ConfigError(cfg.scenario, "limits", f"the scenario's limits [{soft.lower:g}, "
                               f"{soft.upper:g}] leave the rig's hard limits [{hard.lower:g}, "
@@ -296,7 +297,7 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, options: ServiceOpti
         ctrl.set_angle_limits(p.soft.lower, p.soft.upper)
         if options.stall_after_s is not None:
             ctrl = _Stalling(ctrl, options.stall_after_s)
-        supervisor = Supervisor(SoftLimits(p.soft.lower, p.soft.upper),
+        supervisor = Supervisor(p.soft,
                                 Scripted(lambda t: float(s.reference(t)), s.name)
                                 if cfg.start is Start.SCENARIO else None)
         recorder = open_recorder(cfg.recording, s, settings.period_s)

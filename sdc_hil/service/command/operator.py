@@ -24,6 +24,7 @@ from sdc_hil.fileio import write_text_atomic
 from sdc_hil.runtime.loop import ControlLoop, joint_angle
 from sdc_hil.runtime.references import Hold, Jog, Reference, Sine
 from sdc_hil.runtime.supervisor import Mode, Supervisor
+from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.loader import build, load_yaml
 
 from . import wire as proto
@@ -37,27 +38,10 @@ class CommandRefused(SdcError, ValueError):
     """A well-formed command the daemon will not carry out now; the message says why."""
 
 
-@dataclass(frozen=True)
-class JointLimits:
-    """Angle bounds (rad, the CBF's angle y = theta / N_m)."""
-
-    lower: float
-    upper: float
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.lower) and math.isfinite(self.upper)):
-            raise ValueError(f"limits must be finite, got [{self.lower}, {self.upper}]")
-        if not self.lower < self.upper:
-            raise ValueError(f"lower limit {self.lower} must be below upper limit {self.upper}")
-
-    def contains(self, lo: float, hi: float) -> bool:
-        return self.lower <= lo and hi <= self.upper
-
-
-def load_soft_limits(path: Path, hard: JointLimits) -> JointLimits:
+def load_soft_limits(path: Path, hard: AngleLimits) -> AngleLimits:
     """Soft limits persisted by `sdc-hil limits set`; refused outside the hard limits."""
     data, source = load_yaml(path)
-    soft = build(JointLimits, data, source)
+    soft = build(AngleLimits, data, source)
     if not hard.contains(soft.lower, soft.upper):
         raise ConfigError(source, "lower" if soft.lower < hard.lower else "upper",
                           f"soft limits [{soft.lower:g}, {soft.upper:g}] outside the rig's hard "
@@ -65,7 +49,7 @@ def load_soft_limits(path: Path, hard: JointLimits) -> JointLimits:
     return soft
 
 
-def save_soft_limits(path: Path, limits: JointLimits) -> None:
+def save_soft_limits(path: Path, limits: AngleLimits) -> None:
     write_text_atomic(path, "# soft joint limits (rad), written by `sdc-hil limits set`\n"
                       + yaml.safe_dump({"lower": limits.lower, "upper": limits.upper}))
 
@@ -86,7 +70,7 @@ class ServiceInfo:
 
 
 class Operator:
-    def __init__(self, loop: ControlLoop, hard: JointLimits, limits_file: Path | None,
+    def __init__(self, loop: ControlLoop, hard: AngleLimits, limits_file: Path | None,
                  jog: JogSettings, info: ServiceInfo) -> None:
         self.loop, self.hard, self.limits_file, self.jog_settings = loop, hard, limits_file, jog
         self.info = info
@@ -312,7 +296,7 @@ class Operator:
 
     async def set_limits(self, lower: float, upper: float) -> str:
         try:
-            new = JointLimits(lower, upper)
+            new = AngleLimits(lower, upper)
         except ValueError as exc:
             raise CommandRefused(str(exc)) from None
         if not self.hard.contains(lower, upper):
@@ -340,6 +324,6 @@ class Operator:
                                          f"{exc.strerror or exc}; nothing changed") from None
                 finally:
                     self._limits_pending = False
-            self._sup.set_limits(lower, upper)
+            self._sup.set_limits(new)
         where = f", saved to {self.limits_file}" if self.limits_file is not None else ""
         return f"soft limits [{lower:g}, {upper:g}] rad{where}"
