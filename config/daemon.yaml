@@ -16,7 +16,8 @@ bus:
   node_id: 1
 
 loop:
-  # period_ms: 1.0        # default: the scenario's ts
+  # period_s: 1.0e-3      # default: the scenario's ts
+  # lockstep: false       # true: unpaced, for an emulator in lockstep on the bus
   watchdog_cycles: 10     # K cycles without valid feedback -> safe stop
   startup_timeout_s: 5.0
   stop_ramp_s: 0.2        # SIGTERM or `sdc-hil disable`: torque to zero over this

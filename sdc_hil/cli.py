@@ -150,8 +150,8 @@ def _service_config(args: argparse.Namespace) -> ServiceConfig:
         bus=replace(cfg.bus, **given(interface=args.interface, channel=args.channel,
                                      node_id=args.node)),
         loop=replace(cfg.loop, **given(
-            period_ms=args.period_ms, lockstep=args.lockstep,
-            feedback_timeout_ms=args.feedback_timeout_ms, watchdog_cycles=args.watchdog_cycles,
+            period_s=args.period_s, lockstep=args.lockstep,
+            lockstep_timeout_s=args.lockstep_timeout_s, watchdog_cycles=args.watchdog_cycles,
             startup_timeout_s=args.startup_timeout_s, stop_ramp_s=args.stop_ramp_s)),
         realtime=replace(cfg.realtime, **given(
             fifo_priority=args.sched_fifo, cpus=args.cpu, mlockall=args.mlockall,
@@ -297,12 +297,12 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--seconds", type=positive_float, default=None,
                    help="run time (--config default: until stopped; with --scenario: its "
                    "duration)")
-    u.add_argument("--period-ms", type=positive_float, default=None,
+    u.add_argument("--period-s", type=positive_float, default=None, metavar="S",
                    help="loop period (default: the scenario's ts)")
     u.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
                    help="unpaced, for an emulator in lockstep: next cycle when the last is done")
-    u.add_argument("--feedback-timeout-ms", type=positive_float, default=None,
-                   help="with --lockstep: how long one feedback may take (1000)")
+    u.add_argument("--lockstep-timeout-s", type=positive_float, default=None, metavar="S",
+                   help="with --lockstep: how long one feedback may take (1)")
     u.add_argument("--watchdog-cycles", type=positive_int, default=None,
                    help="cycles without valid feedback before the safe stop (K, 10)")
     u.add_argument("--startup-timeout-s", type=positive_float, default=None, metavar="S",

@@ -64,7 +64,7 @@ def test_silent_emulator_gives_safe_stop_within_k_plus_one_cycles() -> None:
     # rate a loaded CI machine holds with both ends in one process (that is `bench --loop`).
     s = load_named("table2_group1", trials=None)
     k = 10
-    settings = LoopSettings(period_s=s.ts, paced=False, lockstep_timeout_s=0.005,
+    settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=0.005,
                             watchdog_cycles=k)
     b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings,
                    faults=FaultInjection(silent_after=0.3), cycles=1500)
@@ -92,7 +92,7 @@ def test_dead_controller_trips_the_drive_watchdog_and_latches() -> None:
         ctrl_bus = can.Bus(interface="virtual", channel=channel)
         link = ControllerLink(ctrl_bus, rig.ids, asyncio.get_running_loop())
         loop = ControlLoop(link, controller_of(s, "sdc_mpc"), lambda t: float(s.reference(t)),
-                           LoopSettings(period_s=s.ts, paced=False), cycles=100_000)
+                           LoopSettings(period_s=s.ts, lockstep=True), cycles=100_000)
         task = asyncio.create_task(loop.run())
         while emulator.plant.time < 0.5:  # the reference is moving the joint by then
             await asyncio.sleep(0.01)
@@ -121,7 +121,7 @@ def test_dropped_feedback_is_counted_and_sdc_mpc_still_holds_the_limit() -> None
     s = dataclasses.replace(load_named("table1_limit_0.50", trials=None), trials=1)
     # K = 50: the host watchdog is tested above; here a 50 ms scheduler stall of a loaded CI
     # machine (10 cycles x 5 ms) must not end the run that the drop statistics are about.
-    settings = LoopSettings(period_s=s.ts, paced=False, lockstep_timeout_s=0.005,
+    settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=0.005,
                             watchdog_cycles=50)
     b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings, faults=FaultInjection(drop=0.05))
     loop = b.loop
@@ -137,7 +137,7 @@ def test_dropped_feedback_is_counted_and_sdc_mpc_still_holds_the_limit() -> None
 
 def test_malformed_and_unknown_frames_are_counted_and_ignored() -> None:
     s = load_named("table2_group1", trials=None)
-    settings = LoopSettings(period_s=s.ts, paced=False)
+    settings = LoopSettings(period_s=s.ts, lockstep=True)
     b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings,
                    faults=FaultInjection(malformed=0.2), cycles=500)
     loop = b.loop
@@ -165,7 +165,7 @@ def test_ctrl_c_stops_the_loop_with_the_fade_and_is_never_lost(
     monkeypatch.setattr(ctrl, "step", step_then_interrupt)
     monkeypatch.setattr(bus_runner, "controller_of", lambda *_: ctrl)
     capture = tmp_path / "stopped.blf"
-    settings = LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05)
+    settings = LoopSettings(period_s=s.ts, lockstep=True, stop_ramp_s=0.05)
     with pytest.raises(Interrupted, match="torque faded to zero"):
         run_on_bus(s, "sdc_mpc", s.seed, settings=settings, capture=capture)
     assert 2000 + 45 <= len(steps) <= 2000 + 55  # the 50 ms fade, then the end (not 4000)

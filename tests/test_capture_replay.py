@@ -173,7 +173,7 @@ def test_replay_cli_reports_the_metrics_and_agreement(
 
 def test_replay_predicts_through_dropped_feedback_as_the_loop_did(tmp_path: Path) -> None:
     s = load_named("table1_limit_0.50", trials=None)
-    settings = LoopSettings(period_s=s.ts, paced=False, lockstep_timeout_s=0.005)
+    settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=0.005)
     path = tmp_path / "drop.blf"
     b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings, faults=FaultInjection(drop=0.05),
                    cycles=1500, capture=path)
@@ -200,7 +200,7 @@ def test_feedback_arriving_at_the_deadline_is_replayed_as_the_loop_saw_it(
     frame may arrive while the loop handles its deadline. The capture's order is the loop's,
     so the replay takes exactly the samples the loop took (ControllerLink.feedback)."""
     s = load_named("table2_group1", trials=None)
-    settings = LoopSettings(period_s=s.ts, paced=False, lockstep_timeout_s=0.005,
+    settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=0.005,
                             watchdog_cycles=100_000)
     path = tmp_path / "late.asc"
     b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings,
@@ -214,7 +214,7 @@ def test_a_stopped_run_is_replayed_with_its_stop_ramp(tmp_path: Path) -> None:
     s = load_named("table2_group1", trials=None)
     rig = rig_of(s, s.seed)
     path = tmp_path / "stopped.blf"
-    settings = LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05)
+    settings = LoopSettings(period_s=s.ts, lockstep=True, stop_ramp_s=0.05)
 
     async def main() -> ControlLoop:
         channel = f"t-{uuid.uuid4().hex}"

@@ -611,6 +611,12 @@ def test_rig_plant_section_covers_plant_params() -> None:
     assert typing.get_type_hints(RigConfig)["plant"] is PlantParams
 
 
+def test_a_rig_section_given_in_part_keeps_the_rest_of_its_default(tmp_path: Path) -> None:
+    path = tmp_path / "rig.yaml"
+    path.write_text("encoders: {noise_counts: 1.0}\n")
+    assert RigConfig.from_file(path).encoders == replace(EncoderParams.ideal(), noise_counts=1.0)
+
+
 @pytest.mark.parametrize(
     ("yaml_text", "message"),
     [

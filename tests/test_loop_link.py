@@ -130,7 +130,7 @@ def test_timer_counts_expirations_after_an_overrun() -> None:
 
 def test_lockstep_loop_runs_every_cycle_and_disables_at_the_end() -> None:
     ctrl = Constant(0.5)
-    result, resp = asyncio.run(run_loop(ctrl, {}, 50, LoopSettings(paced=False)))
+    result, resp = asyncio.run(run_loop(ctrl, {}, 50, LoopSettings(period_s=1e-3, lockstep=True)))
     assert result.cycles == 50 and result.fault is None
     assert len(ctrl.seen) == 50
     np.testing.assert_allclose(ctrl.seen[0], [0.1, 0.0, 0.05, 0.0], atol=5e-5)  # one count
@@ -142,7 +142,7 @@ def test_lockstep_loop_runs_every_cycle_and_disables_at_the_end() -> None:
 
 @pytest.mark.parametrize("k", [3, 10])
 def test_silent_drive_gives_safe_stop_within_k_plus_one_cycles(k: int) -> None:
-    settings = LoopSettings(paced=True, period_s=2e-3, watchdog_cycles=k)
+    settings = LoopSettings(period_s=2e-3, watchdog_cycles=k)
     result, resp = asyncio.run(run_loop(Constant(), {"silent_after": 20}, 20 + k + 10, settings))
     assert result.fault is not None and "no valid feedback" in result.fault
     assert result.fault_cycle is not None and result.fault_cycle - 20 <= k + 1
@@ -153,20 +153,22 @@ def test_silent_drive_gives_safe_stop_within_k_plus_one_cycles(k: int) -> None:
 def test_drive_fault_status_stops_the_loop() -> None:
     result, resp = asyncio.run(run_loop(
         Constant(), {"status": StatusBits.FAULT | StatusBits.WATCHDOG_TRIPPED}, 10,
-        LoopSettings(paced=False)))
+        LoopSettings(period_s=1e-3, lockstep=True)))
     assert result.fault is not None and "drive fault" in result.fault
     assert all(c.control_word is ControlWord.DISABLE for c in resp.commands)
 
 
 def test_malformed_and_unknown_frames_are_counted_and_ignored() -> None:
     ctrl = Constant()
-    result, _ = asyncio.run(run_loop(ctrl, {"bad_every": 5}, 40, LoopSettings(paced=False)))
+    result, _ = asyncio.run(run_loop(ctrl, {"bad_every": 5}, 40,
+                                     LoopSettings(period_s=1e-3, lockstep=True)))
     assert result.fault is None and len(ctrl.seen) == 40
     assert sum(result.rejects.values()) >= 16  # 8 bad cycles x (wrong DLC + unknown id)
 
 
 def test_a_step_that_raises_gives_safe_stop_not_a_dead_loop() -> None:
-    result, resp = asyncio.run(run_loop(Exploding(), {}, 10, LoopSettings(paced=False)))
+    result, resp = asyncio.run(run_loop(Exploding(), {}, 10,
+                                        LoopSettings(period_s=1e-3, lockstep=True)))
     assert result.cycles == 10
     assert result.fault is not None and "controller error" in result.fault
     assert all(c.control_word is ControlWord.DISABLE for c in resp.commands)

@@ -98,7 +98,7 @@ def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
             actions[stop_at] = lambda op: stop_event.set()
         sup = Supervisor(s.limits.angle)
         loop = ControlLoop(link, scenario_controller(s, "sdc_mpc"), sup.reference,
-                           LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05),
+                           LoopSettings(period_s=s.ts, lockstep=True, stop_ramp_s=0.05),
                            cycles, script, sup)
         script.operator = Operator(loop, HARD, limits_file, JogSettings(),
                                    ServiceInfo("sdc_mpc", "virtual:test", "none"))
@@ -396,3 +396,31 @@ def test_a_flag_turns_off_what_the_config_file_turns_on(tmp_path):
     assert kept.mlockall and kept.freeze_gc
     off = _service_config(parse(["run", "--config", str(cfg), "--no-mlockall"])).realtime
     assert not off.mlockall and off.freeze_gc
+
+
+def test_loop_settings_come_from_the_file_and_flags_in_seconds(tmp_path):
+    from sdc_hil.cli import _service_config, build_parser
+    from sdc_hil.schema.loop import LoopSettings
+
+    cfg = tmp_path / "daemon.yaml"
+    cfg.write_text("scenario: table2_group1\nstart: scenario\n"
+                   "loop: {period_s: 2.0e-3, lockstep: true, lockstep_timeout_s: 0.5}\n")
+    parse = build_parser().parse_args
+    loop = _service_config(parse(["run", "--config", str(cfg)])).loop
+    assert loop == LoopSettings(period_s=2e-3, lockstep=True, lockstep_timeout_s=0.5,
+                                record_s=60.0)  # a section given in part keeps the daemon's
+    flagged = _service_config(parse(["run", "--config", str(cfg), "--no-lockstep",
+                                     "--period-s", "0.001", "--lockstep-timeout-s", "2"])).loop
+    assert (flagged.lockstep, flagged.period_s, flagged.lockstep_timeout_s) == (False, 1e-3, 2.0)
+
+
+def test_an_old_loop_key_is_one_line_naming_the_new_ones(tmp_path):
+    from sdc_hil.service.config import load_service_config
+
+    cfg = tmp_path / "daemon.yaml"
+    cfg.write_text("scenario: table2_group1\nstart: scenario\nloop: {period_ms: 1.0}\n")
+    with pytest.raises(ConfigError) as info:
+        load_service_config(cfg)
+    message = str(info.value)
+    assert message.startswith(f"{cfg}: loop.period_ms: unknown key (allowed: ")
+    assert "period_s" in message and "\n" not in message

@@ -180,7 +180,7 @@ def start_daemon(tmp: Path, systemd: FakeSystemd | None, *args: str, emulate: bo
     run = (["-m", "sdc_hil.cli"] if census is None
            else [str(REPO / "tests" / "loop_census.py"), str(census)])
     cmd = [sys.executable, *run, "run", "--scenario", "table2_group1",
-           "--seconds", "60", "--period-ms", str(PERIOD_MS), "--watchdog-cycles", "250",
+           "--seconds", "60", "--period-s", str(PERIOD_MS / 1e3), "--watchdog-cycles", "250",
            "--json", str(tmp / "run.json")]
     if emulate:
         cmd += ["--emulate", "--emulate-trace", str(tmp / "rig.npz"), "--emulate-watchdog-ms",
@@ -465,7 +465,7 @@ def run_with_events(events_of: Callable[[Responder], Recorder], settings: LoopSe
 
 def test_started_only_after_the_drive_answered() -> None:
     result, responder, events = run_with_events(
-        lambda r: Recorder(r), LoopSettings(period_s=2e-3, paced=True), 20, late=5)
+        lambda r: Recorder(r), LoopSettings(period_s=2e-3), 20, late=5)
     assert responder.syncs > 5
     [(event, answers)] = events.events  # once, and only after the drive answered
     assert event == "started" and answers >= 1
@@ -473,7 +473,7 @@ def test_started_only_after_the_drive_answered() -> None:
 
 
 def test_stop_ramps_the_torque_linearly_then_disables() -> None:
-    settings = LoopSettings(paced=False, period_s=1e-3, stop_ramp_s=0.01)
+    settings = LoopSettings(lockstep=True, period_s=1e-3, stop_ramp_s=0.01)
     result, responder, _ = run_with_events(lambda r: Recorder(r, stop_after=20), settings, 1000)
     assert result.stopped == "ramp" and result.stop_cycle == 20 and result.cycles == 30
     cmds = responder.commands
@@ -485,7 +485,7 @@ def test_stop_ramps_the_torque_linearly_then_disables() -> None:
 
 
 def test_abort_during_the_ramp_disables_at_the_next_command() -> None:
-    settings = LoopSettings(paced=False, period_s=1e-3, stop_ramp_s=0.1)
+    settings = LoopSettings(lockstep=True, period_s=1e-3, stop_ramp_s=0.1)
     result, responder, _ = run_with_events(
         lambda r: Recorder(r, stop_after=20, abort_after=25), settings, 1000)
     assert result.stopped == "at once" and result.stop_cycle == 20 and result.cycles == 25
@@ -495,7 +495,7 @@ def test_abort_during_the_ramp_disables_at_the_next_command() -> None:
 
 
 def test_no_ramp_configured_stops_as_before() -> None:
-    settings = LoopSettings(paced=False, period_s=1e-3, stop_ramp_s=0.0)
+    settings = LoopSettings(lockstep=True, period_s=1e-3, stop_ramp_s=0.0)
     result, responder, _ = run_with_events(lambda r: Recorder(r, stop_after=20), settings, 1000)
     assert result.stopped == "at once" and result.cycles == 20
     assert responder.commands[-1].control_word is ControlWord.DISABLE
@@ -508,8 +508,8 @@ def test_stop_before_the_drive_answered_ends_without_a_fault() -> None:
         rec.stop.set()
         return rec
 
-    result, responder, events = run_with_events(stopped_early, LoopSettings(paced=False), 10,
-                                                late=1000)
+    result, responder, events = run_with_events(
+        stopped_early, LoopSettings(period_s=1e-3, lockstep=True), 10, late=1000)
     assert result.stopped == "at once" and result.cycles == 0 and result.fault is None
     assert events.events == []
     assert responder.commands[-1].control_word is ControlWord.DISABLE

@@ -30,6 +30,7 @@ from importlib.resources import files
 from typing import TYPE_CHECKING, ClassVar, Final, TypeAlias, TypeVar
 
 from sdc_hil.errors import FrameError
+from sdc_hil.schema.values import NODE_IDS
 
 if TYPE_CHECKING:  # python-can is only the carrier type of decode_message
     import can
@@ -287,9 +288,9 @@ class FrameIds:
 
     def __post_init__(self) -> None:
         n = self.node_id
-        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 127:
-            # CANopen node ids; node 0 would also put EMCY on the SYNC identifier
-            raise RejectedFrameError(Reject.RANGE, f"node_id={n!r} outside 1..127")
+        if isinstance(n, bool) or not isinstance(n, int) or n not in NODE_IDS:
+            raise RejectedFrameError(
+                Reject.RANGE, f"node_id={n!r} outside {NODE_IDS.start}..{NODE_IDS.stop - 1}")
         for name, frame_type in _ID_FIELDS.items():
             object.__setattr__(self, name, self.id_of(frame_type))
         by_id = {getattr(self, name): frame_type for name, frame_type in _ID_FIELDS.items()}

@@ -184,7 +184,7 @@ def run_on_bus(s: Scenario, name: str, seed: int, *, clock: Clock = Clock.LOCKST
                cycles: int | None = None, capture: Path | None = None) -> BusRun:
     """In process over the virtual bus; lockstep unpaced, realtime paced at Ts."""
     if settings is None:
-        settings = LoopSettings(period_s=s.ts, paced=clock is Clock.REALTIME)
+        settings = LoopSettings(period_s=s.ts, lockstep=clock is not Clock.REALTIME)
     return asyncio.run(_run_in_process(s, name, seed, Clock(clock), settings, faults,
                                        cycles or s.steps, capture))
 
@@ -268,7 +268,7 @@ def run_against_process(s: Scenario, name: str, seed: int, *, channel: str = "vc
                         cycles: int | None = None, ready_timeout_s: float = 60.0,
                         extra: list[str] | None = None, capture: Path | None = None) -> BusRun:
     if settings is None:
-        settings = LoopSettings(period_s=s.ts, paced=clock is Clock.REALTIME)
+        settings = LoopSettings(period_s=s.ts, lockstep=clock is not Clock.REALTIME)
     return asyncio.run(_run_against_process(s, name, seed, channel, Clock(clock), settings,
                                             cycles or s.steps, ready_timeout_s, extra,
                                             capture))

@@ -47,7 +47,7 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
              clock: Clock = Clock.LOCKSTEP, capture: Path | None = None) -> int:
     # Feedback until 0.8 of the period: in one process the virtual bus round trip alone takes
     # ~0.45 ms (measured, README "Real time"); the step after it fits in the rest.
-    settings = LoopSettings(period_s=s.ts, paced=True, watchdog_cycles=DEMO_WATCHDOG_CYCLES,
+    settings = LoopSettings(period_s=s.ts, watchdog_cycles=DEMO_WATCHDOG_CYCLES,
                             feedback_budget=0.8, summary_every_s=0)
     cycles = int(round(seconds / s.ts))
     if vcan_available() and not force_virtual:

@@ -30,7 +30,7 @@ def run_loop_bench(seconds: float = 10.0, json_path: Path | None = None,
     out = out or sys.stdout
     s = load_named("table2_group1", trials=None)
     rate = 1.0 / s.ts
-    settings = LoopSettings(period_s=s.ts, paced=True, watchdog_cycles=10**9,
+    settings = LoopSettings(period_s=s.ts, watchdog_cycles=10**9,
                             summary_every_s=0)  # timing run: never stop on misses
     load = os.getloadavg()[0]
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)

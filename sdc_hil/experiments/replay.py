@@ -63,7 +63,8 @@ from sdc_hil.bus.frames import (
     next_counter,
 )
 from sdc_hil.errors import FrameError
-from sdc_hil.runtime.loop import predict, ramp_cycles, ramp_torque
+from sdc_hil.runtime.loop import predict, ramp_torque
+from sdc_hil.schema.loop import ramp_cycles
 from sdc_hil.schema.scenario import Scenario, scenario_controller
 
 if TYPE_CHECKING:

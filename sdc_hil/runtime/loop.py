@@ -42,6 +42,7 @@ from sdc_hil.bus.frames import COUNTER_FIRST, ControlWord, StatusBits, next_coun
 from sdc_hil.bus.link import ControllerLink, Feedback
 from sdc_hil.core.controller import Controller
 from sdc_hil.schema.limits import AngleLimits, Limits
+from sdc_hil.schema.loop import FEEDBACK_BUDGET, LoopSettings
 
 from .idle import IdleTime
 from .jitter import JitterLog, format_summary
@@ -65,42 +66,6 @@ def predict(controller: Controller, x_last: np.ndarray | None, u_last: float) ->
     if m is None:
         return x
     return m.A @ x + m.B * u_last + m.Bd @ controller.info.d_hat
-
-
-@dataclass(frozen=True)
-class LoopSettings:
-    period_s: float = 1e-3
-    paced: bool = True  # False: lockstep, next cycle as soon as the previous one is done
-    feedback_budget: float = 0.6  # wait for feedback until this fraction of the period
-    watchdog_cycles: int = 10  # K: cycles without valid feedback before the safe stop
-    lockstep_timeout_s: float = 1.0  # unpaced: how long one feedback may take
-    summary_every_s: float = 5.0  # periodic jitter summary in the log (0: only at the end)
-    startup_timeout_s: float = 5.0  # the drive must answer a SYNC within this before we start
-    stop_ramp_s: float = 0.2  # asked to stop (or disable): the torque fades to 0 over this
-    # Per-cycle record kept: the last this many seconds (None: every cycle of a run of given
-    # length, as the experiments want; 60 s for an open-ended one).
-    record_s: float | None = None
-
-    def __post_init__(self) -> None:
-        if not self.period_s > 0:
-            raise ValueError(f"period_s must be positive, got {self.period_s}")
-        if not 0 < self.feedback_budget < 1:
-            raise ValueError(f"feedback_budget must lie in (0, 1), got {self.feedback_budget}")
-        if self.watchdog_cycles < 1:
-            raise ValueError(f"watchdog_cycles must be at least 1, got {self.watchdog_cycles}")
-        if not 0 <= self.stop_ramp_s < math.inf:
-            raise ValueError(f"stop_ramp_s must be finite and >= 0, got {self.stop_ramp_s}")
-        if self.record_s is not None and not 0 < self.record_s < math.inf:
-            raise ValueError(f"record_s must be finite and positive, got {self.record_s}")
-
-    @property
-    def ramp_cycles(self) -> int:
-        return ramp_cycles(self.stop_ramp_s, self.period_s)
-
-
-def ramp_cycles(stop_ramp_s: float, period_s: float) -> int:
-    """How many cycles the stop ramp takes (replay.py replays it)."""
-    return int(math.ceil(stop_ramp_s / period_s - 1e-9))
 
 
 def ramp_torque(u0: float, k: int, n: int) -> float:
@@ -231,7 +196,10 @@ class ControlLoop:
         reference replaces `reference`). `zero` is subtracted from every measurement (the
         encoder zero offsets of a calibration)."""
         self.link, self.controller = link, controller
+        if settings.period_s is None:
+            raise ValueError("the loop needs its period: settings.period_s")
         self.settings = settings
+        self.period_s: float = settings.period_s
         self.cycles = cycles
         self.events = events or LoopEvents()
         lim: Limits | None = getattr(controller, "limits", None)
@@ -241,10 +209,10 @@ class ControlLoop:
         self.recorder = recorder
         self.zero = zero
         # Where the daemon's commands wait so as not to delay a cycle.
-        self.idle = IdleTime(int(settings.period_s * 1e9 * IDLE_RESERVE))
-        period_us = settings.period_s * 1e6
+        self.idle = IdleTime(int(self.period_s * 1e9 * IDLE_RESERVE))
+        period_us = self.period_s * 1e6
         kept = (None if settings.record_s is None and cycles is not None
-                else int(math.ceil((settings.record_s or 60.0) / settings.period_s)))
+                else int(math.ceil((settings.record_s or 60.0) / self.period_s)))
         planned = cycles + settings.ramp_cycles if cycles is not None else None  # stop at last
         capacity = min(c for c in (kept, planned) if c is not None)
         self.jitter = JitterLog(capacity=capacity, period_us=period_us,
@@ -282,8 +250,9 @@ class ControlLoop:
         """`cycles` cycles, or until `stop` (ramp to zero, then end) or `abort` (end now)."""
         self._stop, self._abort = stop, abort
         s = self.settings
-        period_ns = int(round(s.period_s * 1e9))
-        timer = PeriodicTimer(period_ns) if s.paced else None
+        period_ns = int(round(self.period_s * 1e9))
+        timer = PeriodicTimer(period_ns) if not s.lockstep else None
+        budget = s.feedback_budget if s.feedback_budget is not None else FEEDBACK_BUDGET
         counter = COUNTER_FIRST
         expirations = 0  # timer expirations consumed: the index of the present period + 1
         next_summary = time.monotonic() + s.summary_every_s if s.summary_every_s > 0 else math.inf
@@ -308,12 +277,12 @@ class ControlLoop:
                     expirations += n
                     deadline = timer.deadline(expirations - 1)
                     wake = time.monotonic_ns()
-                    feedback_deadline = deadline + int(s.feedback_budget * period_ns)
+                    feedback_deadline = deadline + int(budget * period_ns)
                 else:
                     expirations += 1
                     wake = deadline = time.monotonic_ns()
                     feedback_deadline = wake + int(s.lockstep_timeout_s * 1e9)
-                t = (expirations - 1) * s.period_s
+                t = (expirations - 1) * self.period_s
                 await self._cycle(i, t, counter, deadline, wake, feedback_deadline)
                 self.events.cycle(time.monotonic_ns())
                 if timer is not None:
@@ -385,7 +354,7 @@ class ControlLoop:
         deadline = time.monotonic() + s.startup_timeout_s
         # Lockstep: every SYNC after the drive's first steps its plant, so a probe answered just
         # too late costs a plant step (and the next probe another): wait as long as a feedback may.
-        wait = (max(s.period_s, 0.01) if s.paced
+        wait = (max(self.period_s, 0.01) if not s.lockstep
                 else min(s.lockstep_timeout_s, s.startup_timeout_s))
         while time.monotonic() < deadline:
             if self._aborted() or (self._stop is not None and self._stop.is_set()):

@@ -7,6 +7,8 @@ import argparse
 import math
 from collections.abc import Callable
 
+from . import values
+
 
 def finite_float(text: str) -> float:
     try:
@@ -55,5 +57,16 @@ def int_in(lo: int, hi: int | None = None, what: str = "value") -> Callable[[str
     return convert
 
 
+def node_id(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    try:
+        values.node_id("node id", value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return value
+
+
 positive_int = int_in(1)
-node_id = int_in(1, 127, "node id")

@@ -2,7 +2,11 @@
 
 Every error names the file, the dotted key and what is wrong (unknown key, wrong type, a value
 the dataclass rejects in __post_init__, malformed YAML, missing file). Nothing deeper than
-this module reads raw dicts (conventions 5).
+this module reads raw dicts.
+
+A section left out takes its field's default; a section given in part takes the missing keys
+from that same default, not from its type's, so a rig file's `encoders: {noise_counts: 1}`
+changes the noise of the rig's ideal encoders and nothing else.
 """
 
 from __future__ import annotations
@@ -44,8 +48,9 @@ def load_yaml(path: str | Path) -> tuple[dict[str, Any], str]:
     return data, source
 
 
-def build(cls: type[T], data: Any, source: str, key: str = "") -> T:
-    """Instance of the dataclass `cls` from a mapping; unknown keys are rejected."""
+def build(cls: type[T], data: Any, source: str, key: str = "", base: T | None = None) -> T:
+    """Instance of the dataclass `cls` from a mapping; unknown keys are rejected. Keys left
+    out take their value from `base` if given, else the field's default."""
     if not isinstance(data, dict):
         raise ConfigError(source, key or "(top)", f"expected a mapping, got {_kind(data)}")
     hints = typing.get_type_hints(cls)
@@ -60,10 +65,14 @@ def build(cls: type[T], data: Any, source: str, key: str = "") -> T:
     for name, f in fields.items():
         sub = _join(key, name)
         if name in data:
-            values[name] = _convert(hints[name], data[name], source, sub)
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            inner = getattr(base, name) if base is not None else _default(f)
+            values[name] = _convert(hints[name], data[name], source, sub, inner)
+        elif (base is None and f.default is dataclasses.MISSING
+              and f.default_factory is dataclasses.MISSING):
             raise ConfigError(source, sub, "required key is missing")
     try:
+        if base is not None:
+            return dataclasses.replace(base, **values)  # type: ignore[type-var]
         return cls(**values)
     except ValueError as exc:
         # Validators start their message with the field name where one field is at fault.
@@ -75,16 +84,25 @@ def build(cls: type[T], data: Any, source: str, key: str = "") -> T:
         raise ConfigError(source, where, message) from None
 
 
-def _convert(tp: Any, value: Any, source: str, key: str) -> Any:
+def _default(f: dataclasses.Field[Any]) -> Any:
+    """A field's default if it is a dataclass instance (a section's own defaults), else None."""
+    if f.default_factory is not dataclasses.MISSING:
+        value = f.default_factory()
+    else:
+        value = None if f.default is dataclasses.MISSING else f.default
+    return value if dataclasses.is_dataclass(value) and not isinstance(value, type) else None
+
+
+def _convert(tp: Any, value: Any, source: str, key: str, base: Any = None) -> Any:
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(tp)
         if value is None and type(None) in args:
             return None
         (inner,) = [a for a in args if a is not type(None)]
-        return _convert(inner, value, source, key)
+        return _convert(inner, value, source, key, base)
     if dataclasses.is_dataclass(tp):
-        return build(tp, value, source, key)  # type: ignore[arg-type]
+        return build(tp, value, source, key, base)  # type: ignore[arg-type]
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, list):

@@ -95,7 +95,7 @@ class Scenario:
     name: str
     description: str = ""
     duration: float = 4.0  # s
-    ts: float = 1.0e-3  # s (not in the paper: 1 kHz, paper-notes)
+    ts: float = 1.0e-3  # s; not in the paper: 1 kHz, well above the ~50 Hz flexible mode
     trials: int = 3
     seed: int = 1  # trial i uses seed + i
     discretization: Discretization = Discretization.ZOH

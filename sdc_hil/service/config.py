@@ -11,10 +11,12 @@ import enum
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from sdc_hil.runtime.loop import LoopSettings
 from sdc_hil.runtime.realtime import RealtimeSettings
+from sdc_hil.schema import values
 from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.loader import build, load_yaml
+from sdc_hil.schema.loop import LoopSettings
+from sdc_hil.schema.values import DEFAULT_SOCKET
 from sdc_hil.service.command.operator import JogSettings
 
 
@@ -25,8 +27,7 @@ class BusSpec:
     node_id: int = 1  # CANopen node id of the drive
 
     def __post_init__(self) -> None:
-        if not 1 <= self.node_id <= 127:
-            raise ValueError(f"node_id must lie in 1..127, got {self.node_id}")
+        values.node_id("node_id", self.node_id)
 
 
 class Start(str, enum.Enum):
@@ -36,7 +37,7 @@ class Start(str, enum.Enum):
 
 @dataclass(frozen=True)
 class SocketSettings:
-    path: str = "/run/sdc-hil/sdc-hil.sock"
+    path: str = DEFAULT_SOCKET
     mode: int = 0o660  # YAML 1.1 reads 0660 as octal
     owner: str | None = None  # user name or id (None: the daemon's)
     group: str | None = None  # group name or id: its members may command the joint
@@ -60,36 +61,13 @@ class RecordingSettings:
     capture: str | None = None  # every CAN frame, .blf or .asc
 
 
-@dataclass(frozen=True)
-class LoopConfig:
-    """The loop's settings (loop.LoopSettings) as the operator gives them."""
-
-    period_ms: float | None = None  # None: the scenario's ts
-    lockstep: bool = False  # unpaced, against an emulator in lockstep
-    feedback_timeout_ms: float = 1000.0  # lockstep: how long one feedback may take
-    feedback_budget: float | None = None  # of the period; None: 0.6, or 0.8 with --emulate
-    watchdog_cycles: int = 10
-    startup_timeout_s: float = 5.0
-    stop_ramp_s: float = 0.2
-    record_s: float = 60.0
-    summary_every_s: float = 5.0
-
-    def __post_init__(self) -> None:
-        if self.period_ms is not None and not self.period_ms > 0:
-            raise ValueError(f"period_ms must be positive, got {self.period_ms}")
-        self.settings(1e-3, emulate=False)  # LoopSettings validates the rest
-
-    def settings(self, period_s: float, emulate: bool) -> LoopSettings:
-        # In one process the virtual bus round trip alone takes ~0.45 ms at 1 kHz (as in
-        # `demo`): with the emulator in here, wait for feedback until 0.8 of the period.
-        budget = (self.feedback_budget if self.feedback_budget is not None
-                  else 0.8 if emulate else LoopSettings.feedback_budget)
-        return LoopSettings(
-            period_s=period_s, paced=not self.lockstep, feedback_budget=budget,
-            watchdog_cycles=self.watchdog_cycles,
-            lockstep_timeout_s=self.feedback_timeout_ms / 1e3,
-            summary_every_s=self.summary_every_s, startup_timeout_s=self.startup_timeout_s,
-            stop_ramp_s=self.stop_ramp_s, record_s=self.record_s)
+def loop_settings(loop: LoopSettings, ts: float, emulate: bool) -> LoopSettings:
+    """The daemon's loop at the scenario's ts (which `plan` set to loop.period_s if given)."""
+    # In one process the virtual bus round trip takes much of a 1 kHz period (as in `demo`):
+    # with the emulator in here, wait for feedback until 0.8 of the period.
+    budget = (loop.feedback_budget if loop.feedback_budget is not None
+              else 0.8 if emulate else None)
+    return replace(loop, period_s=ts, feedback_budget=budget)
 
 
 @dataclass(frozen=True)
@@ -101,7 +79,8 @@ class ServiceConfig:
     calibration: str | None = None  # nominal model and encoder zeros (`sdc-hil calibrate`)
     json: str | None = None  # the run's figures at exit
     bus: BusSpec = field(default_factory=BusSpec)
-    loop: LoopConfig = field(default_factory=LoopConfig)
+    # An open-ended run keeps the last minute of cycles, one of given length too unless told.
+    loop: LoopSettings = field(default_factory=lambda: LoopSettings(record_s=60.0))
     realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
     socket: SocketSettings | None = None
     limits: LimitSettings = field(default_factory=LimitSettings)

@@ -40,15 +40,16 @@ from sdc_hil.core.controller import Controller
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.fileio import write_json_atomic
 from sdc_hil.runtime.jitter import format_summary
-from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopResult, LoopSettings
+from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopResult
 from sdc_hil.runtime.realtime import RealtimeReport, apply, background_thread, gc_frozen
 from sdc_hil.runtime.references import Scripted
 from sdc_hil.runtime.supervisor import Mode, Supervisor
 from sdc_hil.schema.limits import AngleLimits
+from sdc_hil.schema.loop import LoopSettings
 from sdc_hil.schema.scenario import Scenario, find_scenario, scenario_controller
 from sdc_hil.service.command.operator import Operator, ServiceInfo, load_soft_limits
 
-from .config import BusSpec, RecordingSettings, ServiceConfig, Start
+from .config import BusSpec, RecordingSettings, ServiceConfig, Start, loop_settings
 from .notify import SystemdNotify, WatchdogPinger, watchdog_interval
 
 if TYPE_CHECKING:
@@ -211,9 +212,9 @@ def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
 
         cal = load_calibration(cfg.calibration)
         s, zero = apply_calibration(s, cal), zero_offsets(cal)
-    if cfg.loop.period_ms is not None:
-        s = at_period(s, cfg.loop.period_ms / 1e3)
-    settings = cfg.loop.settings(s.ts, emulate)
+    if cfg.loop.period_s is not None:
+        s = at_period(s, cfg.loop.period_s)
+    settings = loop_settings(cfg.loop, s.ts, emulate)
     hard = cfg.limits.hard or s.limits.angle
     soft_file = Path(cfg.limits.soft_file) if cfg.limits.soft_file else None
     if soft_file is not None and soft_file.exists():
@@ -300,8 +301,8 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, options: ServiceOpti
         supervisor = Supervisor(p.soft,
                                 Scripted(lambda t: float(s.reference(t)), s.name)
                                 if cfg.start is Start.SCENARIO else None)
-        recorder = open_recorder(cfg.recording, s, settings.period_s)
-        events.running = (f"running: {cfg.controller} at {1 / settings.period_s:g} Hz on "
+        recorder = open_recorder(cfg.recording, s, s.ts)
+        events.running = (f"running: {cfg.controller} at {1 / s.ts:g} Hz on "
                           f"{bus.interface}:{bus.channel}; real time: {rt.summary()}")
         control = ControlLoop(link, ctrl, supervisor.reference, settings, p.cycles, events,
                               supervisor, recorder, p.zero)
@@ -414,8 +415,8 @@ def _report(cfg: ServiceConfig, p: Plan, bus: BusSpec, served: ServeResult,
     events.stopping(f"stopped: {ended}; drive disabled")
     tracking = measured_tracking(s, result)
     out.write(f"{result.cycles} cycles of {controller} on {bus.interface}:{bus.channel}"
-              f" ({'paced' if settings.paced else 'lockstep'}, period "
-              f"{settings.period_s * 1e3:g} ms)\n")
+              f" ({'lockstep' if settings.lockstep else 'paced'}, period "
+              f"{s.ts * 1e3:g} ms)\n")
     out.write(format_summary(result.jitter) + "\n")
     out.write(f"rejected frames: {result.rejects or 'none'}; drive emergencies: "
               f"{result.emergencies}\n")

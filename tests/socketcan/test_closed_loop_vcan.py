@@ -275,7 +275,7 @@ def test_lockstep_loop_over_vcan0_reproduces_the_no_bus_metrics(tmp_path: Path) 
         t_ref = time.monotonic() - t0
         emu.wait_ready(READY_TIMEOUT_S)
         t_ready = time.monotonic() - t0
-        settings = LoopSettings(period_s=s.ts, paced=False, lockstep_timeout_s=10.0,
+        settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=10.0,
                                 startup_timeout_s=60.0, summary_every_s=0.0)
         loop, failures, slack_steps = asyncio.run(_loop_against(s, settings, LOOP_CYCLES))
         t_loop = time.monotonic() - t0 - t_ready
@@ -348,7 +348,7 @@ def test_silent_emulator_process_gives_daemon_safe_stop_and_exit_3(tmp_path: Pat
         emu.wait_ready(READY_TIMEOUT_S)
         # Only now: the daemon gives the drive startup_timeout_s (5 s) to answer its first SYNC.
         daemon, output = _daemon(SCENARIO, "--seconds", f"{DAEMON_CYCLES * s.ts:g}",
-                                 "--feedback-timeout-ms", str(FEEDBACK_TIMEOUT_MS),
+                                 "--lockstep-timeout-s", str(FEEDBACK_TIMEOUT_MS / 1e3),
                                  "--watchdog-cycles", str(K), "--json", str(out_json))
         proc = daemon
         killed = threading.Event()
@@ -431,7 +431,7 @@ def test_killed_daemon_trips_the_emulator_watchdog_and_it_latches(tmp_path: Path
     try:
         emu.wait_ready(READY_TIMEOUT_S)
         daemon, output = _daemon(MOVING_SCENARIO, "--seconds", "60",
-                                 "--feedback-timeout-ms", "5000")
+                                 "--lockstep-timeout-s", "5")
         proc = daemon
 
         def moving(seen: list[Seen]) -> bool:  # past the first cycles, the joint moving fast

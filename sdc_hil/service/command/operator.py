@@ -85,7 +85,7 @@ class Operator:
 
     def _now(self) -> float:
         """The loop time of the next cycle (references start there)."""
-        return self.loop.t + self.loop.settings.period_s
+        return self.loop.t + self.loop.period_s
 
     def _gear(self) -> float:
         m = getattr(self.loop.controller, "model", None)
@@ -111,7 +111,7 @@ class Operator:
         return {
             "service": "safe stop" if loop.fault is not None else "running",
             "controller": self.info.controller,
-            "rate_hz": 1.0 / loop.settings.period_s,
+            "rate_hz": 1.0 / loop.period_s,
             "bus": self.info.bus,
             "state": sup.mode.name.lower(),
             "fault": loop.fault,

@@ -25,11 +25,11 @@ from typing import Any
 
 from sdc_hil.errors import ConfigError
 from sdc_hil.schema.argtypes import finite_float, non_negative_float, positive_float
+from sdc_hil.schema.values import DEFAULT_SOCKET
 
 from .client import ClientError, request
 from .wire import RequestError
 
-DEFAULT_SOCKET = "/run/sdc-hil/sdc-hil.sock"
 EXIT_REFUSED, EXIT_USAGE, EXIT_UNREACHABLE = 1, 2, 3
 Reply = dict[str, Any]
 
