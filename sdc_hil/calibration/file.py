@@ -1,7 +1,7 @@
 """The calibration file: the identified nominal model and the encoder zero offsets of one rig.
 
-YAML, built and validated by :func:`sdc_hil.schema.loader.build` (one-line ConfigError naming file, key
-and reason), written atomically. The controller uses it as its nominal model
+YAML, built and validated by :func:`sdc_hil.schema.loader.build` (one-line ConfigError naming
+file, key and reason), written atomically. The controller uses it as its nominal model
 (:func:`apply_calibration`) and subtracts the zero offsets from every measurement
 (:func:`zeroed`). The friction estimates are recorded for the operator: the nominal model (15)
 has no friction term, the disturbance observer takes it up.

@@ -200,7 +200,7 @@ def run_identify(target: Target, s: Scenario, base: Calibration, seconds: float 
     model = discretize(model_s.nominal.params(), s.ts, s.discretization)
     ctrl = ExcitationController(model, s.controller, limits, exc, cycles, zero=base)
     reference = Multisine(limits, exc, seconds)
-    settings = LoopSettings(period_s=s.ts, lockstep=target.lockstep)
+    settings = LoopSettings(period_s=s.ts, lockstep=not target.paced)
 
     async def excite() -> tuple[LoopResult, np.ndarray | None]:
         async with _drive(target) as drive:
