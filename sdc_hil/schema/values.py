@@ -32,8 +32,3 @@ def whole_at_least(name: str, value: int, lo: int) -> None:
 def node_id(name: str, value: int) -> None:
     require(isinstance(value, int) and not isinstance(value, bool) and value in NODE_IDS,
             f"{name} must be in {NODE_IDS.start}..{NODE_IDS.stop - 1}, got {value!r}")
-
-
-def ordered(what: str, lower: float, upper: float) -> None:
-    """lower < upper (NaN fails); `what` names the pair in the message."""
-    require(lower < upper, f"{what}: lower {lower} must be below upper {upper}")
