@@ -16,7 +16,8 @@ bus:
   node_id: 1
 
 loop:
-  # period_ms: 1.0        # default: the scenario's ts
+  # period_s: 1.0e-3      # default: the scenario's ts
+  # lockstep: false       # true: unpaced, for an emulator in lockstep on the bus
   watchdog_cycles: 10     # K cycles without valid feedback -> safe stop
   startup_timeout_s: 5.0
   stop_ramp_s: 0.2        # SIGTERM or `sdc-hil disable`: torque to zero over this
@@ -34,7 +35,8 @@ socket:
   group: sdc-hil          # members may command the joint (`usermod -aG sdc-hil NAME`)
 
 limits:
-  hard: [-0.6, 0.6]       # rad: the rig's end stops less a margin; soft limits stay inside
+  hard: {lower: -0.6, upper: 0.6}   # rad: the rig's end stops less a margin; soft limits
+                                    # stay inside
   soft_file: /var/lib/sdc-hil/limits.yaml   # `sdc-hil limits set` writes it atomically
 
 jog:

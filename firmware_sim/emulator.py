@@ -43,7 +43,7 @@ import can
 
 from firmware_sim.drive import Application, DriveCounters, DriveFirmware
 from firmware_sim.faults import FaultInjection, FaultInjector
-from firmware_sim.rig import LoadChannel, LoadKind, RigConfig
+from firmware_sim.rig import RigConfig
 from firmware_sim.trace import RigTrace, TraceRecorder
 from sdc_hil.bus.frames import (
     POSITION,
@@ -61,6 +61,7 @@ from sdc_hil.bus.frames import (
     encode,
 )
 from sdc_hil.errors import FrameError
+from sdc_hil.schema.load import LoadChannel, LoadKind
 
 log = logging.getLogger(__name__)
 

@@ -20,20 +20,20 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim.rig import LoadKind, LoadProfile
 from sdc_hil.bus.emulated import rig_of
 from sdc_hil.bus.frames import ControlWord, StatusBits
 from sdc_hil.errors import ConfigError
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
 from sdc_hil.runtime.references import Jog, Sine
-from sdc_hil.runtime.supervisor import Mode, SoftLimits, Supervisor
+from sdc_hil.runtime.supervisor import Mode, Supervisor
+from sdc_hil.schema.limits import AngleLimits
+from sdc_hil.schema.load import LoadKind, LoadProfile
 from sdc_hil.schema.scenario import scenario_controller
 from sdc_hil.service.command import wire as proto
 from sdc_hil.service.command.operator import (
     CommandRefused,
     JogSettings,
-    JointLimits,
     Operator,
     ServiceInfo,
     load_soft_limits,
@@ -42,7 +42,7 @@ from tests.harness import emulated
 
 pytestmark = pytest.mark.timeout(120)
 
-HARD = JointLimits(-0.6, 0.6)
+HARD = AngleLimits(-0.6, 0.6)
 
 
 class Script(LoopEvents):
@@ -89,9 +89,9 @@ def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
             stop_event = script.stop
             if stop_at is not None:  # the daemon's first SIGTERM, after cycle stop_at
                 actions[stop_at] = lambda op: stop_event.set()
-            sup = Supervisor(SoftLimits(s.limits.lower, s.limits.upper))
+            sup = Supervisor(s.limits.angle)
             loop = ControlLoop(session.link, scenario_controller(s, "sdc_mpc"), sup.reference,
-                               LoopSettings(period_s=s.ts, paced=False, stop_ramp_s=0.05),
+                               LoopSettings(period_s=s.ts, lockstep=True, stop_ramp_s=0.05),
                                cycles, script, sup)
             script.operator = Operator(loop, HARD, limits_file, JogSettings(),
                                        ServiceInfo("sdc_mpc", "virtual:test", "none"))
@@ -217,10 +217,10 @@ def test_soft_limits_move_the_cbf_bound_and_are_persisted(tmp_path):
     assert "hard limits" in str(refused.exception())
     assert pending["-0.3,0.1"].result().startswith("soft limits [-0.3, 0.1]")
     assert isinstance(script.results[400], CommandRefused)
-    assert load_soft_limits(path, HARD) == JointLimits(-0.3, 0.1)
+    assert load_soft_limits(path, HARD) == AngleLimits(-0.3, 0.1)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp")]
     # The joint goes to 0.1 and no further: the controller's CBF bound is the new limit.
-    assert loop.controller.limits.y_max == 0.1
+    assert loop.controller.limits.upper == 0.1
     assert np.max(loop.record.x[401:900, 0]) <= 0.1 + 1e-3
 
 
@@ -386,3 +386,31 @@ def test_a_flag_turns_off_what_the_config_file_turns_on(tmp_path):
     assert kept.mlockall and kept.freeze_gc
     off = _service_config(parse(["run", "--config", str(cfg), "--no-mlockall"])).realtime
     assert not off.mlockall and off.freeze_gc
+
+
+def test_loop_settings_come_from_the_file_and_flags_in_seconds(tmp_path):
+    from sdc_hil.cli import _service_config, build_parser
+    from sdc_hil.schema.loop import LoopSettings
+
+    cfg = tmp_path / "daemon.yaml"
+    cfg.write_text("scenario: table2_group1\nstart: scenario\n"
+                   "loop: {period_s: 2.0e-3, lockstep: true, lockstep_timeout_s: 0.5}\n")
+    parse = build_parser().parse_args
+    loop = _service_config(parse(["run", "--config", str(cfg)])).loop
+    assert loop == LoopSettings(period_s=2e-3, lockstep=True, lockstep_timeout_s=0.5,
+                                record_s=60.0)  # a section given in part keeps the daemon's
+    flagged = _service_config(parse(["run", "--config", str(cfg), "--no-lockstep",
+                                     "--period-s", "0.001", "--lockstep-timeout-s", "2"])).loop
+    assert (flagged.lockstep, flagged.period_s, flagged.lockstep_timeout_s) == (False, 1e-3, 2.0)
+
+
+def test_an_old_loop_key_is_one_line_naming_the_new_ones(tmp_path):
+    from sdc_hil.service.config import load_service_config
+
+    cfg = tmp_path / "daemon.yaml"
+    cfg.write_text("scenario: table2_group1\nstart: scenario\nloop: {period_ms: 1.0}\n")
+    with pytest.raises(ConfigError) as info:
+        load_service_config(cfg)
+    message = str(info.value)
+    assert message.startswith(f"{cfg}: loop.period_ms: unknown key (allowed: ")
+    assert "period_s" in message and "\n" not in message

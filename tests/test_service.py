@@ -186,7 +186,7 @@ def start_daemon(tmp: Path, systemd: FakeSystemd | None, *args: str, emulate: bo
     elif stall_after is not None:
         run = [str(REPO / "tests" / "stalling_daemon.py"), str(stall_after)]
     cmd = [sys.executable, *run, "run", "--scenario", "table2_group1",
-           "--seconds", "60", "--period-ms", str(PERIOD_MS), "--watchdog-cycles", "250",
+           "--seconds", "60", "--period-s", str(PERIOD_MS / 1e3), "--watchdog-cycles", "250",
            "--json", str(tmp / "run.json")]
     if emulate:
         cmd += ["--emulate", "--emulate-trace", str(tmp / "rig.npz"), "--emulate-watchdog-ms",
@@ -460,7 +460,7 @@ def run_with_events(events_of: Callable[[Responder], Recorder], settings: LoopSe
 
 def test_started_only_after_the_drive_answered() -> None:
     result, responder, events = run_with_events(
-        lambda r: Recorder(r), LoopSettings(period_s=2e-3, paced=True), 20, late=5)
+        lambda r: Recorder(r), LoopSettings(period_s=2e-3), 20, late=5)
     assert responder.syncs > 5
     [(event, answers)] = events.events  # once, and only after the drive answered
     assert event == "started" and answers >= 1
@@ -468,7 +468,7 @@ def test_started_only_after_the_drive_answered() -> None:
 
 
 def test_stop_ramps_the_torque_linearly_then_disables() -> None:
-    settings = LoopSettings(paced=False, period_s=1e-3, stop_ramp_s=0.01)
+    settings = LoopSettings(lockstep=True, period_s=1e-3, stop_ramp_s=0.01)
     result, responder, _ = run_with_events(lambda r: Recorder(r, stop_after=20), settings, 1000)
     assert result.stopped == "ramp" and result.stop_cycle == 20 and result.cycles == 30
     cmds = responder.commands
@@ -480,7 +480,7 @@ def test_stop_ramps_the_torque_linearly_then_disables() -> None:
 
 
 def test_abort_during_the_ramp_disables_at_the_next_command() -> None:
-    settings = LoopSettings(paced=False, period_s=1e-3, stop_ramp_s=0.1)
+    settings = LoopSettings(lockstep=True, period_s=1e-3, stop_ramp_s=0.1)
     result, responder, _ = run_with_events(
         lambda r: Recorder(r, stop_after=20, abort_after=25), settings, 1000)
     assert result.stopped == "at once" and result.stop_cycle == 20 and result.cycles == 25
@@ -490,7 +490,7 @@ def test_abort_during_the_ramp_disables_at_the_next_command() -> None:
 
 
 def test_no_ramp_configured_stops_as_before() -> None:
-    settings = LoopSettings(paced=False, period_s=1e-3, stop_ramp_s=0.0)
+    settings = LoopSettings(lockstep=True, period_s=1e-3, stop_ramp_s=0.0)
     result, responder, _ = run_with_events(lambda r: Recorder(r, stop_after=20), settings, 1000)
     assert result.stopped == "at once" and result.cycles == 20
     assert responder.commands[-1].control_word is ControlWord.DISABLE
@@ -503,8 +503,8 @@ def test_stop_before_the_drive_answered_ends_without_a_fault() -> None:
         rec.stop.set()
         return rec
 
-    result, responder, events = run_with_events(stopped_early, LoopSettings(paced=False), 10,
-                                                late=1000)
+    result, responder, events = run_with_events(
+        stopped_early, LoopSettings(period_s=1e-3, lockstep=True), 10, late=1000)
     assert result.stopped == "at once" and result.cycles == 0 and result.fault is None
     assert events.events == []
     assert responder.commands[-1].control_word is ControlWord.DISABLE
@@ -739,12 +739,12 @@ def test_writer_threads_drop_to_background_priority() -> None:
 def test_the_emulated_rig_has_end_stops_beyond_the_hard_limits() -> None:
     """`run --emulate`: a joint left unpowered under a load comes to rest in an end stop, as
     on a rig, instead of spinning away (firmware_sim/plant.py has the contact)."""
+    from sdc_hil.schema.limits import AngleLimits
     from sdc_hil.schema.scenario import find_scenario
     from sdc_hil.service import daemon
-    from sdc_hil.service.command.operator import JointLimits
 
     s = find_scenario("table2_group1")
-    drive = daemon.emulated_drive(s, 1, None, False, JointLimits(-0.6, 0.55))
+    drive = daemon.emulated_drive(s, 1, None, False, AngleLimits(-0.6, 0.55))
 
     async def main() -> None:
         async with DriveSession(InProcess(), IDS, emulate=drive) as session:

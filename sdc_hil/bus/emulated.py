@@ -9,7 +9,7 @@ import asyncio
 import contextlib
 import threading
 from collections.abc import AsyncIterator
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -17,12 +17,13 @@ from typing import Any
 import can
 import yaml
 
+from firmware_sim.drive import DriveConfig
 from firmware_sim.emulator import Clock, Emulator
 from firmware_sim.faults import FaultInjection
-from firmware_sim.plant import EncoderParams
-from firmware_sim.rig import LoadChannel, LoadKind, LoadProfile, PlantConfig, RigConfig
+from firmware_sim.rig import RigConfig
 from sdc_hil.errors import BusError
 from sdc_hil.fileio import write_text_atomic
+from sdc_hil.schema.load import LoadProfile
 from sdc_hil.schema.scenario import Scenario
 
 # Lockstep cycles are unpaced, for deterministic runs (CI): the drive's 50 ms wall-clock
@@ -33,18 +34,11 @@ SETTLE_S = 0.02  # before the emulator stops: time to take the controller's fina
 
 
 def rig_of(s: Scenario, seed: int, **overrides: Any) -> RigConfig:
-    p, e, d = s.plant, s.encoders, s.disturbance
-    # The scenario's plant has no end stops (the paper's runs stay inside their limits).
-    plant = PlantConfig(**{f.name: getattr(p, f.name) for f in fields(PlantConfig)
-                           if hasattr(p, f.name)})
-    encoders = EncoderParams(
-        motor_counts_per_rev=e.motor_counts_per_rev, link_counts_per_rev=e.link_counts_per_rev,
-        noise_counts=e.noise_counts, velocity_filter_hz=e.velocity_filter_hz,
-        velocity_source=e.velocity_source.value, velocity_noise=e.velocity_noise,
-    )
-    load = LoadProfile(kind=LoadKind(d.kind.value), time=d.time, magnitude=d.magnitude,
-                       duration=d.duration, channel=LoadChannel(d.channel.value))
-    return RigConfig(plant=plant, encoders=encoders, load=load, ts=s.ts, seed=seed, **overrides)
+    """The scenario's rig; its drive applies torque as the scenario's drive timing says."""
+    drive = replace(overrides.pop("drive", DriveConfig()), application=s.drive.application,
+                    latency_s=s.drive.latency_s)
+    return RigConfig(plant=s.plant, encoders=s.encoders, load=s.disturbance, drive=drive,
+                     ts=s.ts, seed=seed, **overrides)
 
 
 def _plain(value: Any) -> Any:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from sdc_hil.schema.controller import Limits
+from sdc_hil.schema.limits import Limits
 
 from .model import N_JOINT, DiscreteModel
 
@@ -71,7 +71,7 @@ class Controller:
         """New joint-angle bounds (the operator's soft limits) from the next step on; a no-op for
         a controller without `limits`."""
         if self.limits is not None:
-            self.limits = replace(self.limits, y_min=lower, y_max=upper)
+            self.limits = replace(self.limits, lower=lower, upper=upper)
 
     def applied(self, u: float) -> None:
         """The loop applied u instead of the last step's torque (a stop or disable fades it): a

@@ -95,7 +95,7 @@ def run_on_bus(s: Scenario, name: str, seed: int, *, clock: Clock = Clock.LOCKST
     """In process over the virtual bus, the emulator a task on the loop's event loop;
     lockstep unpaced, realtime paced at Ts."""
     if settings is None:
-        settings = LoopSettings(period_s=s.ts, paced=clock is Clock.REALTIME)
+        settings = LoopSettings(period_s=s.ts, lockstep=clock is not Clock.REALTIME)
     rig = rig_of(s, seed)
     if clock is Clock.LOCKSTEP:
         rig = replace(rig, drive=replace(rig.drive, watchdog_s=LOCKSTEP_WATCHDOG_S))
@@ -174,7 +174,7 @@ def run_against_process(s: Scenario, name: str, seed: int, *, channel: str = "vc
                         cycles: int | None = None, ready_timeout_s: float = 60.0,
                         extra: list[str] | None = None, capture: Path | None = None) -> BusRun:
     if settings is None:
-        settings = LoopSettings(period_s=s.ts, paced=clock is Clock.REALTIME)
+        settings = LoopSettings(period_s=s.ts, lockstep=clock is not Clock.REALTIME)
     return asyncio.run(_run_against_process(s, name, seed, channel, Clock(clock), settings,
                                             cycles or s.steps, ready_timeout_s, extra,
                                             capture))

@@ -14,30 +14,14 @@ class Margin(str, Enum):
 
 
 @dataclass(frozen=True)
-class Limits:
-    """Joint-angle limits (the CBF bounds, rad) and torque bounds (N m)."""
-
-    y_min: float = -0.5
-    y_max: float = 0.5
-    u_min: float = -12.0
-    u_max: float = 12.0
-
-    def __post_init__(self) -> None:
-        if not self.y_min < self.y_max:
-            raise ValueError(f"lower limit {self.y_min} must be below upper limit {self.y_max}")
-        if not self.u_min < self.u_max:
-            raise ValueError(f"torque min {self.u_min} must be below torque max {self.u_max}")
-
-
-@dataclass(frozen=True)
 class ControllerSettings:
     """Controller tuning: the paper's N = 10, Q = 1e4, p = -100, but R = 1e-2 (see r)."""
 
     horizon: int = 10
     q_angle: float = 1e4  # weight on the output angle error, 1/rad^2
-    q_velocity: float = 1e-2  # small weight on both velocities (paper-notes 3)
-    # Input weight, 1/(N m)^2. The paper's 1e-3 limit-cycles at ~220 Hz near the angle limits
-    # on the emulated rig (measured, README "Tuning"); 1e-2 keeps the same tracking.
+    q_velocity: float = 1e-2  # small weight on both velocities; assumed (README, "Assumptions")
+    # Input weight, 1/(N m)^2. The paper's 1e-3 limit-cycles near the angle limits on the
+    # emulated rig (README, "Assumptions"); 1e-2 keeps the same tracking.
     r: float = 1e-2
     pole: float = -100.0  # DOB continuous pole, 1/s
     gamma1: float = 0.5  # CBF rates in (0, 1] (the paper's rho_1, rho_2)

@@ -38,14 +38,16 @@ from sdc_hil.bus.session import BusChannel, DriveSession, InProcess, Transport
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.fileio import write_json_atomic
 from sdc_hil.runtime.jitter import format_summary
-from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopResult, LoopSettings
+from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopResult
 from sdc_hil.runtime.realtime import RealtimeReport, apply, background_thread, gc_frozen
 from sdc_hil.runtime.references import Scripted
-from sdc_hil.runtime.supervisor import Mode, SoftLimits, Supervisor
+from sdc_hil.runtime.supervisor import Mode, Supervisor
+from sdc_hil.schema.limits import AngleLimits
+from sdc_hil.schema.loop import LoopSettings
 from sdc_hil.schema.scenario import Scenario, find_scenario, scenario_controller
-from sdc_hil.service.command.operator import JointLimits, Operator, ServiceInfo, load_soft_limits
+from sdc_hil.service.command.operator import Operator, ServiceInfo, load_soft_limits
 
-from .config import BusSpec, RecordingSettings, ServiceConfig, Start
+from .config import BusSpec, RecordingSettings, ServiceConfig, Start, loop_settings
 from .notify import SystemdNotify, WatchdogPinger, watchdog_interval
 
 if TYPE_CHECKING:
@@ -130,7 +132,7 @@ class ServeResult:
 
 
 def emulated_drive(s: Scenario, node_id: int, watchdog_s: float | None, scripted: bool,
-                   hard: JointLimits) -> EmulatedDrive:
+                   hard: AngleLimits) -> EmulatedDrive:
     """The scenario's rig, with end stops END_STOP_MARGIN beyond the hard limits (a joint left
     unpowered under load comes to rest there, as on a rig); its load profile only when the
     scenario runs from the start (the profile's times count from the emulator's start, which
@@ -155,8 +157,8 @@ class Plan:
     scenario: Scenario
     settings: LoopSettings
     cycles: int | None
-    hard: JointLimits
-    soft: JointLimits
+    hard: AngleLimits
+    soft: AngleLimits
     zero: np.ndarray | None  # encoder zero offsets to subtract, from the calibration
 
 
@@ -168,15 +170,15 @@ def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
 
         cal = load_calibration(cfg.calibration)
         s, zero = apply_calibration(s, cal), zero_offsets(cal)
-    if cfg.loop.period_ms is not None:
-        s = at_period(s, cfg.loop.period_ms / 1e3)
-    settings = cfg.loop.settings(s.ts, emulate)
-    hard = JointLimits(*(cfg.limits.hard or (s.limits.lower, s.limits.upper)))
+    if cfg.loop.period_s is not None:
+        s = at_period(s, cfg.loop.period_s)
+    settings = loop_settings(cfg.loop, s.ts, emulate)
+    hard = cfg.limits.hard or s.limits.angle
     soft_file = Path(cfg.limits.soft_file) if cfg.limits.soft_file else None
     if soft_file is not None and soft_file.exists():
         soft = load_soft_limits(soft_file, hard)
     else:
-        soft = JointLimits(s.limits.lower, s.limits.upper)
+        soft = s.limits.angle
         if not hard.contains(soft.lower, soft.upper):
             raise ConfigError(cfg.scenario, "limits", f"the scenario's limits [{soft.lower:g}, "
                               f"{soft.upper:g}] leave the rig's hard limits [{hard.lower:g}, "
@@ -254,10 +256,10 @@ def _control_loop(cfg: ServiceConfig, p: Plan, link: ControllerLink, events: Ser
     s = p.scenario
     ctrl = scenario_controller(s, cfg.controller)
     ctrl.set_angle_limits(p.soft.lower, p.soft.upper)
-    supervisor = Supervisor(SoftLimits(p.soft.lower, p.soft.upper),
+    supervisor = Supervisor(p.soft,
                             Scripted(lambda t: float(s.reference(t)), s.name)
                             if cfg.start is Start.SCENARIO else None)
-    recorder = open_recorder(cfg.recording, s, p.settings.period_s)
+    recorder = open_recorder(cfg.recording, s, s.ts)
     if recorder is not None:
         stack.callback(_close_recorder, recorder)
     return ControlLoop(link, ctrl, supervisor.reference, p.settings, p.cycles, events,
@@ -299,7 +301,7 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, transport: Transport
                      transport)
         rt = apply(cfg.realtime)  # before the link: its receive thread inherits them
         control = _control_loop(cfg, p, drive.connect(), events, stack)
-        events.running = (f"running: {cfg.controller} at {1 / settings.period_s:g} Hz on "
+        events.running = (f"running: {cfg.controller} at {1 / p.scenario.ts:g} Hz on "
                           f"{bus.interface}:{bus.channel}; real time: {rt.summary()}")
         if cfg.socket is not None:
             server = await start_command_server(cfg, p, control, bus, rt.summary())
@@ -386,8 +388,8 @@ def _report(cfg: ServiceConfig, p: Plan, bus: BusSpec, served: ServeResult,
     events.stopping(f"stopped: {ended}; drive disabled")
     tracking = measured_tracking(s, result)
     out.write(f"{result.cycles} cycles of {controller} on {bus.interface}:{bus.channel}"
-              f" ({'paced' if settings.paced else 'lockstep'}, period "
-              f"{settings.period_s * 1e3:g} ms)\n")
+              f" ({'lockstep' if settings.lockstep else 'paced'}, period "
+              f"{s.ts * 1e3:g} ms)\n")
     out.write(format_summary(result.jitter) + "\n")
     out.write(f"rejected frames: {result.rejects or 'none'}; drive emergencies: "
               f"{result.emergencies}\n")
