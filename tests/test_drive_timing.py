@@ -21,8 +21,8 @@ from numpy.testing import assert_array_equal
 
 from firmware_sim.drive import Application, DriveConfig, DriveFirmware, DriveState
 from firmware_sim.emulator import Clock, Emulator
-from firmware_sim.plant import Plant, PlantParams
-from firmware_sim.rig import LoadKind, LoadProfile, PlantConfig, RigConfig
+from firmware_sim.plant import Plant
+from firmware_sim.rig import RigConfig
 from sdc_hil.bus.frames import (
     ControlWord,
     FeedbackVel,
@@ -35,13 +35,15 @@ from sdc_hil.bus.frames import (
     encode,
 )
 from sdc_hil.errors import ConfigError
+from sdc_hil.schema.load import LoadKind, LoadProfile
 from sdc_hil.schema.loader import build
+from sdc_hil.schema.plant import PlantParams
 
 IDS = FrameIds(1)
 TS = 1e-3
 X0 = (0.01, 0.3, -0.005, -0.2)
 # Linear plant: no Coulomb friction, viscous on both sides (the rig's values).
-LINEAR = PlantConfig(coulomb_motor=0.0, initial_state=X0)
+LINEAR = PlantParams(coulomb_motor=0.0, initial_state=X0)
 # Tolerances, per state component relative to the reference's largest magnitude. RK4 with the
 # rig's h = ts/10 (|lambda| h ~ 0.03) against the exact ZOH solution: measured <= 3.4e-8 after
 # one period, 2.2e-6 after 20 periods of random torques. A torque edge misplaced by 1 us
@@ -104,7 +106,7 @@ def scaled_error(got: np.ndarray, want: np.ndarray) -> float:
 # --- plant: integration to arbitrary instants -------------------------------------------------
 
 
-PARAMS = LINEAR.params()
+PARAMS = LINEAR
 
 
 @pytest.mark.parametrize("tau", [0.0, 1e-5, 0.37e-3, 0.5e-3, 0.77e-3, 0.99e-3, TS])
@@ -309,8 +311,8 @@ def test_bad_timing_settings_name_their_key(data: dict[str, Any], key: str, mess
 
 def test_latency_beyond_the_period_is_refused_by_the_rig() -> None:
     with pytest.raises(ConfigError, match=r"rig.yaml: drive: latency_s must be <= ts"):
-        RigConfig.from_dict({"ts": 1e-3, "drive": {"latency_s": 1.5e-3}}, "rig.yaml")
-    rig = RigConfig.from_dict({"drive": {"application": "synchronous"}})
+        build(RigConfig, {"ts": 1e-3, "drive": {"latency_s": 1.5e-3}}, "rig.yaml")
+    rig = build(RigConfig, {"drive": {"application": "synchronous"}}, "<rig>")
     assert rig.drive.application is Application.SYNCHRONOUS
     with pytest.raises(ValueError, match="application must be one of"):
         DriveConfig(application="cyclic")  # type: ignore[arg-type]

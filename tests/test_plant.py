@@ -13,7 +13,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
-from firmware_sim.plant import EncoderParams, Encoders, Plant, PlantParams
+from firmware_sim.plant import Encoders, Plant
+from sdc_hil.schema.encoders import EncoderParams
+from sdc_hil.schema.plant import PlantParams
 
 J_M, I_M, K_M = 0.54e-3, 1e-3, 38.5
 TS = 1e-3
