@@ -20,6 +20,7 @@ from firmware_sim.emulator import Emulator
 from firmware_sim.faults import FaultInjection
 from sdc_hil.bus.emulated import rig_of
 from sdc_hil.bus.frames import ControlWord, FaultCode, decode_message
+from sdc_hil.core.registry import scenario_controller
 from sdc_hil.experiments import bus_runner
 from sdc_hil.experiments.bus_runner import run_on_bus
 from sdc_hil.experiments.metrics import compute
@@ -28,7 +29,6 @@ from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.runner import run
 from sdc_hil.runtime.foreground import Interrupted
 from sdc_hil.runtime.loop import ControlLoop, LoopSettings
-from sdc_hil.schema.scenario import scenario_controller
 from tests.harness import emulated
 
 pytestmark = pytest.mark.timeout(240)

@@ -32,6 +32,7 @@ from sdc_hil.bus.capture import CaptureError, CaptureWriter
 from sdc_hil.bus.emulated import rig_of
 from sdc_hil.bus.frames import FrameIds
 from sdc_hil.cli import main
+from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import SdcError
 from sdc_hil.experiments.bus_runner import BusRun, run_on_bus
 from sdc_hil.experiments.metrics import METRICS, compute
@@ -46,7 +47,7 @@ from sdc_hil.experiments.replay import (
 )
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.runtime.loop import ControlLoop, LoopSettings
-from sdc_hil.schema.scenario import Scenario, scenario_controller, scenario_dir
+from sdc_hil.schema.scenario import Scenario, scenario_dir
 from tests.harness import emulated
 
 pytestmark = pytest.mark.timeout(240)

@@ -37,7 +37,6 @@ from hypothesis import strategies as st
 
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.runtime.idle import IdleTime
-from sdc_hil.runtime.realtime import BACKGROUND_NICE
 from sdc_hil.service.command import trajectory, verbs
 from sdc_hil.service.command.client import BadReply, DaemonTimeout, DaemonUnavailable, request
 from sdc_hil.service.command.server import COST_HALF_LIFE_S, CommandServer, CommandSocketError
@@ -57,6 +56,7 @@ from sdc_hil.service.command.wire import (
     parse_reply,
     parse_request,
 )
+from sdc_hil.threads import BACKGROUND_NICE
 
 pytestmark = pytest.mark.timeout(60)
 REPO = Path(__file__).resolve().parents[1]

@@ -20,9 +20,6 @@
 Imports are read with `ast` from every module: module level, inside functions, and under
 `if TYPE_CHECKING:` (a typing-only import is still a dependency between the layers). Relative
 imports are resolved against the importing module's package.
-
-Edges the present tree still has against rules 1 and 2 are listed by name below, each to be
-removed; an entry that no longer matches an import fails too, so the lists only shrink.
 """
 
 from __future__ import annotations
@@ -31,8 +28,6 @@ import ast
 import re
 from collections.abc import Iterator
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("sdc_hil", "firmware_sim")
@@ -59,19 +54,6 @@ ENTRY_POINT = "sdc_hil.cli"
 FIRMWARE_MAY_USE = ("sdc_hil.errors", "sdc_hil.schema", "sdc_hil.bus.frames")
 # The only importers of firmware_sim inside sdc_hil (module names or package prefixes).
 FIRMWARE_GATES = ("sdc_hil.bus.emulated", "sdc_hil.experiments")
-
-# (importing module, imported module or package): known violations of rule 1, to be removed.
-KNOWN_LAYER_VIOLATIONS = {
-    ("sdc_hil.schema.scenario", "sdc_hil.core"):
-        "to be removed: Scenario builds controllers and discretizes (core) inside the schema",
-    ("sdc_hil.bus.capture", "sdc_hil.runtime.realtime"):
-        "to be removed: the capture's writer thread uses runtime's background_thread",
-}
-# (importing module, imported module or package): known violations of rule 2, to be removed.
-KNOWN_FIRMWARE_IMPORTS = {
-    ("sdc_hil.calibration.cli", "firmware_sim.rig"): "to be removed: --emulate-rig loads a rig",
-    ("sdc_hil.calibration.session", "firmware_sim"): "to be removed: --emulate builds the emulator",
-}
 
 
 def module_name(path: Path) -> str:
@@ -132,10 +114,6 @@ def within(name: str, prefix: str) -> bool:
     return name == prefix or name.startswith(prefix + ".")
 
 
-def allowed(edge: tuple[str, str], known: dict[tuple[str, str], str]) -> bool:
-    return any(edge[0] == imp and within(edge[1], tgt) for imp, tgt in known)
-
-
 def rank(package: str) -> int:
     if package in RANK:
         return RANK[package]
@@ -184,24 +162,15 @@ def test_every_sdc_hil_package_has_a_layer() -> None:
 
 
 def test_layers_import_only_downwards() -> None:
-    new = [e for e in layer_violations() if not allowed(e, KNOWN_LAYER_VIOLATIONS)]
+    new = layer_violations()
     listing = "\n".join(f"  {a} -> {b}" for a, b in new)
     assert not new, f"imports against the layer order:\n{listing}"
 
 
 def test_only_the_emulated_bus_and_the_experiments_import_firmware_sim() -> None:
-    new = [e for e in firmware_violations() if not allowed(e, KNOWN_FIRMWARE_IMPORTS)]
+    new = firmware_violations()
     assert not new, ("firmware_sim imported outside sdc_hil/bus/emulated.py and "
                      "sdc_hil/experiments/:\n" + "\n".join(f"  {a} -> {b}" for a, b in new))
-
-
-@pytest.mark.parametrize(("known", "violations"), [
-    (KNOWN_LAYER_VIOLATIONS, layer_violations), (KNOWN_FIRMWARE_IMPORTS, firmware_violations)],
-    ids=["layers", "firmware_sim"])
-def test_the_known_violations_are_still_there(known, violations) -> None:
-    present = violations()
-    stale = [k for k in known if not any(allowed(e, {k: ""}) for e in present)]
-    assert not stale, f"fixed, so remove from the list in tests/test_layout.py: {stale}"
 
 
 # --- the README's layout table ------------------------------------------------------------------

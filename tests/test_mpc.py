@@ -25,7 +25,6 @@ from sdc_hil.schema.limits import Limits
 from sdc_hil.schema.load import LoadChannel, LoadKind, LoadProfile
 from sdc_hil.schema.plant import PlantParams
 from sdc_hil.schema.scenario import (
-    NominalSpec,
     ReferenceKind,
     ReferenceSpec,
     Scenario,
@@ -311,7 +310,7 @@ def offset_scenario(channel: LoadChannel, method: Discretization) -> Scenario:
         discretization=method,
         plant=PlantParams(J_m=0.54e-3, coulomb_motor=0.0, coulomb_link=0.0,
                         viscous_motor=1e-3, viscous_link=1e-3),
-        nominal=NominalSpec(J_0=0.70e-3),
+        nominal=JointParams(J_0=0.70e-3),
         limits=Limits(lower=-0.5, upper=0.5),
         reference=ReferenceSpec(kind=ReferenceKind.HOLD, offset=0.0, target=0.2, start=0.0,
                                 rise_time=0.3),
@@ -550,7 +549,7 @@ def gear_scenario(method: Discretization, reference: ReferenceSpec) -> Scenario:
         discretization=method,
         plant=PlantParams(J_m=0.54e-3 / N**2, N_m=N, coulomb_motor=0.0, viscous_motor=0.0,
                         coulomb_link=0.0, viscous_link=0.0),
-        nominal=NominalSpec(J_0=0.70e-3 / N**2, N_m=N),
+        nominal=JointParams(J_0=0.70e-3 / N**2, N_m=N),
         limits=Limits(lower=-0.5, upper=0.5, torque_min=-12.0 / N, torque_max=12.0 / N),
         reference=reference,
         encoders=EncoderParams(noise_counts=0.0, velocity_noise=0.0),

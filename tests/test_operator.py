@@ -22,6 +22,7 @@ import pytest
 
 from sdc_hil.bus.emulated import rig_of
 from sdc_hil.bus.frames import ControlWord, StatusBits
+from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import ConfigError
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
@@ -29,7 +30,6 @@ from sdc_hil.runtime.references import Jog, Sine
 from sdc_hil.runtime.supervisor import Mode, Supervisor
 from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.load import LoadKind, LoadProfile
-from sdc_hil.schema.scenario import scenario_controller
 from sdc_hil.service.command import wire as proto
 from sdc_hil.service.command.operator import (
     CommandRefused,

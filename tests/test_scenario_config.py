@@ -13,11 +13,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sdc_hil.core.model import Discretization
-from sdc_hil.core.registry import FACTORIES
+from sdc_hil.core.registry import FACTORIES, scenario_controller
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.experiments.runner import encoders_of, plant_of
 from sdc_hil.schema.loader import build
-from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_controller
+from sdc_hil.schema.scenario import Scenario, load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -275,3 +275,12 @@ def test_build_raises_only_config_error(data: Any) -> None:
         assert len(str(err).splitlines()) == 1 and str(err).startswith("h.yaml")
         return
     assert isinstance(s, Scenario)
+
+
+def test_the_schema_names_every_registered_controller() -> None:
+    """A scenario's controller names are checked against schema.controller.CONTROLLERS, the
+    controllers are built by core.registry: the two must list the same names."""
+    from sdc_hil.core.registry import FACTORIES
+    from sdc_hil.schema.controller import CONTROLLERS
+
+    assert tuple(FACTORIES) == CONTROLLERS

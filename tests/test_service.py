@@ -717,7 +717,8 @@ def test_writer_threads_drop_to_background_priority() -> None:
     process (threads inherit the policy): they must not compete with the loop."""
     import threading
 
-    from sdc_hil.runtime.realtime import BACKGROUND_NICE, background_thread, set_fifo
+    from sdc_hil.runtime.realtime import set_fifo
+    from sdc_hil.threads import BACKGROUND_NICE, background_thread
 
     seen: dict[str, int] = {}
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import can
 
 from sdc_hil.errors import SdcError
-from sdc_hil.runtime.realtime import background_thread
+from sdc_hil.threads import background_thread
 
 log = logging.getLogger(__name__)
 

@@ -41,6 +41,11 @@ def rig_of(s: Scenario, seed: int, **overrides: Any) -> RigConfig:
                      ts=s.ts, seed=seed, **overrides)
 
 
+def load_rig(path: str | Path) -> RigConfig:
+    """A rig file (`python -m firmware_sim --rig`'s); ConfigError names the file, key and reason."""
+    return RigConfig.from_file(path)
+
+
 def _plain(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _plain(v) for k, v in value.items()}

@@ -31,10 +31,9 @@ def _target(args: argparse.Namespace, s: Scenario) -> Target:
 
     if not args.emulate:
         return Target(args.interface, args.channel, args.node, lockstep=args.lockstep)
-    from firmware_sim.rig import RigConfig
-    from sdc_hil.bus.emulated import rig_of
+    from sdc_hil.bus.emulated import load_rig, rig_of
 
-    rig = RigConfig.from_file(args.emulate_rig) if args.emulate_rig else rig_of(s, args.seed)
+    rig = load_rig(args.emulate_rig) if args.emulate_rig else rig_of(s, args.seed)
     return Target(emulate=rig)
 
 

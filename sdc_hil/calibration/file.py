@@ -20,7 +20,8 @@ import yaml
 from sdc_hil.errors import ConfigError
 from sdc_hil.fileio import write_text_atomic
 from sdc_hil.schema.loader import build, load_yaml
-from sdc_hil.schema.scenario import NominalSpec, Scenario
+from sdc_hil.schema.nominal import JointParams
+from sdc_hil.schema.scenario import Scenario
 
 METHODS = ("nominal", "zero", "identify", "zero+identify")
 
@@ -120,7 +121,7 @@ def apply_calibration(s: Scenario, cal: Calibration) -> Scenario:
     if not math.isclose(cal.N_m, s.nominal.N_m, rel_tol=1e-9):
         raise ConfigError(s.name, "nominal.N_m", f"gear ratio {s.nominal.N_m:g} differs from "
                           f"the calibration's {cal.N_m:g}: calibrated on another rig?")
-    return replace(s, nominal=NominalSpec(J_0=cal.J_m, I_m=cal.I_m, K_m=cal.K_m, N_m=cal.N_m))
+    return replace(s, nominal=JointParams(J_0=cal.J_m, I_m=cal.I_m, K_m=cal.K_m, N_m=cal.N_m))
 
 
 def zeroed(x: np.ndarray, cal: Calibration) -> np.ndarray:

@@ -36,7 +36,7 @@ from .file import Calibration, Fit, apply_calibration
 from .identify import CalibrationError, Identified, IdentifyOptions, identify
 
 if TYPE_CHECKING:
-    from firmware_sim.rig import RigConfig
+    from sdc_hil.bus.emulated import RigConfig
 
 COUNT = POSITION.scale  # rad per encoder count, as the frames carry positions
 
@@ -168,7 +168,7 @@ def run_identify(target: Target, s: Scenario, base: Calibration, seconds: float 
     model_s = apply_calibration(s, base)
     cycles = int(round(seconds / s.ts))
     limits = s.limits
-    model = discretize(model_s.nominal.params(), s.ts, s.discretization)
+    model = discretize(model_s.nominal, s.ts, s.discretization)
     ctrl = ExcitationController(model, s.controller, limits, exc, cycles, zero=base)
     reference = Multisine(limits, exc, seconds)
     settings = LoopSettings(period_s=s.ts, lockstep=not target.paced)

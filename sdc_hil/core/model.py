@@ -14,35 +14,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
 from scipy.linalg import expm
 
-
-class Discretization(str, Enum):
-    EULER = "euler"  # eq. (16): reproduces the paper, unstable for this plant
-    ZOH = "zoh"  # exact zero-order hold: neutral, the default
-
-
-@dataclass(frozen=True)
-class JointParams:
-    """Nominal model parameters, SI units."""
-
-    J_0: float  # nominal motor inertia, kg m^2
-    I_m: float  # link inertia, kg m^2
-    K_m: float  # joint stiffness, N m/rad
-    N_m: float = 1.0  # gear ratio
-
-    def __post_init__(self) -> None:
-        for name in ("J_0", "I_m", "K_m", "N_m"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-
-    @property
-    def mode_frequency(self) -> float:
-        """Undamped flexible-mode frequency, rad/s (about 331 rad/s for the paper's rig)."""
-        return float(np.sqrt(self.K_m / (self.J_0 * self.N_m**2) + self.K_m / self.I_m))
+from sdc_hil.schema.nominal import Discretization, JointParams
 
 
 @dataclass(frozen=True)

@@ -6,10 +6,11 @@ from collections.abc import Callable
 
 from sdc_hil.schema.controller import ControllerSettings, Margin
 from sdc_hil.schema.limits import Limits
+from sdc_hil.schema.scenario import Scenario, input_delay
 
 from .controller import Controller
 from .lqr import LqrCbfController
-from .model import DiscreteModel
+from .model import DiscreteModel, discretize
 from .mpc import MpcController, MpcFeatures
 
 Factory = Callable[[DiscreteModel, ControllerSettings, Limits], Controller]
@@ -56,3 +57,10 @@ def make_controller(
             f"unknown controller {name!r}; choose from {', '.join(FACTORIES)}"
         ) from None
     return factory(model, settings, limits)
+
+
+def scenario_controller(s: Scenario, name: str) -> Controller:
+    """The named controller on the scenario's nominal model, limits and settings, predicting
+    with the input delay the scenario's drive implies (or its controller says)."""
+    model = discretize(s.nominal, s.ts, s.discretization, input_delay(s))
+    return make_controller(name, model, s.controller, s.limits)

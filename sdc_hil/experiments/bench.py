@@ -40,9 +40,10 @@ import numpy as np
 import piqp
 
 from sdc_hil.core.mpc import MpcController, new_solver
+from sdc_hil.core.registry import scenario_controller
 from sdc_hil.fileio import finite_or_null, write_json_atomic
 from sdc_hil.schema.controller import ControllerSettings
-from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_controller, scenario_dir
+from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_dir
 from sdc_hil.tables import Column, Table
 
 from .runner import drive_plant, encoders_of, plant_of

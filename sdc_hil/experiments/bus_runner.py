@@ -29,10 +29,11 @@ from firmware_sim.trace import RigTrace
 from sdc_hil.bus.emulated import LOCKSTEP_WATCHDOG_S, EmulatedDrive, Placement, rig_of, write_rig
 from sdc_hil.bus.session import BusChannel, DriveSession, InProcess
 from sdc_hil.core.controller import Controller
+from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import BusError
 from sdc_hil.runtime.foreground import run_in_foreground
 from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
-from sdc_hil.schema.scenario import Scenario, scenario_controller
+from sdc_hil.schema.scenario import Scenario
 
 from .runner import Trace
 

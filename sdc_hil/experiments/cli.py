@@ -16,11 +16,11 @@ from sdc_hil.schema.argtypes import node_id, positive_float, positive_int
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from sdc_hil.fileio import write_json_atomic
-    from sdc_hil.schema.scenario import load_scenario
+    from sdc_hil.schema.scenario import find_scenario
 
     from .experiment import as_json, print_table, run_experiment
 
-    s = load_scenario(args.scenario)
+    s = find_scenario(args.scenario)
     if args.trials:
         from dataclasses import replace
 
@@ -102,7 +102,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add experiment, reproduce, bench, demo and replay to the `sdc-hil` subcommands."""
     e = sub.add_parser("experiment", help="run a scenario file and print its metrics")
-    e.add_argument("scenario", help="scenario YAML (see config/scenarios)")
+    e.add_argument("scenario", help="scenario file, or a built-in name (table2_group1, ...)")
     e.add_argument("--controllers", type=controllers, default=None,
                    help="comma-separated names (default: the scenario's list)")
     e.add_argument("--trials", type=positive_int, default=None, help="override the trial count")

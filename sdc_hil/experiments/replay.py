@@ -62,10 +62,11 @@ from sdc_hil.bus.frames import (
     decode_message,
     next_counter,
 )
+from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import FrameError
 from sdc_hil.runtime.loop import predict, ramp_torque
 from sdc_hil.schema.loop import ramp_cycles
-from sdc_hil.schema.scenario import Scenario, scenario_controller
+from sdc_hil.schema.scenario import Scenario
 
 if TYPE_CHECKING:
     from .runner import Trace

@@ -12,9 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_sim.plant import Encoders, Plant
+from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import ConfigError
 from sdc_hil.schema.load import LoadChannel
-from sdc_hil.schema.scenario import Scenario, scenario_controller
+from sdc_hil.schema.scenario import Scenario
 
 
 @dataclass(frozen=True)

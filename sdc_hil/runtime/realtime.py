@@ -22,7 +22,6 @@ import errno
 import gc
 import logging
 import os
-import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -86,22 +85,6 @@ def set_fifo(priority: int) -> str | None:
         return _why(exc.errno or 0, f"needs CAP_SYS_NICE or an RLIMIT_RTPRIO of {priority}: "
                                     f"LimitRTPRIO={priority} in the unit")
     return None
-
-
-BACKGROUND_NICE = 10
-
-
-def background_thread() -> None:
-    """Make the calling thread ordinary, low-priority work: SCHED_OTHER at nice 10, even when
-    the process runs SCHED_FIFO (threads inherit the policy). For the writer threads that take
-    recordings and captures off the control path: they must never compete with the loop at
-    its real-time priority. Silent when refused: they then run as they were started."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        # Linux: a thread's nice value is per thread, addressed by its thread id.
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICE)
-    except OSError:
-        log.debug("could not lower this thread's priority", exc_info=True)
 
 
 def set_affinity(cpus: tuple[int, ...]) -> str | None:

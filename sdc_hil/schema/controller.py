@@ -6,6 +6,11 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
+# The controllers by name (core/registry.py builds them): SDC-MPC, the paper's baselines and
+# the ablations. Named here so a scenario file is checked where it is read.
+CONTROLLERS = ("sdc_mpc", "mpc", "mpc_dob", "mpc_cbf", "robust_mpc", "sdc_mpc_nomargin",
+               "sdc_mpc_hard", "lqr_cbf")
+
 
 class Margin(str, Enum):
     NONE = "none"

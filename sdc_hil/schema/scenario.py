@@ -15,33 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-from sdc_hil.core.controller import Controller
-from sdc_hil.core.model import Discretization, JointParams, discretize
-from sdc_hil.core.registry import FACTORIES, make_controller
-
-from .controller import ControllerSettings
+from .controller import CONTROLLERS, ControllerSettings
 from .drive import DriveTiming
 from .encoders import EncoderParams
 from .limits import Limits
 from .load import LoadProfile
 from .loader import build, load_yaml
+from .nominal import Discretization, JointParams
 from .plant import PlantParams
-
-
-@dataclass(frozen=True)
-class NominalSpec:
-    """The model the controller is given: only J_0 differs from the truth by default."""
-
-    J_0: float = 0.70e-3
-    I_m: float = 1.0e-3
-    K_m: float = 38.5
-    N_m: float = 1.0
-
-    def params(self) -> JointParams:
-        return JointParams(J_0=self.J_0, I_m=self.I_m, K_m=self.K_m, N_m=self.N_m)
-
-    def __post_init__(self) -> None:
-        self.params()  # validates
 
 
 class ReferenceKind(str, Enum):
@@ -102,7 +83,7 @@ class Scenario:
     discretization: Discretization = Discretization.ZOH
     controllers: tuple[str, ...] = ("sdc_mpc", "mpc", "lqr_cbf")
     plant: PlantParams = field(default_factory=PlantParams)
-    nominal: NominalSpec = field(default_factory=NominalSpec)
+    nominal: JointParams = field(default_factory=JointParams)  # what the controller is given
     limits: Limits = field(default_factory=Limits)
     reference: ReferenceSpec = field(default_factory=ReferenceSpec)
     disturbance: LoadProfile = field(default_factory=LoadProfile)
@@ -128,20 +109,13 @@ class Scenario:
         if self.seed < 0:
             raise ValueError(f"seed must be non-negative, got {self.seed}")
         for name in self.controllers:
-            if name not in FACTORIES:
-                raise ValueError(
-                    f"controllers: unknown controller {name!r}; choose from {', '.join(FACTORIES)}"
-                )
+            if name not in CONTROLLERS:
+                raise ValueError(f"controllers: unknown controller {name!r}; choose from "
+                                 f"{', '.join(CONTROLLERS)}")
 
     @property
     def steps(self) -> int:
         return int(round(self.duration / self.ts))
-
-
-def scenario_controller(s: Scenario, name: str) -> Controller:
-    """The named controller on the scenario's nominal model, limits and settings."""
-    model = discretize(s.nominal.params(), s.ts, s.discretization, input_delay(s))
-    return make_controller(name, model, s.controller, s.limits)
 
 
 def input_delay(s: Scenario) -> float:

@@ -35,17 +35,19 @@ import numpy as np
 from sdc_hil.bus.frames import FrameIds
 from sdc_hil.bus.link import ControllerLink
 from sdc_hil.bus.session import BusChannel, DriveSession, InProcess, Transport
+from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.fileio import write_json_atomic
 from sdc_hil.runtime.jitter import format_summary
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopResult
-from sdc_hil.runtime.realtime import RealtimeReport, apply, background_thread, gc_frozen
+from sdc_hil.runtime.realtime import RealtimeReport, apply, gc_frozen
 from sdc_hil.runtime.references import Scripted
 from sdc_hil.runtime.supervisor import Mode, Supervisor
 from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.loop import LoopSettings
-from sdc_hil.schema.scenario import Scenario, find_scenario, scenario_controller
+from sdc_hil.schema.scenario import Scenario, find_scenario
 from sdc_hil.service.command.operator import Operator, ServiceInfo, load_soft_limits
+from sdc_hil.threads import background_thread
 
 from .config import BusSpec, RecordingSettings, ServiceConfig, Start, loop_settings
 from .notify import SystemdNotify, WatchdogPinger, watchdog_interval

@@ -26,7 +26,7 @@ import rerun as rr
 
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.runtime.cycle_row import CycleRow
-from sdc_hil.runtime.realtime import background_thread
+from sdc_hil.threads import background_thread
 
 log = logging.getLogger(__name__)
 

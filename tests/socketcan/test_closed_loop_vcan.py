@@ -62,13 +62,14 @@ from sdc_hil.bus.frames import (
     next_counter,
 )
 from sdc_hil.bus.session import BusChannel, DriveSession
+from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import FrameError
 from sdc_hil.experiments.bus_runner import EmulatorProcess
 from sdc_hil.experiments.metrics import compute
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.runner import Trace, run
 from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
-from sdc_hil.schema.scenario import Scenario, scenario_controller
+from sdc_hil.schema.scenario import Scenario
 
 VCAN_CHANNEL = "vcan0"  # the conftest skips this module's tests when it is missing
 SCENARIO = "table2_group1"  # hold 0.47 rad: the reference rises from 0.2 s to 0.8 s

@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from sdc_hil.errors import ConfigError
-from sdc_hil.runtime.realtime import background_thread
 from sdc_hil.runtime.references import Trajectory
+from sdc_hil.threads import background_thread
 
 log = logging.getLogger(__name__)
 
