@@ -22,6 +22,7 @@ import pytest
 
 from sdc_hil.bus.emulated import rig_of
 from sdc_hil.bus.frames import ControlWord, StatusBits
+from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import ConfigError
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
@@ -29,7 +30,6 @@ from sdc_hil.runtime.references import Jog, Sine
 from sdc_hil.runtime.supervisor import Mode, Supervisor
 from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.load import LoadKind, LoadProfile
-from sdc_hil.schema.scenario import scenario_controller
 from sdc_hil.service.command import wire as proto
 from sdc_hil.service.command.operator import (
     CommandRefused,
@@ -389,7 +389,8 @@ def test_a_flag_turns_off_what_the_config_file_turns_on(tmp_path):
 
 
 def test_loop_settings_come_from_the_file_and_flags_in_seconds(tmp_path):
-    from sdc_hil.cli import _service_config, build_parser
+    from sdc_hil.cli import build_parser
+    from sdc_hil.service.cli import _service_config
     from sdc_hil.schema.loop import LoopSettings
 
     cfg = tmp_path / "daemon.yaml"
