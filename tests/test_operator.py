@@ -390,8 +390,8 @@ def test_a_flag_turns_off_what_the_config_file_turns_on(tmp_path):
 
 def test_loop_settings_come_from_the_file_and_flags_in_seconds(tmp_path):
     from sdc_hil.cli import build_parser
-    from sdc_hil.service.cli import _service_config
     from sdc_hil.schema.loop import LoopSettings
+    from sdc_hil.service.cli import _service_config
 
     cfg = tmp_path / "daemon.yaml"
     cfg.write_text("scenario: table2_group1\nstart: scenario\n"
