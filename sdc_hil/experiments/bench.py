@@ -13,12 +13,13 @@ Each solver's objective and first input are compared with PIQP's, so a fast but 
 solver shows.
 
 What a Python user would otherwise pick (do-mpc with IPOPT, cvxpy) is not installed here: their
-figures are printed from the platform notes as references, not measured, beside the paper's.
+figures are printed as references, not measured here, beside the paper's (docs/benchmark.md,
+"Peer figures").
 Every timing is the best of PASSES passes per step: the closed loop is deterministic (seeded
 noise, deterministic solvers; checked), so each pass repeats exactly the same steps, and the
 per-step minimum keeps what each step costs (its iteration count) while dropping the
 preemptions and host stalls that hit a step in one pass and not another (the shared VMs take
-bursts of them; see README "Benchmark"). The first pass alone, as it ran, is printed beside.
+bursts of them; docs/benchmark.md). The first pass alone, as it ran, is printed beside.
 Medians of microsecond timings still vary run to run by up to 2x on the shared VMs: compare
 within one run, as ratios.
 """
@@ -55,8 +56,8 @@ TARGET_STEP_P99_US = 100.0
 TARGET_RATIO = 3.0  # step p99 over bare PIQP p99
 PASSES = 5  # timed passes per step; the per-step best is reported (module docstring)
 PAPER_MS = {5: 3.1, 10: 6.7, 20: 14.2}  # the paper's reported time per MPC step
-PEERS_SOURCE = ("the project's platform notes (reference/platform-notes.md), 'Peer figures for "
-                "one MPC step', measured on the same VM type")
+PEERS_SOURCE = ("docs/benchmark.md, 'Peer figures': measured once on the same VM type, "
+                "not by this bench")
 PEERS_N10_MS: tuple[tuple[str, float, str], ...] = (
     ("do-mpc 5.1 (CasADi + IPOPT)", 6.9, "p99 ~11 ms"),
     ("cvxpy 1.9 DPP + PIQP", 3.9, ""),
@@ -268,7 +269,8 @@ def _quadprog_runner(slack_scale: float) -> Runner:
 
     On the QP as given (slack Hessian 2e8 beside input entries of order 1e-2..1e2) the
     Goldfarb-Idnani method reports "constraints are inconsistent" at most steps where no CBF
-    row is active; scaling the slack column by 1e-2 removes that (measured).
+    row is active; scaling the slack column by 1e-2 removes that (docs/benchmark.md, the two
+quadprog rows).
     """
 
     def run(qp: QpSequence, budget_s: float) -> tuple[np.ndarray, np.ndarray, int]:

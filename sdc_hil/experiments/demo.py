@@ -8,7 +8,7 @@ The loop is paced in real time by the timerfd either way. By default the emulato
 exactly one period per SYNC with the torque held over that period (as a drive applying
 commands synchronously at SYNC); with --clock realtime the plant follows the wall clock and a
 torque takes effect when it arrives, part-way into the period. The MPC does not model that
-input delay yet, and the tracking shows it (README, "Real time").
+input delay yet, and the tracking shows it (docs/realtime.md, "What limits it").
 
 With --capture every CAN frame the controller sees and sends goes to an ASC or BLF file
 (python-can's writers), which `sdc-hil replay` re-runs the controller on.
@@ -46,7 +46,7 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
              plot: Path | None, json_path: Path | None, force_virtual: bool = False,
              clock: Clock = Clock.LOCKSTEP, capture: Path | None = None) -> int:
     # Feedback until 0.8 of the period: in one process the virtual bus round trip alone takes
-    # ~0.45 ms (measured, README "Real time"); the step after it fits in the rest.
+    # about half of it (docs/realtime.md, "What limits it"); the step fits in the rest.
     settings = LoopSettings(period_s=s.ts, watchdog_cycles=DEMO_WATCHDOG_CYCLES,
                             feedback_budget=0.8, summary_every_s=0)
     cycles = int(round(seconds / s.ts))

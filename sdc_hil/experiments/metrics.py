@@ -1,4 +1,4 @@
-"""Metrics of a closed-loop run (SI units; defined in the README, "Metrics").
+"""Metrics of a closed-loop run (SI units; defined in docs/controller.md, "Metrics").
 
 y is the true gear-output angle theta / N_m, e = y - r_c with r_c the reference clipped to
 the limits (or the raw reference, per scenario). MVF and MSF are peak joint speeds max |y_dot|

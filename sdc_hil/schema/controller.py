@@ -24,9 +24,11 @@ class ControllerSettings:
 
     horizon: int = 10
     q_angle: float = 1e4  # weight on the output angle error, 1/rad^2
-    q_velocity: float = 1e-2  # small weight on both velocities; assumed (README, "Assumptions")
+    # Small weight on both velocities; assumed, the paper gives none (docs/controller.md,
+    # "Assumptions").
+    q_velocity: float = 1e-2
     # Input weight, 1/(N m)^2. The paper's 1e-3 limit-cycles near the angle limits on the
-    # emulated rig (README, "Assumptions"); 1e-2 keeps the same tracking.
+    # emulated rig (docs/controller.md, "Assumptions"); 1e-2 keeps the same tracking.
     r: float = 1e-2
     pole: float = -100.0  # DOB continuous pole, 1/s
     gamma1: float = 0.5  # CBF rates in (0, 1] (the paper's rho_1, rho_2)

@@ -2,7 +2,8 @@
 
 A scenario states the true plant, the nominal model the controller sees, limits, torque
 bounds, reference, disturbance profile, encoder noise, discretization and controller settings.
-Every key has a default except `name`; unknown keys are rejected (see README, "Scenario files").
+Every key has a default except `name`; unknown keys are rejected (docs/controller.md,
+"Scenario files").
 """
 
 from __future__ import annotations
