@@ -35,7 +35,7 @@ def psi_matrix(horizon: int, g1: float, g2: float, first_order_row: bool) -> np.
 
     The high-order condition only keeps h >= 0 from states where psi_1 >= 0 too. Under Euler
     psi_1(0) is fixed by the measured state (CB = 0); under ZOH it depends on u_0, and without
-    the psi_1(0) >= 0 row the optimizer may trade it away (measured: 34 mrad overshoot).
+    the psi_1(0) >= 0 row the optimizer may trade it away (docs/controller.md, "CBF").
     """
     if not (0 < g1 <= 1 and 0 < g2 <= 1):
         raise ValueError(f"CBF rates must lie in (0, 1], got {g1}, {g2}")

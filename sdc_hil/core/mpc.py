@@ -18,7 +18,8 @@ PIQP is handed the same QP in scaled units (`solver_scaling`): v = S v' with S =
 torques and a power of two on the slack, and every CBF row times ROW_SCALE, with PIQP's own
 Ruiz equilibration off. Both are exact in floating point (powers of two) and change nothing but
 the conditioning: PIQP needs about a third fewer interior-point iterations than with its own
-equilibration on the QP as given, at the same accuracy (README, "Benchmark").
+equilibration on the QP as given, at the same accuracy (docs/benchmark.md, after the
+targets table).
 """
 
 from __future__ import annotations
@@ -39,9 +40,8 @@ from .model import DiscreteModel, steady_state_map
 from .observer import DisturbanceObserver
 from .prediction import condense
 
-# Solver scaling (see the module docstring): CBF rows scaled by 10..30 with the slack scale of
-# `solver_scaling` took PIQP the fewest iterations on the closed-loop QPs of every scenario and
-# horizon (32: a power of two keeps it exact); its Ruiz equilibration on top only added more.
+# Solver scaling (module docstring): row scales of 10..30 gave PIQP the fewest iterations in
+# every scenario and horizon; 32 is a power of two, so exact. Ruiz on top only adds iterations.
 ROW_SCALE = 32.0
 PRECONDITIONER_ITER = 0
 
@@ -269,8 +269,8 @@ class MpcController(Controller):
             if self._soft:
                 G[:, N] = -r * k
             self._G = G  # scaled, as PIQP has it
-            # One-sided rows: h_l is left out. A huge finite h_l (1e29, even 1e10) makes PIQP
-            # report PRIMAL_INFEASIBLE or stall on feasible problems (measured, PIQP 0.7.0).
+            # One-sided rows: h_l is left out. A huge finite h_l makes PIQP 0.7 report
+            # PRIMAL_INFEASIBLE or stall on feasible problems (docs/controller.md, solver facts).
             kwargs = {"G": np.asfortranarray(G), "h_u": np.zeros(cbf.rows)}
         solver.setup(P=np.asfortranarray(P), c=c, x_l=self._x_l, x_u=self._x_u, **kwargs)
         self._solver = solver
@@ -325,7 +325,8 @@ class MpcController(Controller):
         cbf = self.qp.cbf
         if cbf is not None:
             # Aim at the reference projected onto the safe set: the CBF then guards the approach
-            # instead of being pushed against by a target beyond the limit (README, "Targets").
+            # instead of being pushed against by a target beyond the limit (docs/controller.md,
+            # "Target").
             y_min, y_max = lim.lower, lim.upper
             reference = y_min if reference < y_min else y_max if reference > y_max else reference
         w[self._i_ref] = reference
@@ -367,7 +368,7 @@ class MpcController(Controller):
         """The terminal LQR law on the target, saturated.
 
         Closed-loop on purpose: replaying a shifted previous plan open loop for many failed
-        steps in a row ran the joint away (measured with the hard CBF under a load step).
+        steps in a row ran the joint away (with the hard CBF under a load step).
         """
         x_bar, u_bar = self.targets(d_hat, reference)
         u = u_bar - float(self.qp.k_lqr @ (x - x_bar))
