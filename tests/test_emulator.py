@@ -291,7 +291,7 @@ def test_lockstep_reproduces_the_direct_plant_run(channel: LoadChannel) -> None:
 
     seen, emu = with_rig(rig, body)
     emu_trace = emu.trace()
-    # The same loop without a bus: runner.py's order, the codec's quantization.
+    # The same loop without a bus: experiments/runner.py's order, the codec's quantization.
     plant, enc, ids = rig.make_plant(), rig.make_encoders(), rig.ids
     x = np.zeros((n, 4))
     u = np.zeros(n)

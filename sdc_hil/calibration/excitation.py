@@ -36,8 +36,8 @@ class ExcitationSettings:
     torque_fraction: float = 0.5  # of the torque bounds, the most the excitation commands
     # LQR weights of the excitation, far gentler than the controller's (q_angle 1e4, r 1e-2):
     # the nominal model may be wrong by a factor 2, and with the controller's velocity gain a
-    # true J_m of half the nominal makes the loop chatter at Nyquist (measured: 73 % of the
-    # samples at the torque bound). The reference is slow, it needs no bandwidth.
+    # true J_m of half the nominal makes the loop chatter at Nyquist, most samples at the
+    # torque bound. The reference is slow, it needs no bandwidth.
     q_angle: float = 1e3
     r: float = 1.0
     seed: int = 0

@@ -112,7 +112,7 @@ def load_calibration(path: str | Path) -> Calibration:
 def write_calibration(cal: Calibration, path: str | Path) -> Path:
     """Write atomically: a reader (the daemon at start) sees the old file or the new one."""
     header = (f"# sdc-hil calibration ({cal.method}, {cal.created}); "
-              "load with sdc_hil.calibration.load_calibration\n")
+              "load with sdc_hil.calibration.file.load_calibration\n")
     return write_text_atomic(path, header + yaml.safe_dump(asdict(cal), sort_keys=False))
 
 

@@ -17,8 +17,8 @@ and decoded with the frame codec. The control cycles are rebuilt as the live loo
 * SYNC and TORQUE_CMD are known to be the controller's by their identifiers, whatever
   direction the log gives them, so a capture taken by another node on the bus works too.
 * startup probes (SYNCs before the first command) are no cycles; in lockstep the answer to the
-  last probe is cycle 0's sample, paced the loop sends a fresh SYNC for cycle 0 (loop.py), and
-  the capture shows which: this tells a paced run from a lockstep one.
+  last probe is cycle 0's sample, paced the loop sends a fresh SYNC for cycle 0
+  (runtime/loop.py), and the capture shows which: this tells a paced run from a lockstep one.
 * the DISABLE the loop sends after its last cycle (no SYNC of its own) is no cycle.
 
 A fresh controller from the scenario then takes each cycle's measurement, or on a miss the

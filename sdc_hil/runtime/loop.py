@@ -158,8 +158,8 @@ class _Fade:
     """Stopping or disabling: the controller keeps holding the reference where it was while
     its torque is scaled by ramp_torque(1, k, n), k = 1..n, to exactly zero; then the loop
     ends (`end`) or the drive is disabled (`disable`). Closed loop on purpose: replaying the
-    last command instead accelerates a free joint for the whole ramp (measured: 1.5 rad past
-    the limit from a 1 rad/s jog)."""
+    last command instead accelerates a free joint for the whole ramp (docs/operations.md,
+    "Running it")."""
 
     n: int
     then: str  # "end" | "disable"

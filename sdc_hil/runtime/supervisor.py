@@ -1,8 +1,8 @@
 """What the operator asked of the joint: enabled or not, the reference, the soft limits.
 
-The loop reads this every cycle and carries out the transitions (loop.py); the command socket's
-Operator (operator.py) and the daemon write it. All on the one asyncio thread, so a request takes
-effect at the next cycle boundary and no lock is needed.
+The loop reads this every cycle and carries out the transitions (runtime/loop.py); the command
+socket's Operator (service/command/operator.py) and the daemon write it. All on the one asyncio
+thread, so a request takes effect at the next cycle boundary and no lock is needed.
 
     DISABLED --enable--> ENABLED --disable--> DISABLING (torque ramps to 0) --> DISABLED
     any --quick stop / safe stop--> FAULT --reset--> DISABLED
