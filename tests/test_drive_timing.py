@@ -44,9 +44,9 @@ TS = 1e-3
 X0 = (0.01, 0.3, -0.005, -0.2)
 # Linear plant: no Coulomb friction, viscous on both sides (the rig's values).
 LINEAR = PlantParams(coulomb_motor=0.0, initial_state=X0)
-# Tolerances, per state component relative to the reference's largest magnitude. RK4 with the
-# rig's h = ts/10 (|lambda| h ~ 0.03) against the exact ZOH solution: measured <= 3.4e-8 after
-# one period, 2.2e-6 after 20 periods of random torques. A torque edge misplaced by 1 us
+# Tolerances, per state component relative to the reference's largest magnitude: RK4 with the
+# rig's h = ts/10 (|lambda| h ~ 0.03) stays well inside them against the exact ZOH solution
+# (docs/testing.md, "What the tolerances leave room for"). A torque edge misplaced by 1 us
 # changes the motor velocity by ~du * 1 us / J_m ~ 2e-3 rad/s per N m (of ~1 rad/s here), some
 # 100 times the multi-period tolerance; an edge on the old 1 ms grid is off by far more still.
 TOLERANCE = 1e-7  # up to a few periods

@@ -13,11 +13,9 @@ process and real kernel frames between the two ends:
 Runs wherever vcan0 exists; here inside ``tools/vcan-vm`` (software emulation: Python 100-400x
 slower, a process start with its imports 10-60 s), hence the generous timeouts.
 
-The drive watchdog: the rig default ``drive.watchdog_s`` is 0.05 s. In the VM one lockstep
-cycle with the MPC took 30-80 ms (median, depending on the host's load), single cycles up to
-~0.4 s (the first steps; the loop's periodic timing summary every 5 s: ~0.2-0.3 s) and, with the
-host heavily loaded by other VMs, once 2.9 s; with the default the drive trips during a healthy
-run (measured: at cycle 2). These tests therefore write their own rig files: tests 1 and 2, where
+The drive watchdog: the rig default ``drive.watchdog_s`` is 0.05 s, shorter than a lockstep
+cycle with the MPC in the VM (docs/testing.md, "The SocketCAN tier"), so with it the drive trips
+during a healthy run. These tests therefore write their own rig files: tests 1 and 2, where
 the drive watchdog is not under test, with ``RUN_WATCHDOG_S`` (30 s); test 3 with
 ``DRIVE_WATCHDOG_S`` (2 s), and its timing check is against that value with a stated margin.
 """
@@ -85,7 +83,7 @@ REL_PEAK_SPEED = 0.10
 RUN_WATCHDOG_S = 30.0  # tests 1 and 2: a stalled VM must not trip the drive
 DRIVE_WATCHDOG_S = 2.0  # test 3: the watchdog under test
 # The emulator checks its watchdog on a 2 ms asyncio ticker; it is idle once the controller
-# died, but under emulation a wake-up can be late (measured in the VM: 6 and 9 ms late).
+# died, but under emulation a wake-up can be several ms late.
 WATCHDOG_MARGIN_S = 0.5
 
 READY_TIMEOUT_S = 300.0  # a process start with imports took 10-60 s in the VM
@@ -320,8 +318,8 @@ def test_lockstep_loop_over_vcan0_reproduces_the_no_bus_metrics(tmp_path: Path) 
 # --- 2. the emulator dies: the daemon safe-stops within K + 1 cycles and exits 3 -------------
 
 K = 5  # --watchdog-cycles
-# One lockstep feedback took ~5-80 ms in the VM (median, by the host's load); with a heavily
-# loaded host a few single ones took over 250 ms.
+# A lockstep feedback in the VM takes up to tens of ms, a few over 250 ms on a loaded host
+# (docs/testing.md, "The SocketCAN tier").
 FEEDBACK_TIMEOUT_MS = 500
 DAEMON_CYCLES = 100  # --seconds 0.1 at ts = 1 ms
 KILL_AFTER = 80  # feedback frames before the emulator is killed; the daemon runs on after
