@@ -18,8 +18,8 @@ PIQP is handed the same QP in scaled units (`solver_scaling`): v = S v' with S =
 torques and a power of two on the slack, and every CBF row times ROW_SCALE, with PIQP's own
 Ruiz equilibration off. Both are exact in floating point (powers of two) and change nothing but
 the conditioning: PIQP needs about a third fewer interior-point iterations than with its own
-equilibration on the QP as given, at the same accuracy (docs/benchmark.md, after the
-targets table).
+equilibration on the QP as given, at the same accuracy (docs/benchmark.md, "What got it
+there").
 """
 
 from __future__ import annotations

@@ -238,8 +238,8 @@ def _cycles_on_the_wire(seen: list[Seen]) -> tuple[list[int], int]:
 
 # --- 1. lockstep closed loop: the SocketCAN path reproduces the no-bus metrics --------------
 
-# 0.8 s of table2_group1, the whole rise of the reference: 24-35 s in the VM (30-45 ms per
-# cycle), 120 s with the host heavily loaded by other VMs.
+# 0.8 s of table2_group1, the whole rise of the reference: tens of seconds in the VM, a few
+# minutes on a loaded host (docs/testing.md, "The SocketCAN tier").
 LOOP_CYCLES = 800
 
 
