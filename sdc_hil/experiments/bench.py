@@ -269,8 +269,8 @@ def _quadprog_runner(slack_scale: float) -> Runner:
 
     On the QP as given (slack Hessian 2e8 beside input entries of order 1e-2..1e2) the
     Goldfarb-Idnani method reports "constraints are inconsistent" at most steps where no CBF
-    row is active; scaling the slack column by 1e-2 removes that (docs/benchmark.md, the two
-quadprog rows).
+    row is active; scaling the slack column by 1e-2 removes that (docs/benchmark.md, the
+    two quadprog rows).
     """
 
     def run(qp: QpSequence, budget_s: float) -> tuple[np.ndarray, np.ndarray, int]:
