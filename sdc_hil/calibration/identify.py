@@ -88,16 +88,23 @@ def _moving(v: np.ndarray, threshold: float) -> np.ndarray:
 
 def identify(x: np.ndarray, u: np.ndarray, ts: float, N_m: float,
              valid: np.ndarray | None = None,
-             options: IdentifyOptions | None = None) -> Identified:
+             options: IdentifyOptions | None = None, input_delay: float = 0.0) -> Identified:
     """The parameters from measured states x (n, 4) and the torques u (n,) commanded at each
     sample, held to the next one. `valid` marks the samples actually measured (a missed
-    feedback is a prediction, not a measurement). Raises CalibrationError on poor data."""
+    feedback is a prediction, not a measurement). A torque acts `input_delay` s after its
+    sample (the drive's timing): the previous command acts until then. Raises CalibrationError
+    on poor data."""
     opt = options or IdentifyOptions()
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
     if x.ndim != 2 or x.shape[1] != 4 or u.shape != (len(x),):
         raise ValueError(f"expected x of shape (n, 4) and u of shape (n,), got {x.shape}, "
                          f"{u.shape}")
+    if not (math.isfinite(input_delay) and 0.0 <= input_delay <= ts):
+        raise ValueError(f"input_delay must lie in [0, ts], got {input_delay}")
+    if input_delay > 0.0:  # the mean torque over each interval: both commands that acted in it
+        f = input_delay / ts
+        u = (1.0 - f) * u + f * np.concatenate([[0.0], u[:-1]])
     ok = np.all(np.isfinite(x), axis=1) & np.isfinite(u)
     if valid is not None:
         ok &= np.asarray(valid, dtype=bool)

@@ -29,7 +29,7 @@ from sdc_hil.bus.session import BusChannel, DriveSession, InProcess
 from sdc_hil.core.model import discretize
 from sdc_hil.runtime.foreground import Interrupted, ctrl_c_sets, run_in_foreground
 from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
-from sdc_hil.schema.scenario import Scenario
+from sdc_hil.schema.scenario import Scenario, input_delay
 
 from .excitation import ExcitationController, ExcitationSettings, Multisine
 from .file import Calibration, Fit, apply_calibration
@@ -168,7 +168,8 @@ def run_identify(target: Target, s: Scenario, base: Calibration, seconds: float 
     model_s = apply_calibration(s, base)
     cycles = int(round(seconds / s.ts))
     limits = s.limits
-    model = discretize(model_s.nominal, s.ts, s.discretization)
+    delay = input_delay(s)
+    model = discretize(model_s.nominal, s.ts, s.discretization, delay)
     ctrl = ExcitationController(model, s.controller, limits, exc, cycles, zero=base)
     reference = Multisine(limits, exc, seconds)
     settings = LoopSettings(period_s=s.ts, lockstep=not target.paced)
@@ -189,7 +190,7 @@ def run_identify(target: Target, s: Scenario, base: Calibration, seconds: float 
     x = rec.x[:n].copy()
     x[:, 0] -= base.motor_zero_rad
     x[:, 2] -= base.link_zero_rad
-    found = identify(x, rec.u[:n], s.ts, base.N_m, rec.valid[:n], options)
+    found = identify(x, rec.u[:n], s.ts, base.N_m, rec.valid[:n], options, delay)
     fit = Fit(residual_rms=found.residual_rms, condition_number=found.condition_number,
               samples=found.samples, rel_stderr_J_m=found.rel_stderr("J_m"),
               rel_stderr_I_m=found.rel_stderr("I_m"), rel_stderr_K_m=found.rel_stderr("K_m"))

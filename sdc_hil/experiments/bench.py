@@ -151,6 +151,7 @@ def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
     fallbacks = slack_steps = 0
     info = ctrl.info
     clock = time.perf_counter_ns
+    held = 0.0  # the drive's previous command, acting until the new one lands
     with _quiet():
         for k in range(total):
             meas = np.asarray(enc.measure(plant.state))
@@ -167,7 +168,7 @@ def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
                 v[j] = qp_k.v
                 fallbacks += info.fallback
                 slack_steps += info.slack > 1e-7
-            drive_plant(plant, scenario, torque, float(t[k]))
+            held = drive_plant(plant, scenario, torque, float(t[k]), held)
     qp = QpSequence(fixed.P, G, fixed.x_l, fixed.x_u, c, h_u, warmup, fixed.slack,
                     fixed.var_scale, fixed.row_scale, ctrl.settings)
     cbf_active = 0

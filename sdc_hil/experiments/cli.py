@@ -7,11 +7,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from sdc_hil.cli_args import capture_path, controller, controllers
 from sdc_hil.errors import SdcError
-from sdc_hil.schema.argtypes import node_id, positive_float, positive_int
+from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
@@ -22,8 +23,6 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     s = find_scenario(args.scenario)
     if args.trials:
-        from dataclasses import replace
-
         s = replace(s, trials=args.trials)
     results = run_experiment(s, args.controllers)
     print_table(s, results, sys.stdout)
@@ -69,11 +68,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from firmware_sim.emulator import Clock
+    from sdc_hil.schema.drive import Application, DriveTiming
     from sdc_hil.schema.scenario import find_scenario
 
     from .demo import run_demo
 
-    s = find_scenario(args.scenario)
+    try:
+        s = replace(find_scenario(args.scenario),
+                    drive=DriveTiming(Application(args.drive), args.latency_s))
+    except ValueError as exc:  # a latency with a synchronous drive, or beyond the period
+        raise SdcError(f"demo: {exc}") from None
     seconds = args.seconds if args.seconds is not None else s.duration
     return run_demo(s, args.controller, seconds, sys.stdout,
                     Path(args.plot) if args.plot else None,
@@ -140,6 +144,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="in-process virtual bus even where vcan0 exists")
     d.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                    help="the emulator's plant: one period per SYNC (default) or the wall clock")
+    d.add_argument("--drive", choices=("on_receipt", "synchronous"), default="on_receipt",
+                   help="when the drive applies a torque: when it arrives (default), or at the "
+                   "next SYNC, one period late (CiA 402 cyclic synchronous torque); the "
+                   "controller predicts with that delay")
+    d.add_argument("--latency-s", type=non_negative_float, default=0.0, metavar="S",
+                   help="with --drive on_receipt --clock lockstep: where in the period the "
+                   "torque lands (default 0)")
     d.add_argument("--capture", type=capture_path, default=None, metavar="OUT.blf|OUT.asc",
                    help="write every CAN frame of the controller's bus (python-can's BLF or "
                    "ASC writer, by the suffix); `sdc-hil replay` re-runs the controller on it")

@@ -5,10 +5,11 @@ talk SocketCAN; without one (this project's development VMs) the emulator runs i
 on python-can's virtual bus, in its own thread, and the demo says so.
 
 The loop is paced in real time by the timerfd either way. By default the emulator's plant steps
-exactly one period per SYNC with the torque held over that period (as a drive applying
-commands synchronously at SYNC); with --clock realtime the plant follows the wall clock and a
-torque takes effect when it arrives, part-way into the period. The MPC does not model that
-input delay yet, and the tracking shows it (README, "Real time").
+exactly one period per SYNC and its drive applies a torque on receipt, so the command of cycle
+k acts over period k as in the paper. `--drive synchronous` latches it to the next SYNC (CiA 402
+cyclic synchronous torque: one period of delay, which the controller then predicts with);
+`--clock realtime` lets the plant follow the wall clock, so a late cycle moves the plant on
+without a new command.
 
 With --capture every CAN frame the controller sees and sends goes to an ASC or BLF file
 (python-can's writers), which `sdc-hil replay` re-runs the controller on.
@@ -26,6 +27,7 @@ from sdc_hil.core.registry import SHORT
 from sdc_hil.fileio import write_json_atomic
 from sdc_hil.runtime.jitter import format_summary
 from sdc_hil.runtime.loop import LoopSettings
+from sdc_hil.schema.drive import Application
 from sdc_hil.schema.scenario import Scenario
 
 from .bus_runner import BusRun, run_against_process, run_paced_in_process
@@ -63,7 +65,7 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
     out.write(f"{s.name}: {s.description}\n")
     out.write(f"{SHORT.get(controller, controller)} paced in real time at {1 / s.ts:.0f} Hz for "
               f"{run.loop.cycles} cycles ({run.loop.cycles * s.ts:.1f} s); plant clock: "
-              f"{clock.value}\n")
+              f"{clock.value}; drive: {_drive_text(s)}\n")
     keys = ("rmse", "mae", "mad", "msf", "settling_time", "max_violation", "steady_state_error")
     out.write("tracking (true plant): " + ", ".join(
         f"{k} {fmt(m[k], never='never')}" for k in keys) + "\n")
@@ -85,3 +87,10 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
         out.write(f"wrote {capture} (replay: sdc-hil replay {capture} --scenario {s.name} "
                   f"--controller {controller})\n")
     return 3 if run.loop.fault is not None else 0
+
+
+def _drive_text(s: Scenario) -> str:
+    d = s.drive
+    if d.application is Application.SYNCHRONOUS:
+        return "synchronous (a torque acts from the next SYNC)"
+    return f"on receipt (lockstep: {d.latency_s * 1e3:g} ms into the period)"
