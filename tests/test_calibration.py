@@ -51,6 +51,7 @@ from sdc_hil.experiments.metrics import compute
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.runner import run
 from sdc_hil.runtime.foreground import Interrupted
+from sdc_hil.schema.drive import Application, DriveTiming
 from sdc_hil.schema.encoders import EncoderParams
 from sdc_hil.schema.scenario import Scenario
 
@@ -291,6 +292,21 @@ def test_identify_recovers_the_true_rig_within_5_percent(calibrated: IdentifyRun
     assert cal.motor_zero_rad / COUNT == pytest.approx(MOTOR_ZERO, abs=2)
     assert cal.fit is not None and cal.fit.condition_number < 20
     assert max(cal.fit.rel_stderr_J_m, cal.fit.rel_stderr_I_m, cal.fit.rel_stderr_K_m) < 0.01
+
+
+@pytest.mark.slow
+def test_identify_on_a_synchronous_drive_regresses_on_the_torque_that_acted() -> None:
+    """A drive that applies each torque at the next SYNC: the excitation predicts with that
+    delay, and the regression pairs each interval with the command that acted in it."""
+    s = replace(wrong_nominal(), drive=DriveTiming(Application.SYNCHRONOUS))
+    target = Target(emulate=rig_of(s, 1))
+    run = run_identify(target, s, Calibration.nominal_of(s), seconds=10.0)
+    cal, p = run.calibration, s.plant
+    assert_allclose([cal.J_m, cal.I_m, cal.K_m], [p.J_m, p.I_m, p.K_m], rtol=0.05)
+    # The same record taken as if each torque acted at once: the inertias come out wrong.
+    rec, n = run.loop.record, run.loop.cycles
+    naive = identify(rec.x[:n], rec.u[:n], s.ts, 1.0, rec.valid[:n])
+    assert abs(naive.J_m / p.J_m - 1) > 0.05 or abs(naive.K_m / p.K_m - 1) > 0.05
 
 
 @pytest.mark.slow
