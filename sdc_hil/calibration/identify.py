@@ -103,8 +103,8 @@ def identify(x: np.ndarray, u: np.ndarray, ts: float, N_m: float,
     if not (math.isfinite(input_delay) and 0.0 <= input_delay <= ts):
         raise ValueError(f"input_delay must lie in [0, ts], got {input_delay}")
     if input_delay > 0.0:  # the mean torque over each interval: both commands that acted in it
-        f = input_delay / ts
-        u = (1.0 - f) * u + f * np.concatenate([[0.0], u[:-1]])
+        late = input_delay / ts
+        u = (1.0 - late) * u + late * np.concatenate([[0.0], u[:-1]])
     ok = np.all(np.isfinite(x), axis=1) & np.isfinite(u)
     if valid is not None:
         ok &= np.asarray(valid, dtype=bool)
