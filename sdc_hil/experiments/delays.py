@@ -16,7 +16,7 @@ from sdc_hil.core.registry import SHORT
 from sdc_hil.schema.drive import Application, DriveTiming
 from sdc_hil.schema.scenario import Scenario
 
-from .experiment import fmt, run_experiment
+from .experiment import as_json, fmt, print_table, run_experiment
 
 SCENARIOS = ("table2_group1", "table1_limit_0.50")
 CONTROLLERS = ("sdc_mpc", "mpc_dob", "lqr_cbf")
@@ -60,3 +60,13 @@ def delay_table(s: Scenario, out: TextIO) -> dict[str, object]:
         report[row.label] = entry
         out.write(f"{row.label:<20}" + "".join(cells) + "\n")
     return report
+
+
+def on_synchronous_drive(s: Scenario, controllers: tuple[str, ...],
+                         out: TextIO) -> dict[str, object]:
+    """The scenario's table with its drive synchronous (one period of delay), every controller
+    predicting with that delay."""
+    sync = delayed(s, DriveTiming(Application.SYNCHRONOUS), aware=True)
+    results = run_experiment(sync, controllers)
+    print_table(sync, results, out)
+    return as_json(sync, results)

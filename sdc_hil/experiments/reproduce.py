@@ -15,7 +15,7 @@ from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_dir
 from sdc_hil.tables import Column, Table
 
 from .delays import SCENARIOS as DELAY_SCENARIOS
-from .delays import delay_table
+from .delays import delay_table, on_synchronous_drive
 from .experiment import ControllerResult, as_json, fmt, print_table, run_experiment
 from .plots import plot_scenario
 
@@ -76,6 +76,12 @@ def reproduce(out: TextIO, plots: Path | None = None, trials: int | None = None)
     out.write("\n== Beyond the paper: input delay (the torque acts d after its sample) ==\n")
     report["input_delay"] = {name: delay_table(load_named(name, trials), out)
                              for name in DELAY_SCENARIOS}
+    out.write("\n== Beyond the paper: Tables 1-2 on a synchronous drive, delay-aware ==\n")
+    synchronous: dict[str, object] = {}
+    for name in TABLE1 + TABLE2:
+        out.write("\n")
+        synchronous[name] = on_synchronous_drive(load_named(name, trials), BASELINES, out)
+    report["synchronous"] = synchronous
     return report
 
 
