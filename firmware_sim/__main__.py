@@ -26,7 +26,7 @@ from firmware_sim.emulator import Clock, Emulator
 from firmware_sim.faults import FaultInjection
 from firmware_sim.rig import RigConfig
 from sdc_hil.errors import ConfigError
-from sdc_hil.schema.argtypes import fraction, non_negative_float, positive_float
+from sdc_hil.schema.argtypes import fraction, int_in, non_negative_float, positive_float
 
 PROG = "firmware_sim"
 log = logging.getLogger(PROG)
@@ -52,6 +52,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--malformed", type=fraction, default=0.0, help="fraction of junk cycles")
     p.add_argument("--silent-after", type=non_negative_float, default=None, metavar="S",
                    help="send nothing at all after S seconds")  # fmt: skip
+    p.add_argument("--silent-after-syncs", type=int_in(0, what="SYNC count"), default=None,
+                   metavar="N",
+                   help="send nothing at all after answering N SYNCs")  # fmt: skip
     p.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="stop after S seconds (default: until SIGTERM/SIGINT)")  # fmt: skip
     p.add_argument("--trace", type=Path, default=None, metavar="OUT.npz",
@@ -74,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     faults = FaultInjection(
         drop=args.drop, latency_ms=args.latency_ms, malformed=args.malformed,
         silent_after=args.silent_after,
+        silent_after_syncs=args.silent_after_syncs,
     )  # fmt: skip
     if args.trace is not None and not args.trace.parent.is_dir():
         return _fail(f"--trace: directory {args.trace.parent} does not exist", 2)

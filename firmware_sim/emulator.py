@@ -366,7 +366,7 @@ class Emulator:
         return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 
     def _send(self, msg: can.Message, now: float) -> bool:
-        if self.faults.silent(self._elapsed(now)):
+        if self.faults.silent(self._elapsed(now), self.stats.syncs):
             self.stats.suppressed += 1
             return False
         try:

@@ -26,6 +26,8 @@ class FaultInjection:
     latency_ms: float = 0.0  # extra delay before each feedback frame goes out
     malformed: float = 0.0  # probability per SYNC of sending two junk frames before the feedback
     silent_after: float | None = None  # s after start: send nothing more at all, heartbeats too
+    # the same after answering this many SYNCs: a fault at a cycle, whatever the machine's speed
+    silent_after_syncs: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("drop", "malformed"):
@@ -37,6 +39,9 @@ class FaultInjection:
         s = self.silent_after
         if s is not None and not (math.isfinite(s) and s >= 0.0):
             raise ValueError(f"silent_after must be finite and >= 0, got {s!r}")
+        n = self.silent_after_syncs
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 0):
+            raise ValueError(f"silent_after_syncs must be an int >= 0, got {n!r}")
 
 
 class FaultInjector:
@@ -51,9 +56,10 @@ class FaultInjector:
     def latency_s(self) -> float:
         return self.config.latency_ms / 1000.0
 
-    def silent(self, elapsed: float) -> bool:
-        after = self.config.silent_after
-        return after is not None and elapsed >= after
+    def silent(self, elapsed: float, syncs: int) -> bool:
+        """Send nothing any more, `elapsed` s after the start with `syncs` SYNCs received?"""
+        after, count = self.config.silent_after, self.config.silent_after_syncs
+        return (after is not None and elapsed >= after) or (count is not None and syncs > count)
 
     def drop(self) -> bool:
         """Lose this feedback frame? (no draw when dropping is off, to keep the stream stable)"""

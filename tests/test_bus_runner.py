@@ -66,13 +66,13 @@ def test_silent_emulator_gives_safe_stop_within_k_plus_one_cycles() -> None:
     settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=0.005,
                             watchdog_cycles=k)
     b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings,
-                   faults=FaultInjection(silent_after=0.3), cycles=1500)
+                   faults=FaultInjection(silent_after_syncs=300), cycles=1500)
     loop = b.loop
     assert loop.fault is not None and "no valid feedback" in loop.fault
     last_valid = int(np.nonzero(loop.record.valid)[0][-1])
     assert loop.fault_cycle is not None
     assert loop.fault_cycle - last_valid <= k + 1
-    assert last_valid > 50  # it ran normally before the emulator fell silent
+    assert last_valid == 299  # it ran normally until the emulator fell silent: 300 SYNCs answered
     assert loop.cycles == 1500  # the loop ran on in safe stop, it did not die
     assert np.all(loop.record.u[loop.fault_cycle:] == 0.0)
 
