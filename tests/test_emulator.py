@@ -262,6 +262,22 @@ def control_law(pos: FeedbackPos, vel: FeedbackVel, k: int) -> float:
     return 3.0 * (target - pos.link_position) - 0.05 * vel.motor_velocity
 
 
+def under_control_law(n: int) -> Callable[[Harness, Emulator],
+                                           Awaitable[list[tuple[FeedbackPos, FeedbackVel]]]]:
+    """n SYNCs, each answered by a command of control_law on its feedback; the feedback seen."""
+    async def body(h: Harness, emu: Emulator) -> list[tuple[FeedbackPos, FeedbackVel]]:
+        seen = []
+        for k in range(n):
+            h.sync()
+            pos, vel = await h.feedback()
+            seen.append((pos, vel))
+            h.command(ControlWord.ENABLE, control_law(pos, vel, k))
+        await eventually(lambda: emu.stats.commands == n)  # the last one is in the trace
+        return seen
+
+    return body
+
+
 def quantized(frame: Frame, ids: FrameIds) -> Frame:
     arbitration_id, data = encode(frame, ids, clip=True)
     return decode(arbitration_id, data, ids)
@@ -279,17 +295,7 @@ def test_lockstep_reproduces_the_direct_plant_run(channel: LoadChannel) -> None:
         drive_torque_limit=0.6,  # some commands are clipped by the drive
     )
 
-    async def body(h: Harness, emu: Emulator) -> list[tuple[FeedbackPos, FeedbackVel]]:
-        seen = []
-        for k in range(n):
-            h.sync()
-            pos, vel = await h.feedback()
-            seen.append((pos, vel))
-            h.command(ControlWord.ENABLE, control_law(pos, vel, k))
-        await eventually(lambda: emu.stats.commands == n)  # the last one is in the trace
-        return seen
-
-    seen, emu = with_rig(rig, body)
+    seen, emu = with_rig(rig, under_control_law(n))
     emu_trace = emu.trace()
     # The same loop without a bus: experiments/runner.py's order, the codec's quantization.
     plant, enc, ids = rig.make_plant(), rig.make_encoders(), rig.ids
@@ -329,17 +335,7 @@ def test_lockstep_synchronous_drive_is_the_direct_run_one_sample_late() -> None:
     rig = rig_with(seed=7, drive_application="synchronous",
                    plant=PlantParams(initial_state=(0.01, 0.0, 0.0, 0.0)))
 
-    async def body(h: Harness, emu: Emulator) -> list[tuple[FeedbackPos, FeedbackVel]]:
-        seen = []
-        for k in range(n):
-            h.sync()
-            pos, vel = await h.feedback()
-            seen.append((pos, vel))
-            h.command(ControlWord.ENABLE, control_law(pos, vel, k))
-        await eventually(lambda: emu.stats.commands == n)
-        return seen
-
-    seen, emu = with_rig(rig, body)
+    seen, emu = with_rig(rig, under_control_law(n))
     plant, enc, ids = rig.make_plant(), rig.make_encoders(), rig.ids
     x, held = np.zeros((n, 4)), 0.0  # the command of SYNC k acts from SYNC k+1 on
     for k in range(n):
