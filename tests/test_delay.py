@@ -11,6 +11,7 @@ from numpy.testing import assert_allclose
 from sdc_hil.core.model import Discretization, JointParams, continuous, discretize
 from sdc_hil.experiments.delays import delayed
 from sdc_hil.experiments.experiment import run_experiment
+from sdc_hil.runtime.jitter import JitterLog, format_summary
 from sdc_hil.schema.drive import Application, DriveTiming
 from sdc_hil.schema.scenario import find_scenario
 
@@ -101,3 +102,17 @@ def test_delay_aware_sdc_mpc_holds_the_limit_where_the_unaware_one_crosses_it(
     assert aware["max_violation"] <= 1e-3
     assert unaware["max_violation"] > 1e-3  # the delay is what the aware model takes care of
     assert aware["rmse"] < 0.004  # undelayed: 0.0025 rad
+
+
+def test_the_loop_counts_commands_sent_later_than_the_modelled_delay() -> None:
+    log = JitterLog(capacity=8, period_us=1000.0, modelled_delay_us=500.0)
+    for command_us in (120.0, 499.0, 501.0, 900.0, float("nan")):  # nan: no command this cycle
+        log.record(10.0, 300.0, 60.0, 700.0, command_us)
+    summary = log.summary()
+    assert summary["late_commands"] == 2 and summary["modelled_delay_us"] == 500.0
+    assert "2 commands reached the drive later than the modelled input delay of 500 us" in (
+        format_summary(summary))
+    unchecked = JitterLog(capacity=8, period_us=1000.0)  # lockstep: the plant waits
+    unchecked.record(10.0, 300.0, 60.0, 700.0, 900.0)
+    assert unchecked.summary()["late_commands"] == 0
+    assert "later than" not in format_summary(unchecked.summary())

@@ -72,7 +72,8 @@ async def _in_process(s: Scenario, name: str, seed: int, drive: EmulatedDrive,
     session = DriveSession(InProcess(), drive.rig.ids, emulate=drive, capture=capture)
     async with session:
         result = await run_in_foreground(
-            ControlLoop(session.link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
+            ControlLoop(session.link, ctrl, lambda t: float(s.reference(t)), settings, cycles,
+                        plant_waits=drive.clock is Clock.LOCKSTEP))
     assert session.emulated is not None
     if session.emulated.error is not None:
         raise BusError(f"the in-process drive emulator failed: {session.emulated.error}")
@@ -161,7 +162,8 @@ async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, 
             async with DriveSession(BusChannel("socketcan", channel), rig.ids,
                                     capture=capture) as session:
                 result = await run_in_foreground(ControlLoop(
-                    session.link, ctrl, lambda t: float(s.reference(t)), settings, cycles))
+                    session.link, ctrl, lambda t: float(s.reference(t)), settings, cycles,
+                    plant_waits=clock is Clock.LOCKSTEP))
         finally:
             code = emu.stop()
         if not os.path.exists(emu.trace_path):

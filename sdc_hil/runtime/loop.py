@@ -186,11 +186,13 @@ class ControlLoop:
         supervisor: Supervisor | None = None,
         recorder: CycleRecorder | None = None,
         zero: np.ndarray | None = None,
+        plant_waits: bool = False,
     ) -> None:
         """`cycles` None runs until asked to stop. Without a supervisor the loop is enabled from
         the start and follows `reference`; with one, the supervisor says what to do (and its
         reference replaces `reference`). `zero` is subtracted from every measurement (the
-        encoder zero offsets of a calibration)."""
+        encoder zero offsets of a calibration). `plant_waits`: the drive is an emulated rig whose
+        plant steps once per SYNC, so command timing is not held against the modelled delay."""
         self.link, self.controller = link, controller
         if settings.period_s is None:
             raise ValueError("the loop needs its period: settings.period_s")
@@ -212,8 +214,9 @@ class ControlLoop:
         planned = cycles + settings.ramp_cycles if cycles is not None else None  # stop at last
         capacity = min(c for c in (kept, planned) if c is not None)
         model = controller.model
-        # Held against a paced loop's commands only: in lockstep the plant waits for them.
-        delay_us = (None if settings.lockstep
+        # Held against a paced loop's commands only, and not where the plant waits for each
+        # command (an emulated rig stepping once per SYNC): then no command is late.
+        delay_us = (None if settings.lockstep or plant_waits
                     else model.input_delay * 1e6 if model is not None else 0.0)
         self.jitter = JitterLog(capacity=capacity, period_us=period_us,
                                 histogram_us=max(1000, int(2 * period_us)),

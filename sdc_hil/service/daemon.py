@@ -252,7 +252,7 @@ def _close_recorder(recorder: Recorder) -> None:
 
 
 def _control_loop(cfg: ServiceConfig, p: Plan, link: ControllerLink, events: ServiceEvents,
-                  stack: contextlib.AsyncExitStack) -> ControlLoop:
+                  stack: contextlib.AsyncExitStack, emulated: bool) -> ControlLoop:
     """The scenario's controller within the soft limits, the supervisor (with the scenario's
     reference when it starts enabled) and the recorder, closed with `stack`."""
     s = p.scenario
@@ -265,7 +265,7 @@ def _control_loop(cfg: ServiceConfig, p: Plan, link: ControllerLink, events: Ser
     if recorder is not None:
         stack.callback(_close_recorder, recorder)
     return ControlLoop(link, ctrl, supervisor.reference, p.settings, p.cycles, events,
-                       supervisor, recorder, p.zero)
+                       supervisor, recorder, p.zero, plant_waits=emulated)  # a lockstep plant
 
 
 def _emulator_at_exit(drive: DriveSession, trace: Path | None) -> dict[str, object] | None:
@@ -302,7 +302,7 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, transport: Transport
             log.info("emulated drive (firmware_sim, plant in lockstep with SYNC) on %s",
                      transport)
         rt = apply(cfg.realtime)  # before the link: its receive thread inherits them
-        control = _control_loop(cfg, p, drive.connect(), events, stack)
+        control = _control_loop(cfg, p, drive.connect(), events, stack, emulate is not None)
         events.running = (f"running: {cfg.controller} at {1 / p.scenario.ts:g} Hz on "
                           f"{bus.interface}:{bus.channel}; real time: {rt.summary()}")
         if cfg.socket is not None:
