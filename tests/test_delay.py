@@ -116,3 +116,21 @@ def test_the_loop_counts_commands_sent_later_than_the_modelled_delay() -> None:
     unchecked.record(10.0, 300.0, 60.0, 700.0, 900.0)
     assert unchecked.summary()["late_commands"] == 0
     assert "later than" not in format_summary(unchecked.summary())
+
+
+def test_the_demo_judges_a_run_against_its_targets() -> None:
+    from sdc_hil.experiments.demo import judge
+
+    s = find_scenario("table2_group1")  # the load step at 1.6 s
+    good = {"max_violation": 0.0, "settling_time": 0.09}
+    jitter = {"deadline_miss_ratio": 0.0005, "cycles": 3000, "skipped_periods": 1}
+    v = judge(s, good, jitter, None, 3.0)
+    assert [x.passed for x in v] == [True, True, True, True]
+    assert "of 3001 periods" in v[0].text  # the denominator: the periods that elapsed
+    bad = judge(s, {"max_violation": 2.5e-3, "settling_time": None},
+                {"deadline_miss_ratio": 0.2, "cycles": 3000, "skipped_periods": 40},
+                "no valid feedback for 50 cycles", 3.0)
+    assert [x.passed for x in bad] == [False, False, False, False]
+    assert "2.500 mrad" in bad[1].text and "safe stop: no valid feedback" in bad[3].text
+    short = judge(s, {"max_violation": 0.0, "settling_time": None}, jitter, None, 1.0)
+    assert short[2].passed and "no load step in this run" in short[2].text

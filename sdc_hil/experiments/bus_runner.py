@@ -50,8 +50,9 @@ def _trace(name: str, seed: int, loop: LoopResult, rig: RigTrace, failures: int,
            slack_steps: int) -> Trace:
     n = min(loop.cycles, len(rig))
     rec = loop.record
+    # On the plant's clock: the rig's state at each SYNC, where the load profile's times are.
     return Trace(
-        controller=name, seed=seed, t=rec.t[:n], reference=rec.reference[:n], x=rig.x[:n],
+        controller=name, seed=seed, t=rig.t[:n], reference=rec.reference[:n], x=rig.x[:n],
         u=rig.u[:n], d_hat=np.zeros((n, 2)), slack=np.zeros(n), margin=np.zeros(n),
         step_time=np.nan_to_num(rec.compute_us[:n]) * 1e-6, solver_failures=failures,
         slack_steps=slack_steps,

@@ -18,8 +18,11 @@ With --capture every CAN frame the controller sees and sends goes to an ASC or B
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
+
+import numpy as np
 
 from firmware_sim.emulator import Clock
 from sdc_hil.bus.frames import bus_load
@@ -28,6 +31,7 @@ from sdc_hil.fileio import write_json_atomic
 from sdc_hil.runtime.jitter import format_summary
 from sdc_hil.runtime.loop import LoopSettings
 from sdc_hil.schema.drive import Application
+from sdc_hil.schema.load import LoadKind
 from sdc_hil.schema.scenario import Scenario
 
 from .bus_runner import BusRun, run_against_process, run_paced_in_process
@@ -38,6 +42,15 @@ from .plots import plot_scenario
 # 50 ms without feedback before the safe stop: a Python emulator sharing this machine stalls for
 # 10-20 ms now and then; a rig drive answering in microseconds can use a K of a few cycles.
 DEMO_WATCHDOG_CYCLES = 50
+
+
+MISS_TARGET = 1e-3  # of the periods elapsed
+VIOLATION_TARGET = 1e-3  # rad
+EXIT_SAFE_STOP = 3
+EXIT_LIMIT_CROSSED = 4
+TRACKING = (("rmse", 1e3, " mrad"), ("mae", 1e3, " mrad"), ("mad", 1e3, " mrad"),
+            ("msf", 1.0, " rad/s"), ("settling_time", 1.0, " s"),
+            ("max_violation", 1e3, " mrad"), ("steady_state_error", 1e3, " mrad"))
 
 
 def vcan_available(channel: str = "vcan0") -> bool:
@@ -66,9 +79,10 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
     out.write(f"{SHORT.get(controller, controller)} paced in real time at {1 / s.ts:.0f} Hz for "
               f"{run.loop.cycles} cycles ({run.loop.cycles * s.ts:.1f} s); plant clock: "
               f"{clock.value}; drive: {_drive_text(s)}\n")
-    keys = ("rmse", "mae", "mad", "msf", "settling_time", "max_violation", "steady_state_error")
     out.write("tracking (true plant): " + ", ".join(
-        f"{k} {fmt(m[k], never='never')}" for k in keys) + "\n")
+        f"{k} {fmt(m[k], scale)}{unit}" if m[k] is not None
+        else f"{k} {'never' if k == 'settling_time' else '-'}" for k, scale, unit in TRACKING)
+        + "\n")
     out.write("loop timing (us):\n" + format_summary(run.loop.jitter) + "\n")
     out.write(f"rejected frames: {run.loop.rejects or 'none'}; bus load of this frame set at "
               f"{1 / s.ts:.0f} Hz on 1 Mbit/s: {100 * bus_load(1 / s.ts):.1f} %\n")
@@ -77,7 +91,10 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
         out.write(f"SAFE STOP at cycle {run.loop.fault_cycle}: {run.loop.fault}\n")
     if plot is not None:
         result = ControllerResult(controller, {}, [run.trace])
-        out.write(f"wrote {plot_scenario(s, [result], plot)}\n")
+        n = len(run.trace.t)
+        loop_t = run.loop.record.t[:n]
+        skipped = run.trace.t[1:][np.diff(loop_t) > 1.5 * s.ts]  # a period the loop did not run
+        out.write(f"wrote {plot_scenario(s, [result], plot, skipped=skipped)}\n")
     if json_path is not None:
         write_json_atomic(json_path, {"scenario": s.name, "controller": controller,
                                       "metrics": m, "jitter": run.loop.jitter,
@@ -86,7 +103,43 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
     if capture is not None:
         out.write(f"wrote {capture} (replay: sdc-hil replay {capture} --scenario {s.name} "
                   f"--controller {controller})\n")
-    return 3 if run.loop.fault is not None else 0
+    verdicts = judge(s, m, run.loop.jitter, run.loop.fault, float(run.trace.t[-1]))
+    for v in verdicts:
+        out.write(f"{'PASS' if v.passed else 'FAIL'}  {v.text}\n")
+    if run.loop.fault is not None:
+        return EXIT_SAFE_STOP
+    if not verdicts[1].passed:
+        return EXIT_LIMIT_CROSSED
+    return 0
+
+
+@dataclass(frozen=True)
+class Verdict:
+    passed: bool
+    text: str
+
+
+def judge(s: Scenario, m: dict[str, float | None], jitter: dict[str, object],
+          fault: str | None, plant_end: float) -> list[Verdict]:
+    """The run against the targets: deadline misses, the limit, settling, no safe stop."""
+    ratio = float(jitter["deadline_miss_ratio"])  # type: ignore[arg-type]
+    periods = int(jitter["cycles"]) + int(jitter["skipped_periods"])  # type: ignore[call-overload]
+    violation = float(m["max_violation"] or 0.0)
+    out = [Verdict(ratio <= MISS_TARGET,
+                   f"deadline misses {100 * ratio:.3f} % of {periods} periods (target "
+                   f"<= {100 * MISS_TARGET:g} %)"),
+           Verdict(violation <= VIOLATION_TARGET,
+                   f"max violation {violation * 1e3:.3f} mrad (target <= "
+                   f"{VIOLATION_TARGET * 1e3:g} mrad)")]
+    if s.disturbance.kind is not LoadKind.NONE and s.disturbance.time < plant_end:
+        st = m["settling_time"]
+        out.append(Verdict(st is not None, f"settled {st:.3f} s after the load step"
+                           if st is not None else "never settled after the load step"))
+    else:
+        out.append(Verdict(True, "settled: no load step in this run"))
+    out.append(Verdict(fault is None, "no safe stop" if fault is None
+                       else f"safe stop: {fault}"))
+    return out
 
 
 def _drive_text(s: Scenario) -> str:

@@ -21,17 +21,23 @@ from .metrics import tracking_reference  # noqa: E402
 
 
 def _zoom_window(s: Scenario, results: list[ControllerResult]) -> tuple[float, float]:
-    if s.disturbance.kind is not LoadKind.NONE:
-        return s.disturbance.time - 0.05, min(s.disturbance.time + 0.4, s.duration)
+    """Around the load step if the run reaches it, else the first peak of the reference (where
+    the limit binds); the whole run if it is shorter than that."""
     tr = results[0].traces[0]
-    k = int(np.argmax(tr.reference))  # first peak of the reference, where the limit binds
-    t = float(tr.t[k])
-    return max(t - 0.15, 0.0), min(t + 0.15, s.duration)
+    start, end = float(tr.t[0]), float(tr.t[-1])
+    if s.disturbance.kind is not LoadKind.NONE and start <= s.disturbance.time <= end:
+        z0, z1 = s.disturbance.time - 0.05, s.disturbance.time + 0.4
+    else:
+        t = float(tr.t[int(np.argmax(tr.reference))])
+        z0, z1 = t - 0.15, t + 0.15
+    z0, z1 = max(z0, start), min(z1, end)
+    return (z0, z1) if z1 > z0 else (start, max(end, start + s.ts))
 
 
 def plot_scenario(s: Scenario, results: list[ControllerResult], path: str | Path,
-                  title: str | None = None) -> Path:
-    """Three panels: angle (a), zoom near the limit or the disturbance (b), velocity (c)."""
+                  title: str | None = None, skipped: np.ndarray | None = None) -> Path:
+    """Three panels: angle (a), zoom near the limit or the disturbance (b), velocity (c).
+    `skipped`: plant times of periods a real-time loop skipped, marked on each panel."""
     fig, (ax_a, ax_b, ax_c) = plt.subplots(3, 1, figsize=(9, 10), constrained_layout=True)
     tr0 = results[0].traces[0]
     r = tracking_reference(s, tr0.reference)
@@ -52,6 +58,8 @@ def plot_scenario(s: Scenario, results: list[ControllerResult], path: str | Path
     ax_a.set_ylabel("joint angle (rad)")
     ax_b.set_xlim(z0, z1)
     sel = (tr0.t >= z0) & (tr0.t <= z1)
+    if not sel.any():
+        sel = np.ones(len(tr0.t), dtype=bool)
     ys = [res.traces[0].x[sel, 0] / s.plant.N_m for res in results]
     lo = min(float(np.min(v)) for v in ys)
     hi = max(float(np.max(v)) for v in ys)
@@ -60,10 +68,14 @@ def plot_scenario(s: Scenario, results: list[ControllerResult], path: str | Path
     ax_b.set_ylabel("joint angle, zoom (rad)")
     ax_b.set_title("zoom (limit in red)")
     ax_c.set_ylabel("joint velocity (rad/s)")
-    ax_c.set_xlabel("time (s)")
+    ax_c.set_xlabel("plant time (s)")
     if s.disturbance.kind is not LoadKind.NONE:
         for ax in (ax_a, ax_b, ax_c):
             ax.axvline(s.disturbance.time, color="k", lw=0.8, alpha=0.5)
+    if skipped is not None and len(skipped):
+        for ax in (ax_a, ax_b, ax_c):
+            ax.plot(skipped, np.full(len(skipped), 0.0), "|", color="darkorange", ms=6,
+                    transform=ax.get_xaxis_transform(), label="skipped period")
     for ax in (ax_a, ax_b, ax_c):
         ax.grid(True, alpha=0.3)
     ax_a.legend(loc="best", fontsize=8)

@@ -96,9 +96,11 @@ class JitterLog:
 
 def format_summary(s: dict[str, object]) -> str:
     """A few lines for the log and the terminal."""
+    periods = int(s["cycles"]) + int(s["skipped_periods"])  # type: ignore[call-overload]
     lines = [
         f"cycles {s['cycles']}, period {s['period_us']:.0f} us, deadline misses "
-        f"{s['deadline_misses']} ({100 * float(s['deadline_miss_ratio']):.3f} %), skipped "  # type: ignore[arg-type]
+        f"{s['deadline_misses']} of {periods} periods elapsed "
+        f"({100 * float(s['deadline_miss_ratio']):.3f} %), skipped "  # type: ignore[arg-type]
         f"periods {s['skipped_periods']}, feedback misses {s['feedback_misses']}"
     ]
     lines.append(f"{'us':<18}{'min':>9}{'mean':>9}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>9}"
