@@ -28,6 +28,7 @@ from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
 from sdc_hil.runtime.references import Jog, Sine
 from sdc_hil.runtime.supervisor import Mode, Supervisor
+from sdc_hil.schema.drive import Application, DriveTiming
 from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.load import LoadKind, LoadProfile
 from sdc_hil.service.command import wire as proto
@@ -72,8 +73,9 @@ class Script(LoopEvents):
 def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
         limits_file: Path | None = None, words: list[int] | None = None,
         load: LoadProfile | None = None, stop_at: int | None = None, start_at: float = 0.0,
-        until: Callable[[], bool] | None = None):
+        until: Callable[[], bool] | None = None, drive: DriveTiming | None = None):
     s = load_named("table2_group1", None)
+    s = replace(s, drive=drive) if drive is not None else s
     rig = rig_of(s, 1)
     rig = replace(rig, load=load or LoadProfile(), drive=replace(rig.drive, watchdog_s=1.0),
                   plant=replace(rig.plant, initial_state=(start_at, 0.0, start_at, 0.0)))
@@ -140,6 +142,21 @@ def test_jog_and_reference_beyond_the_soft_limits_are_refused_and_change_nothing
     assert status["state"] == "enabled"
     assert status["reference"]["text"].startswith("hold")
     assert np.all(loop.record.reference[11:40] == loop.record.reference[11])
+
+
+def test_a_synchronous_drive_is_enabled_jogged_and_shown_like_any_other():
+    """The controller predicts with one period of delay (a five-state model): enable, jog and
+    status read the joint angle from the measured four states."""
+    shown: list[dict] = []
+    loop, result, _, emulator = run({
+        10: lambda op: op.enable(),
+        20: lambda op: op.jog(to=0.15, speed=1.0),
+        700: lambda op: shown.append(op.status()),
+    }, cycles=800, drive=DriveTiming(Application.SYNCHRONOUS))
+    assert loop.controller.model is not None and loop.controller.model.delayed
+    assert result.fault is None and np.all(loop.record.mode[650:800] == Mode.ENABLED)
+    np.testing.assert_allclose(loop.record.x[650:800, 0], 0.15, atol=3e-3)
+    assert shown and abs(shown[0]["joint"]["motor"] - 0.15) < 3e-3  # theta / N_m, from C
 
 
 def test_disable_fades_the_torque_holding_the_joint_then_disables():

@@ -40,6 +40,7 @@ import numpy as np
 from sdc_hil.bus.frames import COUNTER_FIRST, ControlWord, StatusBits, next_counter
 from sdc_hil.bus.link import ControllerLink, Feedback
 from sdc_hil.core.controller import Controller
+from sdc_hil.core.model import N_JOINT
 from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.loop import FEEDBACK_BUDGET, LoopSettings
 
@@ -551,5 +552,5 @@ class ControlLoop:
 
 def joint_angle(controller: Controller, x: np.ndarray) -> float:
     """The limited angle y = C x of the controller's model (the link angle without one)."""
-    m = controller.model
-    return float(m.C @ x) if m is not None else float(x[2])
+    m = controller.model  # C of a delayed model has a fifth entry, 0, for the torque in flight
+    return float(m.C[:N_JOINT] @ x[:N_JOINT]) if m is not None else float(x[2])
