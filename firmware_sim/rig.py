@@ -26,7 +26,8 @@ from sdc_hil.schema.plant import PlantParams
 class RigConfig:
     plant: PlantParams = field(default_factory=PlantParams)
     encoders: EncoderParams = field(default_factory=EncoderParams.ideal)
-    load: LoadProfile = field(default_factory=LoadProfile)
+    # A rig file's load step starts at 0 s unless it says when (a scenario's at 1.6 s).
+    load: LoadProfile = field(default_factory=lambda: LoadProfile(time=0.0))
     drive: DriveConfig = field(default_factory=DriveConfig)
     ts: float = 1.0e-3  # s, nominal sample time: one plant step per SYNC in lockstep
     seed: int | None = 0  # encoder noise; fault injection draws from a stream derived from it

@@ -169,6 +169,8 @@ def run_identify(target: Target, s: Scenario, base: Calibration, seconds: float 
     cycles = int(round(seconds / s.ts))
     limits = s.limits
     delay = input_delay(s)
+    if target.emulate is not None and s.controller.input_delay_s is None:
+        delay = target.emulate.drive.input_delay(s.ts)  # the emulated rig's own drive timing
     model = discretize(model_s.nominal, s.ts, s.discretization, delay)
     ctrl = ExcitationController(model, s.controller, limits, exc, cycles, zero=base)
     reference = Multisine(limits, exc, seconds)

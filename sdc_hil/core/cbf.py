@@ -30,20 +30,22 @@ import numpy as np
 from .prediction import Prediction
 
 
-def psi_matrix(horizon: int, g1: float, g2: float, first_order_row: bool) -> np.ndarray:
-    """Rows map [h(0) .. h(N)] to psi_2(k), k = 0..N-2, after an optional psi_1(0) row.
+def psi_matrix(horizon: int, g1: float, g2: float, first_order_at: int | None) -> np.ndarray:
+    """Rows map [h(0) .. h(N)] to psi_2(k), k = 0..N-2, after an optional psi_1(k) row at
+    k = first_order_at.
 
     The high-order condition only keeps h >= 0 from states where psi_1 >= 0 too. Under Euler
     psi_1(0) is fixed by the measured state (CB = 0); under ZOH it depends on u_0, and without
-    the psi_1(0) >= 0 row the optimizer may trade it away (docs/controller.md, "CBF").
+    the psi_1(0) >= 0 row the optimizer may trade it away (docs/controller.md, "CBF"). With an
+    input delay the first psi_1 that u_0 can move comes later, and that one is imposed.
     """
     if not (0 < g1 <= 1 and 0 < g2 <= 1):
         raise ValueError(f"CBF rates must lie in (0, 1], got {g1}, {g2}")
     N = horizon
     rows = []
-    if first_order_row:
+    if first_order_at is not None:
         row = np.zeros(N + 1)
-        row[0], row[1] = -(1 - g1), 1.0
+        row[first_order_at], row[first_order_at + 1] = -(1 - g1), 1.0
         rows.append(row)
     for k in range(N - 1):
         row = np.zeros(N + 1)
@@ -82,9 +84,14 @@ class CbfRows:
         return -np.vstack([self.Psi, self.Psi])
 
 
-def horizon_rows(pred: Prediction, g1: float, g2: float) -> CbfRows:
-    first_order_row = bool(np.any(np.abs(pred.Ou[1]) > 1e-12))  # h(1) depends on u_0
-    Psi = psi_matrix(pred.horizon, g1, g2, first_order_row)
+def horizon_rows(pred: Prediction, g1: float, g2: float, delayed: bool = False) -> CbfRows:
+    """The rows for the horizon. `delayed`: the prediction carries an input delay, so u_0 may
+    first reach the output at h(2) (a synchronous drive); the psi_1 row goes there."""
+    moved = [k for k in range(1, pred.horizon + 1) if np.any(np.abs(pred.Ou[k]) > 1e-12)]
+    first = moved[0] if moved else None  # the first h(k) that u_0 moves
+    first_order_at = (0 if first == 1 else first - 1 if delayed and first is not None
+                      and first < pred.horizon else None)
+    Psi = psi_matrix(pred.horizon, g1, g2, first_order_at)
     # With an input delay the first rows can be fixed by the torque already in flight: no
     # decision changes them, so they could only make the hard QP infeasible. They are left out.
     PO_u = Psi @ pred.Ou
@@ -141,6 +148,7 @@ def one_step_bounds(
     y_max: float,
     g1: float,
     g2: float,
+    delayed: bool = False,
 ) -> tuple[float, float]:
     """Input interval from psi_2(0) >= 0 for a filter that holds u over two samples.
 
@@ -167,9 +175,11 @@ def one_step_bounds(
     free = y_free[k + 2] - c1 * y_free[k + 1] + c0 * y_free[k]
     hi = (g * y_max - free) / a
     lo = (g * y_min - free) / a
-    cb = b[1]
-    if cb > 1e-12:  # psi_1(0) = h(1) - (1 - g1) h(0) >= 0, h(1) = h_free(1) - CB u
-        y0, y1 = y_free[0], y_free[1]
-        hi = min(hi, (g1 * y_max - y1 + (1 - g1) * y0) / cb)
-        lo = max(lo, (g1 * y_min - y1 + (1 - g1) * y0) / cb)
+    # psi_1(j-1) = h(j) - (1 - g1) h(j-1) >= 0 at the first j whose h(j) u moves: j = 1 under
+    # ZOH (none under Euler); with a delay (`delayed`) the first j with b(j) != 0.
+    j = next((i for i in (1, 2, 3) if b[i] > 1e-12), None) if delayed else 1
+    if j is not None and b[j] > 1e-12:
+        y0, y1 = y_free[j - 1], y_free[j]
+        hi = min(hi, (g1 * y_max - y1 + (1 - g1) * y0) / b[j])
+        lo = max(lo, (g1 * y_min - y1 + (1 - g1) * y0) / b[j])
     return lo, hi

@@ -75,7 +75,7 @@ def cbf_filter(m: DiscreteModel, x: np.ndarray, u_nom: float, y_min: float, y_ma
                info: StepInfo) -> float:
     """u_nom clipped to the one-step CBF interval within the torque bounds; where the two do
     not meet, the torque bound on the side of the nearer limit, the gap counted as slack."""
-    lo, hi = one_step_bounds(m.A, m.B, m.C, x, y_min, y_max, gamma1, gamma2)
+    lo, hi = one_step_bounds(m.A, m.B, m.C, x, y_min, y_max, gamma1, gamma2, m.delayed)
     lo, hi = max(lo, u_min), min(hi, u_max)
     y = float(m.C @ x)
     info.h_upper, info.h_lower = y_max - y, y - y_min

@@ -117,7 +117,7 @@ def build_qp(m: DiscreteModel, s: ControllerSettings, with_cbf: bool) -> QpData:
     # c = Gx (x0 - x_bar) - P 1 u_bar
     c_d = -Gx @ x_bar_d - np.outer(p1, u_bar_d)
     c_r = -Gx @ x_bar_r - p1 * u_bar_r
-    cbf = horizon_rows(pred, s.gamma1, s.gamma2) if with_cbf and N >= 2 else None
+    cbf = horizon_rows(pred, s.gamma1, s.gamma2, m.delayed) if with_cbf and N >= 2 else None
     return QpData(P, Gx, c_d, c_r, x_bar_d, x_bar_r, u_bar_d, u_bar_r, cbf,
                   feedback_gain(m, F, s.r))
 

@@ -9,10 +9,14 @@ import argparse
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sdc_hil.cli_args import capture_path, controller, controllers
 from sdc_hil.errors import SdcError
 from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
+
+if TYPE_CHECKING:
+    from sdc_hil.schema.scenario import Scenario
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
@@ -68,21 +72,42 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from firmware_sim.emulator import Clock
-    from sdc_hil.schema.drive import Application, DriveTiming
     from sdc_hil.schema.scenario import find_scenario
 
     from .demo import run_demo
 
-    try:
-        s = replace(find_scenario(args.scenario),
-                    drive=DriveTiming(Application(args.drive), args.latency_s))
-    except ValueError as exc:  # a latency with a synchronous drive, or beyond the period
-        raise SdcError(f"demo: {exc}") from None
+    s = _with_drive(find_scenario(args.scenario), args, "demo")
+    if args.clock == "realtime" and s.drive.latency_s > 0:
+        raise SdcError("demo: --latency-s places a command in a lockstep period; under "
+                       "--clock realtime the command lands when it arrives")
     seconds = args.seconds if args.seconds is not None else s.duration
     return run_demo(s, args.controller, seconds, sys.stdout,
                     Path(args.plot) if args.plot else None,
                     Path(args.json) if args.json else None, force_virtual=args.virtual,
                     clock=Clock(args.clock), capture=args.capture)
+
+
+def _with_drive(s: Scenario, args: argparse.Namespace, command: str) -> Scenario:
+    """The scenario with --drive / --latency-s in place of its `drive:` keys, where given."""
+    from sdc_hil.schema.drive import Application, DriveTiming
+
+    application = Application(args.drive) if args.drive is not None else s.drive.application
+    latency = (args.latency_s if args.latency_s is not None
+               else 0.0 if application is Application.SYNCHRONOUS else s.drive.latency_s)
+    try:  # a latency with a synchronous drive, or beyond the period
+        return replace(s, drive=DriveTiming(application, latency))
+    except ValueError as exc:
+        raise SdcError(f"{command}: {exc}") from None
+
+
+def add_drive_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--drive", choices=("on_receipt", "synchronous"), default=None,
+                   help="when the drive applies a torque: when it arrives, or at the next "
+                   "SYNC, one period late (CiA 402 cyclic synchronous torque); the controller "
+                   "predicts with that delay (default: the scenario's drive, on_receipt)")
+    p.add_argument("--latency-s", type=non_negative_float, default=None, metavar="S",
+                   help="on_receipt under the lockstep clock: where in the period the torque "
+                   "lands (default: the scenario's, 0)")
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -92,7 +117,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     from .replay import Timing, as_json, replay_capture, replay_metrics, report
 
-    s = find_scenario(args.scenario)
+    s = _with_drive(find_scenario(args.scenario), args, "replay")
     r = replay_capture(args.capture, s, args.controller, ids=FrameIds(args.node),
                        timing=Timing(args.timing), stop_ramp_s=args.stop_ramp_s)
     metrics = replay_metrics(s, r)
@@ -144,13 +169,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="in-process virtual bus even where vcan0 exists")
     d.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                    help="the emulator's plant: one period per SYNC (default) or the wall clock")
-    d.add_argument("--drive", choices=("on_receipt", "synchronous"), default="on_receipt",
-                   help="when the drive applies a torque: when it arrives (default), or at the "
-                   "next SYNC, one period late (CiA 402 cyclic synchronous torque); the "
-                   "controller predicts with that delay")
-    d.add_argument("--latency-s", type=non_negative_float, default=0.0, metavar="S",
-                   help="with --drive on_receipt --clock lockstep: where in the period the "
-                   "torque lands (default 0)")
+    add_drive_flags(d)
     d.add_argument("--capture", type=capture_path, default=None, metavar="OUT.blf|OUT.asc",
                    help="write every CAN frame of the controller's bus (python-can's BLF or "
                    "ASC writer, by the suffix); `sdc-hil replay` re-runs the controller on it")
@@ -170,5 +189,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    "(auto, the default)")
     y.add_argument("--stop-ramp-s", type=float, default=0.2, metavar="S",
                    help="the live run's stop ramp (`run --stop-ramp-s`, default 0.2)")
+    add_drive_flags(y)  # the live run's: the controller predicts with its delay
     y.add_argument("--json", metavar="OUT", help="write the metrics and agreement as JSON")
     y.set_defaults(func=cmd_replay)

@@ -101,8 +101,10 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
                                       "rejects": run.loop.rejects, "fault": run.loop.fault})
         out.write(f"wrote {json_path}\n")
     if capture is not None:
+        drive = (f" --drive {s.drive.application.value}"
+                 + (f" --latency-s {s.drive.latency_s:g}" if s.drive.latency_s else ""))
         out.write(f"wrote {capture} (replay: sdc-hil replay {capture} --scenario {s.name} "
-                  f"--controller {controller})\n")
+                  f"--controller {controller}{drive})\n")
     verdicts = judge(s, m, run.loop.jitter, run.loop.fault, float(run.trace.t[-1]))
     for v in verdicts:
         out.write(f"{'PASS' if v.passed else 'FAIL'}  {v.text}\n")
