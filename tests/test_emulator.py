@@ -31,6 +31,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 from firmware_sim.drive import DriveConfig, DriveState
 from firmware_sim.emulator import Clock, Emulator
 from firmware_sim.faults import UNKNOWN_ID, FaultInjection, FaultInjector
+from firmware_sim.plant import Encoders
 from firmware_sim.rig import RigConfig
 from firmware_sim.trace import RigTrace
 from sdc_hil.bus.frames import (
@@ -283,6 +284,18 @@ def quantized(frame: Frame, ids: FrameIds) -> Frame:
     return decode(arbitration_id, data, ids)
 
 
+def direct_step(enc: Encoders, x: np.ndarray, ids: FrameIds,
+                k: int) -> tuple[FeedbackPos, FeedbackVel, TorqueCommand]:
+    """Cycle k without a bus: the feedback the codec would carry, and control_law's command."""
+    theta, theta_dot, q, q_dot = enc.measure(x)
+    pos = quantized(FeedbackPos(theta, q), ids)
+    vel = quantized(FeedbackVel(theta_dot, q_dot, StatusBits(0), FaultCode.NONE, 1), ids)
+    assert isinstance(pos, FeedbackPos) and isinstance(vel, FeedbackVel)
+    cmd = quantized(TorqueCommand(control_law(pos, vel, k), ControlWord.ENABLE, 1), ids)
+    assert isinstance(cmd, TorqueCommand)
+    return pos, vel, cmd
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("channel", [LoadChannel.LINK, LoadChannel.MOTOR])
 def test_lockstep_reproduces_the_direct_plant_run(channel: LoadChannel) -> None:
@@ -304,16 +317,11 @@ def test_lockstep_reproduces_the_direct_plant_run(channel: LoadChannel) -> None:
     load = np.zeros(n)
     for k in range(n):
         x[k] = plant.state
-        theta, theta_dot, q, q_dot = enc.measure(x[k])
-        pos = quantized(FeedbackPos(theta, q), ids)
-        vel = quantized(FeedbackVel(theta_dot, q_dot, StatusBits(0), FaultCode.NONE, 1), ids)
-        assert isinstance(pos, FeedbackPos) and isinstance(vel, FeedbackVel)
+        pos, vel, cmd = direct_step(enc, x[k], ids, k)
         assert seen[k][1].fault_code is FaultCode.NONE, (k, seen[k][1])
         assert (pos, vel.motor_velocity, vel.link_velocity) == (
             seen[k][0], seen[k][1].motor_velocity, seen[k][1].link_velocity,
         )  # fmt: skip
-        cmd = quantized(TorqueCommand(control_law(pos, vel, k), ControlWord.ENABLE, 1), ids)
-        assert isinstance(cmd, TorqueCommand)
         u[k] = min(max(cmd.torque, -0.6), 0.6)
         load[k] = rig.load.torque(plant.time)
         if channel is LoadChannel.LINK:
@@ -340,12 +348,7 @@ def test_lockstep_synchronous_drive_is_the_direct_run_one_sample_late() -> None:
     x, held = np.zeros((n, 4)), 0.0  # the command of SYNC k acts from SYNC k+1 on
     for k in range(n):
         x[k] = plant.state
-        theta, theta_dot, q, q_dot = enc.measure(x[k])
-        pos = quantized(FeedbackPos(theta, q), ids)
-        vel = quantized(FeedbackVel(theta_dot, q_dot, StatusBits(0), FaultCode.NONE, 1), ids)
-        assert isinstance(pos, FeedbackPos) and isinstance(vel, FeedbackVel)
-        cmd = quantized(TorqueCommand(control_law(pos, vel, k), ControlWord.ENABLE, 1), ids)
-        assert isinstance(cmd, TorqueCommand)
+        _, _, cmd = direct_step(enc, x[k], ids, k)
         plant.step(held)
         held = cmd.torque
     assert_array_equal(emu.trace().x, x)

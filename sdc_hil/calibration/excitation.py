@@ -87,9 +87,8 @@ class ExcitationController(Controller):
     def __init__(self, model: DiscreteModel, settings: ControllerSettings, limits: Limits,
                  excitation: ExcitationSettings, cycles: int,
                  zero: Calibration | None = None) -> None:
-        super().__init__("excitation")
+        super().__init__("excitation", model.n)
         self.model, self.settings, self.zero = model, settings, zero
-        self._x = np.zeros(model.n)  # with an input delay, the torque in flight too
         margin = excitation.margin_fraction * (limits.upper - limits.lower)
         self.y_min, self.y_max = limits.lower + margin, limits.upper - margin
         self.u_min = excitation.torque_fraction * limits.torque_min

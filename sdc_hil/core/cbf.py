@@ -87,10 +87,12 @@ class CbfRows:
 def horizon_rows(pred: Prediction, g1: float, g2: float, delayed: bool = False) -> CbfRows:
     """The rows for the horizon. `delayed`: the prediction carries an input delay, so u_0 may
     first reach the output at h(2) (a synchronous drive); the psi_1 row goes there."""
-    moved = [k for k in range(1, pred.horizon + 1) if np.any(np.abs(pred.Ou[k]) > 1e-12)]
-    first = moved[0] if moved else None  # the first h(k) that u_0 moves
-    first_order_at = (0 if first == 1 else first - 1 if delayed and first is not None
-                      and first < pred.horizon else None)
+    # The first h(k) that u_0 moves: k = 1 under ZOH, 2 under Euler or on a synchronous drive.
+    first = next((k for k in range(1, pred.horizon + 1)
+                  if np.any(np.abs(pred.Ou[k]) > 1e-12)), None)
+    first_order_at = None  # Euler without delay: psi_1(0) is fixed by the measured state
+    if first == 1 or (delayed and first is not None):
+        first_order_at = first - 1
     Psi = psi_matrix(pred.horizon, g1, g2, first_order_at)
     # With an input delay the first rows can be fixed by the torque already in flight: no
     # decision changes them, so they could only make the hard QP infeasible. They are left out.

@@ -53,14 +53,15 @@ class Controller:
     # The bounds it enforces: the loop's default soft limits. None: it knows no angle limits.
     limits: Limits | None = None
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, states: int = N_JOINT) -> None:
         self.name = name
         self.info = StepInfo()
         self.counters = Counters()
         self._last_u = 0.0
         # step() copies each measurement here and hands this array to _compute; a subclass may
-        # replace it by a view into its own work vector to save a copy.
-        self._x = np.zeros(4)
+        # replace it by a view into its own work vector to save a copy. A delayed model's
+        # states (model.n) include the torque in flight, which step() puts after the four.
+        self._x = np.zeros(states)
 
     def reset(self) -> None:
         self.info = StepInfo()

@@ -53,9 +53,8 @@ class LqrCbfController(Controller):
     def __init__(
         self, name: str, model: DiscreteModel, settings: ControllerSettings, limits: Limits
     ) -> None:
-        super().__init__(name)
+        super().__init__(name, model.n)
         self.model, self.settings, self.limits = model, settings, limits
-        self._x = np.zeros(model.n)  # with an input delay, the torque in flight too
         self.K = lqr_gain(model, settings)
         T = steady_state_map(model)
         self._x_bar_r = T[: model.n, model.n]
