@@ -343,8 +343,9 @@ def test_an_interrupted_demo_leaves_a_complete_capture(tmp_path: Path) -> None:
     path = tmp_path / "demo.blf"
     log = (tmp_path / "demo.log").open("w")  # a file: a full pipe would stall the demo
     proc = subprocess.Popen(
+        # No safe stop from a stall of a loaded machine: the capture after Ctrl-C is under test.
         [sys.executable, "-m", "sdc_hil.cli", "demo", "--seconds", "60", "--virtual",
-         "--capture", str(path), "--plot", "", "--json", ""],
+         "--watchdog-cycles", "1000000", "--capture", str(path), "--plot", "", "--json", ""],
         stdout=log, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 120  # a loaded CI machine starts slowly

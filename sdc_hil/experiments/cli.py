@@ -74,7 +74,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from firmware_sim.emulator import Clock
     from sdc_hil.schema.scenario import find_scenario
 
-    from .demo import run_demo
+    from .demo import DEMO_WATCHDOG_CYCLES, run_demo
 
     s = _with_drive(find_scenario(args.scenario), args, "demo")
     if args.clock == "realtime" and s.drive.latency_s > 0:
@@ -84,7 +84,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(s, args.controller, seconds, sys.stdout,
                     Path(args.plot) if args.plot else None,
                     Path(args.json) if args.json else None, force_virtual=args.virtual,
-                    clock=Clock(args.clock), capture=args.capture)
+                    clock=Clock(args.clock), capture=args.capture,
+                    watchdog_cycles=args.watchdog_cycles or DEMO_WATCHDOG_CYCLES)
 
 
 def _with_drive(s: Scenario, args: argparse.Namespace, command: str) -> Scenario:
@@ -170,6 +171,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     d.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                    help="the emulator's plant: one period per SYNC (default) or the wall clock")
     add_drive_flags(d)
+    d.add_argument("--watchdog-cycles", type=positive_int, default=None, metavar="K",
+                   help="cycles without valid feedback before the safe stop (default 50: an "
+                   "emulator sharing this process stalls for tens of ms now and then)")
     d.add_argument("--capture", type=capture_path, default=None, metavar="OUT.blf|OUT.asc",
                    help="write every CAN frame of the controller's bus (python-can's BLF or "
                    "ASC writer, by the suffix); `sdc-hil replay` re-runs the controller on it")

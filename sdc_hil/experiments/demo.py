@@ -59,10 +59,11 @@ def vcan_available(channel: str = "vcan0") -> bool:
 
 def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
              plot: Path | None, json_path: Path | None, force_virtual: bool = False,
-             clock: Clock = Clock.LOCKSTEP, capture: Path | None = None) -> int:
+             clock: Clock = Clock.LOCKSTEP, capture: Path | None = None,
+             watchdog_cycles: int = DEMO_WATCHDOG_CYCLES) -> int:
     # Feedback until 0.8 of the period: in one process the virtual bus round trip alone takes
     # about half of it (docs/realtime.md, "What limits it"); the step fits in the rest.
-    settings = LoopSettings(period_s=s.ts, watchdog_cycles=DEMO_WATCHDOG_CYCLES,
+    settings = LoopSettings(period_s=s.ts, watchdog_cycles=watchdog_cycles,
                             feedback_budget=0.8, summary_every_s=0)
     cycles = int(round(seconds / s.ts))
     if vcan_available() and not force_virtual:
