@@ -7,7 +7,9 @@ cannot be opened, fails while running, or the trace cannot be written. Operator 
 one line on stderr, never a traceback.
 
 ``--interface virtual`` connects only buses inside this one process (python-can's virtual bus),
-so it is useful for a smoke run; a controller in another process needs socketcan (vcan0).
+so it is useful for a smoke run; a controller in another process needs socketcan (vcan0) or
+``udp_multicast`` inside a private network namespace (``unshare --net``; see
+sdc_hil/bus/netns.py): the channel is the IPv4 group.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import can
 from firmware_sim.emulator import Clock, Emulator
 from firmware_sim.faults import FaultInjection
 from firmware_sim.rig import RigConfig
+from sdc_hil.bus.multicast import LoopbackMulticastBus
 from sdc_hil.errors import ConfigError
 from sdc_hil.schema.argtypes import fraction, int_in, non_negative_float, positive_float
 
@@ -39,13 +42,13 @@ class _Parser(argparse.ArgumentParser):
 
 
 
-
-
 def parser() -> argparse.ArgumentParser:
     p = _Parser(prog=f"python -m {PROG}", description="Emulated flexible-joint rig on CAN.")
     p.add_argument("--rig", required=True, type=Path, help="rig file (YAML), see config/rig.yaml")
-    p.add_argument("--interface", choices=("virtual", "socketcan"), default="socketcan")
-    p.add_argument("--channel", default="vcan0")
+    p.add_argument("--interface", choices=("virtual", "socketcan", "udp_multicast"),
+                   default="socketcan")
+    p.add_argument("--channel", default="vcan0",
+                   help="vcan0, a virtual channel name, or udp_multicast's IPv4 group")
     p.add_argument("--clock", choices=[c.value for c in Clock], default=Clock.LOCKSTEP.value)
     p.add_argument("--drop", type=fraction, default=0.0, help="fraction of feedback frames lost")
     p.add_argument("--latency-ms", type=non_negative_float, default=0.0, help="feedback delay, ms")
@@ -87,8 +90,10 @@ def main(argv: list[str] | None = None) -> int:
         format=f"{PROG}: %(levelname)s %(message)s",
     )
     try:
-        bus = can.Bus(interface=args.interface, channel=args.channel)
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
+        bus = (LoopbackMulticastBus(args.channel) if args.interface == "udp_multicast"
+               else can.Bus(interface=args.interface, channel=args.channel))
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError,
+            RuntimeError) as exc:
         return _fail(f"cannot open {args.interface} bus {args.channel!r}: {exc}", 1)
     emulator = Emulator(rig, bus, clock=Clock(args.clock), faults=faults)
     return asyncio.run(_serve(emulator, args.duration, args.trace))

@@ -29,6 +29,7 @@ from sdc_hil.errors import BusError
 
 from .frames import FrameIds
 from .link import ControllerLink, open_bus
+from .multicast import Multicast
 
 if TYPE_CHECKING:
     from .emulated import EmulatedDrive, RunningEmulator
@@ -72,9 +73,9 @@ class InProcess:
         return f"{self.interface}:{self.channel}"
 
 
-# Where a session's bus is: a value with `interface`, `channel` and `open()`. Another kind (a
-# network namespace of its own, say) is one more such class here; callers only pass it on.
-Transport = BusChannel | InProcess
+# Where a session's bus is: a value with `interface`, `channel` and `open()`; callers only pass
+# it on. Multicast is udp_multicast inside a private network namespace (placement.py).
+Transport = BusChannel | InProcess | Multicast
 
 
 class DriveSession:

@@ -1,7 +1,8 @@
 """A scenario's closed loop over a CAN bus: the control loop against the drive emulator.
 
 In process, over python-can's `virtual` interface (both ends in one event loop), or with the
-emulator as its own process over SocketCAN (vcan0). The true plant states come from the
+emulator as its own process over SocketCAN (vcan0) or udp_multicast in a private network
+namespace (sdc_hil/bus/placement.py chooses). The true plant states come from the
 emulator's trace, one per SYNC, so the metrics are those of the no-bus runner: in lockstep the
 two agree up to the frames' quantization (tests/test_bus_runner.py states the tolerance).
 
@@ -27,6 +28,7 @@ from firmware_sim.emulator import Clock
 from firmware_sim.faults import FaultInjection
 from firmware_sim.trace import RigTrace
 from sdc_hil.bus.emulated import LOCKSTEP_WATCHDOG_S, EmulatedDrive, Placement, rig_of, write_rig
+from sdc_hil.bus.multicast import Multicast
 from sdc_hil.bus.session import BusChannel, DriveSession, InProcess
 from sdc_hil.core.controller import Controller
 from sdc_hil.core.registry import scenario_controller
@@ -106,17 +108,20 @@ def run_on_bus(s: Scenario, name: str, seed: int, *, clock: Clock = Clock.LOCKST
     return asyncio.run(_in_process(s, name, seed, drive, settings, cycles or s.steps, capture))
 
 
-# --- the emulator as its own process over SocketCAN ------------------------------------------
+# --- the emulator as its own process ----------------------------------------------------------
+
+# Where the two processes meet: SocketCAN, or udp_multicast in this process's namespace.
+ProcessTransport = BusChannel | Multicast
 
 
 class EmulatorProcess:
-    """`python -m firmware_sim` on a SocketCAN channel; started and ended by PID."""
+    """`python -m firmware_sim` on the transport's bus; started and ended by PID."""
 
-    def __init__(self, rig_file: Path, channel: str, clock: Clock, trace: Path,
+    def __init__(self, rig_file: Path, transport: ProcessTransport, clock: Clock, trace: Path,
                  extra: list[str] | None = None) -> None:
         cmd = [sys.executable, "-u", "-m", "firmware_sim", "--rig", str(rig_file),
-               "--interface", "socketcan", "--channel", channel, "--clock", clock.value,
-               "--trace", str(trace), *(extra or [])]
+               "--interface", transport.interface, "--channel", transport.channel,
+               "--clock", clock.value, "--trace", str(trace), *(extra or [])]
         self.trace_path = trace
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=None, text=True)
@@ -150,18 +155,18 @@ class EmulatorProcess:
             self.proc.wait()
 
 
-async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, clock: Clock,
-                               settings: LoopSettings, cycles: int, ready_timeout_s: float,
-                               extra: list[str] | None, capture: Path | None) -> BusRun:
+async def _run_against_process(s: Scenario, name: str, seed: int, transport: ProcessTransport,
+                               clock: Clock, settings: LoopSettings, cycles: int,
+                               ready_timeout_s: float, extra: list[str] | None,
+                               capture: Path | None) -> BusRun:
     rig = rig_of(s, seed)
     with tempfile.TemporaryDirectory(prefix="sdc-hil-") as tmp:
         rig_file = write_rig(rig, Path(tmp) / "rig.yaml")
-        emu = EmulatorProcess(rig_file, channel, clock, Path(tmp) / "trace.npz", extra)
+        emu = EmulatorProcess(rig_file, transport, clock, Path(tmp) / "trace.npz", extra)
         try:
             emu.wait_ready(ready_timeout_s)
             ctrl = scenario_controller(s, name)
-            async with DriveSession(BusChannel("socketcan", channel), rig.ids,
-                                    capture=capture) as session:
+            async with DriveSession(transport, rig.ids, capture=capture) as session:
                 result = await run_in_foreground(ControlLoop(
                     session.link, ctrl, lambda t: float(s.reference(t)), settings, cycles,
                     plant_waits=clock is Clock.LOCKSTEP))
@@ -173,12 +178,15 @@ async def _run_against_process(s: Scenario, name: str, seed: int, channel: str, 
     return _bus_run(name, seed, result, rig_trace, ctrl, f"emulator exit code {code}")
 
 
-def run_against_process(s: Scenario, name: str, seed: int, *, channel: str = "vcan0",
+def run_against_process(s: Scenario, name: str, seed: int, *,
+                        transport: ProcessTransport,
                         clock: Clock = Clock.REALTIME, settings: LoopSettings | None = None,
                         cycles: int | None = None, ready_timeout_s: float = 60.0,
                         extra: list[str] | None = None, capture: Path | None = None) -> BusRun:
+    """The emulator as `python -m firmware_sim` on `transport` (vcan0, or a Multicast inside
+    the private network namespace placement.py entered)."""
     if settings is None:
         settings = LoopSettings(period_s=s.ts, lockstep=clock is not Clock.REALTIME)
-    return asyncio.run(_run_against_process(s, name, seed, channel, Clock(clock), settings,
+    return asyncio.run(_run_against_process(s, name, seed, transport, Clock(clock), settings,
                                             cycles or s.steps, ready_timeout_s, extra,
                                             capture))

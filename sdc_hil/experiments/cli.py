@@ -16,6 +16,7 @@ from sdc_hil.errors import SdcError
 from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
 
 if TYPE_CHECKING:
+    from sdc_hil.bus.placement import Placement
     from sdc_hil.schema.scenario import Scenario
 
 
@@ -61,13 +62,31 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.loop:
         from .loop_bench import run_loop_bench
 
-        run_loop_bench(seconds=args.seconds, json_path=args.json, out=sys.stdout)
+        placement, realtime = _live_host(args.virtual)
+        run_loop_bench(sys.stdout, placement, realtime, seconds=args.seconds,
+                       rates=tuple(args.rates),
+                       json_path=Path(args.json) if args.json else None)
         return 0
     from .bench import PASSES, run_bench
 
     run_bench(horizons=tuple(args.horizons), json_path=args.json, out=sys.stdout,
               passes=args.passes or PASSES)
     return 0
+
+
+# SCHED_FIFO for the live runs, as the daemon's unit gives a rig's loop; below the daemon's 80.
+LIVE_FIFO_PRIORITY = 50
+
+
+def _live_host(in_process_only: bool) -> tuple[Placement, str]:
+    """Where the emulator runs, and the real-time scheduling, for a live run (demo, bench
+    --loop). Both are per thread: taken here, before any thread or the emulator starts, so
+    those inherit them."""
+    from sdc_hil.bus.placement import place_emulator
+    from sdc_hil.runtime.realtime import RealtimeSettings, apply
+
+    placement = place_emulator(in_process_only=in_process_only)
+    return placement, apply(RealtimeSettings(fifo_priority=LIVE_FIFO_PRIORITY)).summary()
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -77,13 +96,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .demo import DEMO_WATCHDOG_CYCLES, run_demo
 
     s = _with_drive(find_scenario(args.scenario), args, "demo")
+    if args.period_s is not None:
+        try:
+            s = replace(s, ts=args.period_s)
+        except ValueError as exc:
+            raise SdcError(f"demo: --period-s: {exc}") from None
     if args.clock == "realtime" and s.drive.latency_s > 0:
         raise SdcError("demo: --latency-s places a command in a lockstep period; under "
                        "--clock realtime the command lands when it arrives")
     seconds = args.seconds if args.seconds is not None else s.duration
+    placement, realtime = _live_host(args.virtual)
     return run_demo(s, args.controller, seconds, sys.stdout,
                     Path(args.plot) if args.plot else None,
-                    Path(args.json) if args.json else None, force_virtual=args.virtual,
+                    Path(args.json) if args.json else None,
+                    placement=placement, realtime=realtime,
                     clock=Clock(args.clock), capture=args.capture,
                     watchdog_cycles=args.watchdog_cycles or DEMO_WATCHDOG_CYCLES)
 
@@ -101,11 +127,12 @@ def _with_drive(s: Scenario, args: argparse.Namespace, command: str) -> Scenario
         raise SdcError(f"{command}: {exc}") from None
 
 
-def add_drive_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--drive", choices=("on_receipt", "synchronous"), default=None,
+def add_drive_flags(p: argparse.ArgumentParser, default: str | None = None) -> None:
+    p.add_argument("--drive", choices=("on_receipt", "synchronous"), default=default,
                    help="when the drive applies a torque: when it arrives, or at the next "
                    "SYNC, one period late (CiA 402 cyclic synchronous torque); the controller "
-                   "predicts with that delay (default: the scenario's drive, on_receipt)")
+                   "predicts with that delay (default: "
+                   + (default or "the scenario's drive, on_receipt") + ")")
     p.add_argument("--latency-s", type=non_negative_float, default=None, metavar="S",
                    help="on_receipt under the lockstep clock: where in the period the torque "
                    "lands (default: the scenario's, 0)")
@@ -154,9 +181,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     b.add_argument("--passes", type=positive_int, default=None, metavar="K",
                    help="timed passes over the same steps; each step's best is kept (default 5)")
     b.add_argument("--loop", action="store_true",
-                   help="instead: the 1 kHz loop in real time against the emulator")
+                   help="instead: the loop in real time against the emulator (1 and 2 kHz)")
     b.add_argument("--seconds", type=positive_float, default=10.0,
-                   help="with --loop: how long (default 10 s)")
+                   help="with --loop: how long at each rate (default 10 s)")
+    b.add_argument("--rates", type=positive_float, nargs="+", default=[1000.0, 2000.0],
+                   metavar="HZ", help="with --loop: loop rates (default 1000 2000)")
+    b.add_argument("--virtual", action="store_true",
+                   help="with --loop: the emulator in this process, even where it could run "
+                   "in its own")
     b.set_defaults(func=cmd_bench)
 
     d = sub.add_parser("demo", help="emulator + controller loop, Table 2 scenario at 1 kHz")
@@ -164,13 +196,17 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     d.add_argument("--controller", type=controller, default="sdc_mpc")
     d.add_argument("--seconds", type=positive_float, default=None,
                    help="run time (default: the scenario's duration)")
+    d.add_argument("--period-s", type=positive_float, default=None, metavar="S",
+                   help="sampling period (default: the scenario's ts, 0.001)")
     d.add_argument("--plot", metavar="OUT.png", default="out/demo.png")
     d.add_argument("--json", metavar="OUT", default="out/demo.json")
     d.add_argument("--virtual", action="store_true",
-                   help="in-process virtual bus even where vcan0 exists")
-    d.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
-                   help="the emulator's plant: one period per SYNC (default) or the wall clock")
-    add_drive_flags(d)
+                   help="the emulator in this process on python-can's virtual bus, even where "
+                   "vcan0 or a private network namespace is available")
+    d.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime",
+                   help="the emulator's plant: the wall clock (default, as a rig) or exactly "
+                   "one period per SYNC")
+    add_drive_flags(d, default="synchronous")
     d.add_argument("--watchdog-cycles", type=positive_int, default=None, metavar="K",
                    help="cycles without valid feedback before the safe stop (default 50: an "
                    "emulator sharing this process stalls for tens of ms now and then)")

@@ -1,15 +1,13 @@
 """`sdc-hil demo`: the drive emulator and the controller loop, the Table 2 scenario at 1 kHz.
 
-With a kernel vcan0 the emulator runs as its own process (`python -m firmware_sim`) and the two
-talk SocketCAN; without one (this project's development VMs) the emulator runs in this process
-on python-can's virtual bus, in its own thread, and the demo says so.
+The emulator runs as its own process where the host allows (sdc_hil/bus/placement.py: vcan0,
+else a private network namespace as root), else in this process; the first line says which.
 
-The loop is paced in real time by the timerfd either way. By default the emulator's plant steps
-exactly one period per SYNC and its drive applies a torque on receipt, so the command of cycle
-k acts over period k as in the paper. `--drive synchronous` latches it to the next SYNC (CiA 402
-cyclic synchronous torque: one period of delay, which the controller then predicts with);
-`--clock realtime` lets the plant follow the wall clock, so a late cycle moves the plant on
-without a new command.
+By default the drive is synchronous (CiA 402 cyclic synchronous torque: the command answering
+SYNC k acts from SYNC k+1, one period of delay the controller predicts with) and the plant
+follows the wall clock, as on a rig: a late cycle moves the plant on without a new command.
+`--clock lockstep` steps the plant exactly one period per SYNC; `--drive on_receipt` applies a
+torque when it arrives (with lockstep, `--latency-s` into the period).
 
 With --capture every CAN frame the controller sees and sends goes to an ASC or BLF file
 (python-can's writers), which `sdc-hil replay` re-runs the controller on.
@@ -17,7 +15,6 @@ With --capture every CAN frame the controller sees and sends goes to an ASC or B
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
@@ -26,6 +23,8 @@ import numpy as np
 
 from firmware_sim.emulator import Clock
 from sdc_hil.bus.frames import bus_load
+from sdc_hil.bus.placement import Placement
+from sdc_hil.bus.session import InProcess
 from sdc_hil.core.registry import SHORT
 from sdc_hil.fileio import write_json_atomic
 from sdc_hil.runtime.jitter import format_summary
@@ -53,26 +52,23 @@ TRACKING = (("rmse", 1e3, " mrad"), ("mae", 1e3, " mrad"), ("mad", 1e3, " mrad")
             ("max_violation", 1e3, " mrad"), ("steady_state_error", 1e3, " mrad"))
 
 
-def vcan_available(channel: str = "vcan0") -> bool:
-    return os.path.exists(f"/sys/class/net/{channel}")
-
-
 def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
-             plot: Path | None, json_path: Path | None, force_virtual: bool = False,
-             clock: Clock = Clock.LOCKSTEP, capture: Path | None = None,
+             plot: Path | None, json_path: Path | None, placement: Placement,
+             realtime: str = "none", clock: Clock = Clock.REALTIME, capture: Path | None = None,
              watchdog_cycles: int = DEMO_WATCHDOG_CYCLES) -> int:
     # Feedback until 0.8 of the period: in one process the virtual bus round trip alone takes
     # about half of it (docs/realtime.md, "What limits it"); the step fits in the rest.
     settings = LoopSettings(period_s=s.ts, watchdog_cycles=watchdog_cycles,
                             feedback_budget=0.8, summary_every_s=0)
     cycles = int(round(seconds / s.ts))
-    if vcan_available() and not force_virtual:
-        out.write("drive emulator: its own process on SocketCAN vcan0\n")
-        run: BusRun = run_against_process(s, controller, s.seed, settings=settings,
-                                          cycles=cycles, clock=clock, capture=capture)
+    out.write(placement.line + "\n")
+    out.write(f"real time: {realtime}\n")
+    out.flush()
+    if not isinstance(placement.transport, InProcess):
+        run: BusRun = run_against_process(s, controller, s.seed, transport=placement.transport,
+                                          settings=settings, cycles=cycles, clock=clock,
+                                          capture=capture)
     else:
-        out.write("drive emulator: no vcan0 on this machine, so the emulator runs in this "
-                  "process on python-can's virtual bus (its own thread)\n")
         run = run_paced_in_process(s, controller, s.seed, settings=settings, cycles=cycles,
                                    clock=clock, capture=capture)
     m = compute(s, run.trace)
@@ -98,6 +94,8 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
         out.write(f"wrote {plot_scenario(s, [result], plot, skipped=skipped)}\n")
     if json_path is not None:
         write_json_atomic(json_path, {"scenario": s.name, "controller": controller,
+                                      "placement": placement.where.value,
+                                      "realtime": realtime, "period_s": s.ts,
                                       "metrics": m, "jitter": run.loop.jitter,
                                       "rejects": run.loop.rejects, "fault": run.loop.fault})
         out.write(f"wrote {json_path}\n")

@@ -105,7 +105,7 @@ def _rig_file(s: Scenario, path: Path, watchdog_s: float = RUN_WATCHDOG_S) -> Pa
 
 
 def _emulator(rig_file: Path, trace: Path) -> EmulatorProcess:
-    return EmulatorProcess(rig_file, VCAN_CHANNEL, Clock.LOCKSTEP, trace)
+    return EmulatorProcess(rig_file, BusChannel("socketcan", VCAN_CHANNEL), Clock.LOCKSTEP, trace)
 
 
 class _Output:

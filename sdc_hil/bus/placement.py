@@ -1,0 +1,71 @@
+"""Where the drive emulator runs, chosen the same way by `demo`, `bench --loop`, `run --emulate`
+and the tests that measure the loop:
+
+1. its own process on SocketCAN `vcan0`, where the kernel has it (as on a rig);
+2. otherwise, as root, its own process in a private network namespace, the two ends on
+   python-can's `udp_multicast` over `lo` (netns.py; no frame can leave the machine);
+3. otherwise in this process on python-can's virtual bus, where the two ends share one
+   interpreter lock, so timing figures say little about a rig.
+
+Each choice comes with the line the command prints first.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from enum import Enum
+
+from sdc_hil.errors import BusError
+
+from .multicast import Multicast
+from .netns import enter_private_network, why_not_private_network
+from .session import BusChannel, InProcess, Transport
+
+VCAN = "vcan0"
+
+
+class Where(Enum):
+    SOCKETCAN = "socketcan"
+    NAMESPACE = "namespace"
+    IN_PROCESS = "in_process"
+
+
+@dataclass(frozen=True)
+class Placement:
+    where: Where
+    transport: Transport
+    line: str  # what the command says first
+
+
+def vcan_available(channel: str = VCAN) -> bool:
+    return os.path.exists(f"/sys/class/net/{channel}")
+
+
+def in_process(reason: str) -> Placement:
+    return Placement(Where.IN_PROCESS, InProcess(),
+                     f"drive emulator: in this process on python-can's virtual bus ({reason}); "
+                     "WARNING: both ends share one interpreter lock, so timing figures are not "
+                     "meaningful for a rig")
+
+
+def place_emulator(*, in_process_only: bool = False) -> Placement:
+    """The first placement of the module's list this host allows. With a namespace, this
+    thread has entered it (call before starting threads)."""
+    if in_process_only:
+        return in_process("asked for")
+    if vcan_available():
+        return Placement(Where.SOCKETCAN, BusChannel("socketcan", VCAN),
+                         f"drive emulator: its own process on SocketCAN {VCAN}")
+    reason = why_not_private_network()
+    if reason is None:
+        try:
+            enter_private_network()
+        except BusError as exc:
+            reason = str(exc)
+        else:
+            m = Multicast()
+            return Placement(Where.NAMESPACE, m,
+                             "drive emulator: its own process, in a private network namespace "
+                             f"(only lo) on python-can's udp_multicast {m.channel}:{m.port}")
+    return in_process(f"no {VCAN}, and no private network namespace: {reason}")

@@ -1,0 +1,61 @@
+"""The emulator in its own process, the two ends on udp_multicast in a private network
+namespace (sdc_hil/bus/netns.py, multicast.py, placement.py).
+
+The closed-loop test needs root and iproute2 (CI runs as root); elsewhere it skips and says why.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import pytest
+
+from sdc_hil.bus.multicast import LoopbackMulticastBus, interfaces
+from sdc_hil.bus.netns import why_not_private_network
+from sdc_hil.bus.placement import Where, place_emulator
+
+CHILD = Path(__file__).with_name("namespace_child.py")
+CYCLES = 300  # lockstep: 0.3 s of plant time, the rise of table2_group1's reference
+REL_TRACKING = 0.02  # as over vcan0 (tests/socketcan): the frames' quantization
+REL_PEAK_SPEED = 0.10
+
+
+def test_the_multicast_bus_refuses_a_namespace_with_a_way_out() -> None:
+    if interfaces() == ["lo"]:
+        pytest.skip("this process's namespace has only lo")
+    with pytest.raises(can.CanInitializationError, match="private network namespace"):
+        LoopbackMulticastBus()
+
+
+def test_asked_for_in_process_says_so_and_warns() -> None:
+    p = place_emulator(in_process_only=True)
+    assert p.where is Where.IN_PROCESS
+    assert "WARNING" in p.line and "not meaningful" in p.line
+
+
+@pytest.mark.timeout(600)
+def test_namespace_closed_loop_carries_the_frames_both_ways(tmp_path: Path) -> None:
+    reason = why_not_private_network()
+    if reason is not None:
+        pytest.skip(f"no private network namespace here: {reason}")
+    done = subprocess.run([sys.executable, str(CHILD), str(CYCLES)], capture_output=True,
+                          text=True, timeout=540, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    r = json.loads(done.stdout)
+    assert r["interfaces"] == ["lo"], "traffic could leave the namespace"
+    assert r["fault"] is None and r["cycles"] == CYCLES
+    # every SYNC answered (controller -> drive -> controller), every torque applied
+    # (controller -> drive), no echo of a frame's own sender taken for the other end's
+    assert r["feedback_misses"] == 0 and r["rejects"] == {}
+    assert r["rig_rows"] == CYCLES, "one trace row per SYNC the emulator received"
+    assert r["torque_error"] <= 1e-3, "the drive applied the controller's torques"
+    assert "no rejects" in done.stderr and f"syncs {CYCLES}," in done.stderr
+    bus, ref = r["bus"], r["ref"]
+    for key in ("rmse", "mae", "iae"):
+        assert bus[key] == pytest.approx(ref[key], rel=REL_TRACKING), key
+    assert bus["mvf"] == pytest.approx(ref["mvf"], rel=REL_PEAK_SPEED)
+    assert bus["max_violation"] <= 1e-3
