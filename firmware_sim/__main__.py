@@ -1,7 +1,8 @@
 """``python -m firmware_sim``: run the emulated rig on a CAN bus until SIGTERM/SIGINT.
 
 Prints one line ``READY`` on stdout (flushed) once the bus is open and the notifier runs, since
-a frame sent to the rig before that is lost; everything else goes to stderr. Exit codes:
+a frame sent to the rig before that is lost, and as it stops one line ``STOPPED {json}``: the
+drive's state, applied torque and fault; everything else goes to stderr. Exit codes:
 0 after a clean stop (trace written), 2 for bad arguments or a bad rig file, 1 when the bus
 cannot be opened, fails while running, or the trace cannot be written. Operator mistakes give
 one line on stderr, never a traceback.
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import logging
 import signal
 import sys
@@ -111,6 +113,9 @@ async def _serve(emulator: Emulator, duration: float | None, trace: Path | None)
     except (can.CanError, OSError) as exc:
         log.error("bus failed: %s", exc)
         code = 1
+    d = emulator.drive
+    print("STOPPED " + json.dumps({"state": d.state.value, "applied_torque": d.applied_torque,
+                                   "fault": d.fault_code.name}), flush=True)
     if trace is not None:
         try:
             emulator.save_trace(trace)

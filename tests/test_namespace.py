@@ -1,5 +1,5 @@
 """The emulator in its own process, the two ends on udp_multicast in a private network
-namespace (sdc_hil/bus/netns.py, multicast.py, placement.py).
+namespace (sdc_hil/bus/netns.py, multicast.py, site.py).
 
 The closed-loop test needs root and iproute2 (CI runs as root); elsewhere it skips and says why.
 """
@@ -16,7 +16,7 @@ import pytest
 
 from sdc_hil.bus.multicast import LoopbackMulticastBus, interfaces
 from sdc_hil.bus.netns import why_not_private_network
-from sdc_hil.bus.placement import Where, place_emulator
+from sdc_hil.bus.site import Where, place_emulator
 
 CHILD = Path(__file__).with_name("namespace_child.py")
 CYCLES = 300  # lockstep: 0.3 s of plant time, the rise of table2_group1's reference
@@ -59,3 +59,28 @@ def test_namespace_closed_loop_carries_the_frames_both_ways(tmp_path: Path) -> N
         assert bus[key] == pytest.approx(ref[key], rel=REL_TRACKING), key
     assert bus["mvf"] == pytest.approx(ref["mvf"], rel=REL_PEAK_SPEED)
     assert bus["max_violation"] <= 1e-3
+
+
+@pytest.mark.timeout(600)
+def test_run_emulate_defaults_to_a_synchronous_drive_on_the_wall_clock(tmp_path: Path) -> None:
+    """`run --emulate` takes the same site as the demo (its own process in a namespace here
+    as root, else in process with the warning), a synchronous drive and the realtime plant;
+    the final DISABLE reaches the emulator, which reports its state and writes its trace."""
+    trace = tmp_path / "rig.npz"
+    # A stall of the host must not end the run: 10^6 cycles and a 1 s drive watchdog.
+    done = subprocess.run(
+        [sys.executable, "-m", "sdc_hil.cli", "run", "--scenario", "table2_group1",
+         "--start", "scenario", "--seconds", "0.3", "--watchdog-cycles", "1000000",
+         "--emulate", "--emulate-trace", str(trace), "--emulate-watchdog-ms", "1000",
+         "--json", str(tmp_path / "run.json")],
+        capture_output=True, text=True, timeout=540, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    first = next(line for line in done.stderr.splitlines() if "drive emulator:" in line)
+    own = why_not_private_network() is None
+    assert ("private network namespace (only lo)" in first) == own, first
+    assert ("WARNING" in first) == (not own), first
+    assert "synchronous drive, plant clock realtime" in done.stderr
+    r = json.loads((tmp_path / "run.json").read_text())
+    assert r["emulated_drive"] == {"state": "disabled", "applied_torque": 0.0, "fault": "NONE"}
+    assert r["cycles"] == 300 and r["fault"] is None
+    assert trace.stat().st_size > 0

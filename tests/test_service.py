@@ -189,8 +189,12 @@ def start_daemon(tmp: Path, systemd: FakeSystemd | None, *args: str, emulate: bo
            "--seconds", "60", "--period-s", str(PERIOD_MS / 1e3), "--watchdog-cycles", "250",
            "--json", str(tmp / "run.json")]
     if emulate:
+        # In this process, on_receipt, lockstep: the service's behaviour, not the host's
+        # timing (the default, a synchronous drive on the wall clock in its own process, is
+        # test_run_emulate_defaults_to_a_synchronous_drive_on_the_wall_clock's).
         cmd += ["--emulate", "--emulate-trace", str(tmp / "rig.npz"), "--emulate-watchdog-ms",
-                "1000"]
+                "1000", "--emulate-in-process", "--emulate-drive", "on_receipt",
+                "--emulate-clock", "lockstep"]
     env = {k: v for k, v in os.environ.items()
            if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID", "JOURNAL_STREAM",
                         "INVOCATION_ID")}

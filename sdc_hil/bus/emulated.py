@@ -1,13 +1,21 @@
 """The one adapter to firmware_sim: a scenario's emulated rig (its true plant, encoders and load
-profile as a RigConfig), and the drive emulator running in this process (DriveSession's
-emulated drive).
+profile as a RigConfig), the drive emulator running in this process (DriveSession's emulated
+drive), or as its own process (`python -m firmware_sim`, EmulatorProcess).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import tempfile
 import threading
+import time
 from collections.abc import AsyncIterator
 from dataclasses import asdict, dataclass, replace
 from enum import Enum
@@ -25,6 +33,9 @@ from sdc_hil.errors import BusError
 from sdc_hil.fileio import write_text_atomic
 from sdc_hil.schema.load import LoadProfile
 from sdc_hil.schema.scenario import Scenario
+
+from .multicast import Multicast
+from .session import BusChannel
 
 # Lockstep cycles are unpaced, for deterministic runs (CI): the drive's 50 ms wall-clock
 # watchdog would trip on a scheduler stall of a loaded machine. The default is tested in
@@ -168,3 +179,90 @@ async def emulating(drive: EmulatedDrive, bus: can.BusABC) -> AsyncIterator[Runn
         finally:
             await asyncio.sleep(SETTLE_S)
             await task.stop()
+
+
+# Where the emulator's process and the controller meet: SocketCAN, or udp_multicast inside the
+# private network namespace both are in (site.py).
+ProcessTransport = BusChannel | Multicast
+STOPPED = "STOPPED "  # the emulator's last stdout line: its drive's state, as JSON
+# The emulator stands in for a drive's firmware, which answers SYNC in microseconds whatever
+# else the host runs: SCHED_FIFO where permitted (ordinary scheduling otherwise).
+EMULATOR_FIFO_PRIORITY = 50
+
+
+class EmulatorProcess:
+    """`python -m firmware_sim` on the transport's bus; started and ended by PID."""
+
+    def __init__(self, rig_file: Path, transport: ProcessTransport, clock: Clock, trace: Path,
+                 extra: list[str] | None = None) -> None:
+        cmd = [sys.executable, "-u", "-m", "firmware_sim", "--rig", str(rig_file),
+               "--interface", transport.interface, "--channel", transport.channel,
+               "--clock", clock.value, "--trace", str(trace), *(extra or [])]
+        self.trace_path = trace
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                     stderr=None, text=True)
+        self.pid = self.proc.pid
+        self._tail: list[str] = []
+        with contextlib.suppress(OSError):  # not permitted: it runs, with more latency
+            os.sched_setscheduler(self.pid, os.SCHED_FIFO,
+                                  os.sched_param(EMULATOR_FIFO_PRIORITY))
+
+    def wait_ready(self, timeout_s: float) -> None:
+        """Block until the emulator prints READY: a frame sent before its bus is open is lost."""
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            if not select.select([self.proc.stdout], [], [], left)[0]:
+                break
+            line = self.proc.stdout.readline()
+            if line.strip() == "READY":
+                return
+            if not line and self.proc.poll() is not None:
+                raise BusError(f"the drive emulator exited with code {self.proc.returncode} "
+                               "before it was ready")
+        self.kill()
+        raise BusError(f"the drive emulator was not ready within {timeout_s:.0f} s")
+
+    def stop(self, timeout_s: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        if self.proc.stdout is not None:
+            self._tail = self.proc.stdout.read().splitlines()
+        return self.proc.returncode
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+    def final_state(self) -> dict[str, object] | None:
+        """The drive's state the emulator reported as it stopped (after stop()), or None."""
+        for line in reversed(self._tail):
+            if line.startswith(STOPPED):
+                state: dict[str, object] = json.loads(line[len(STOPPED):])
+                return state
+        return None
+
+
+@contextlib.asynccontextmanager
+async def emulator_process(drive: EmulatedDrive, transport: ProcessTransport,
+                           trace: Path | None = None,
+                           ready_timeout_s: float = 60.0) -> AsyncIterator[EmulatorProcess]:
+    """The drive's rig served by `python -m firmware_sim` on `transport` until the block ends;
+    then it has SETTLE_S to take the final DISABLE, and is stopped by SIGTERM (its trace
+    written to `trace`, if given)."""
+    if drive.faults is not None:
+        raise BusError("fault injection is for an emulator in this process")
+    with tempfile.TemporaryDirectory(prefix="sdc-hil-emulator-") as tmp:
+        rig_file = write_rig(drive.rig, Path(tmp) / "rig.yaml")
+        proc = EmulatorProcess(rig_file, transport, drive.clock, trace or Path(tmp) / "trace.npz")
+        try:
+            await asyncio.to_thread(proc.wait_ready, ready_timeout_s)
+            yield proc
+        finally:
+            await asyncio.sleep(SETTLE_S)
+            await asyncio.to_thread(proc.stop)

@@ -74,7 +74,7 @@ class InProcess:
 
 
 # Where a session's bus is: a value with `interface`, `channel` and `open()`; callers only pass
-# it on. Multicast is udp_multicast inside a private network namespace (placement.py).
+# it on. Multicast is udp_multicast inside a private network namespace (site.py).
 Transport = BusChannel | InProcess | Multicast
 
 

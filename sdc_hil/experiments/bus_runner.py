@@ -2,7 +2,7 @@
 
 In process, over python-can's `virtual` interface (both ends in one event loop), or with the
 emulator as its own process over SocketCAN (vcan0) or udp_multicast in a private network
-namespace (sdc_hil/bus/placement.py chooses). The true plant states come from the
+namespace (sdc_hil/bus/site.py chooses). The true plant states come from the
 emulator's trace, one per SYNC, so the metrics are those of the no-bus runner: in lockstep the
 two agree up to the frames' quantization (tests/test_bus_runner.py states the tolerance).
 
@@ -14,11 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import os
-import signal
-import subprocess
-import sys
 import tempfile
-import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -27,9 +23,16 @@ import numpy as np
 from firmware_sim.emulator import Clock
 from firmware_sim.faults import FaultInjection
 from firmware_sim.trace import RigTrace
-from sdc_hil.bus.emulated import LOCKSTEP_WATCHDOG_S, EmulatedDrive, Placement, rig_of, write_rig
-from sdc_hil.bus.multicast import Multicast
-from sdc_hil.bus.session import BusChannel, DriveSession, InProcess
+from sdc_hil.bus.emulated import (
+    LOCKSTEP_WATCHDOG_S,
+    EmulatedDrive,
+    EmulatorProcess,
+    Placement,
+    ProcessTransport,
+    rig_of,
+    write_rig,
+)
+from sdc_hil.bus.session import DriveSession, InProcess
 from sdc_hil.core.controller import Controller
 from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import BusError
@@ -110,50 +113,6 @@ def run_on_bus(s: Scenario, name: str, seed: int, *, clock: Clock = Clock.LOCKST
 
 # --- the emulator as its own process ----------------------------------------------------------
 
-# Where the two processes meet: SocketCAN, or udp_multicast in this process's namespace.
-ProcessTransport = BusChannel | Multicast
-
-
-class EmulatorProcess:
-    """`python -m firmware_sim` on the transport's bus; started and ended by PID."""
-
-    def __init__(self, rig_file: Path, transport: ProcessTransport, clock: Clock, trace: Path,
-                 extra: list[str] | None = None) -> None:
-        cmd = [sys.executable, "-u", "-m", "firmware_sim", "--rig", str(rig_file),
-               "--interface", transport.interface, "--channel", transport.channel,
-               "--clock", clock.value, "--trace", str(trace), *(extra or [])]
-        self.trace_path = trace
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                     stderr=None, text=True)
-
-    def wait_ready(self, timeout_s: float) -> None:
-        """Block until the emulator prints READY: a frame sent before its bus is open is lost."""
-        assert self.proc.stdout is not None
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if line.strip() == "READY":
-                return
-            if not line and self.proc.poll() is not None:
-                raise BusError(f"the drive emulator exited with code {self.proc.returncode} "
-                               "before it was ready")
-        self.kill()
-        raise BusError(f"the drive emulator was not ready within {timeout_s:.0f} s")
-
-    def stop(self, timeout_s: float = 30.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        return self.proc.returncode
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-
 
 async def _run_against_process(s: Scenario, name: str, seed: int, transport: ProcessTransport,
                                clock: Clock, settings: LoopSettings, cycles: int,
@@ -184,7 +143,7 @@ def run_against_process(s: Scenario, name: str, seed: int, *,
                         cycles: int | None = None, ready_timeout_s: float = 60.0,
                         extra: list[str] | None = None, capture: Path | None = None) -> BusRun:
     """The emulator as `python -m firmware_sim` on `transport` (vcan0, or a Multicast inside
-    the private network namespace placement.py entered)."""
+    the private network namespace site.py entered)."""
     if settings is None:
         settings = LoopSettings(period_s=s.ts, lockstep=clock is not Clock.REALTIME)
     return asyncio.run(_run_against_process(s, name, seed, transport, Clock(clock), settings,

@@ -16,7 +16,7 @@ from sdc_hil.errors import SdcError
 from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
 
 if TYPE_CHECKING:
-    from sdc_hil.bus.placement import Placement
+    from sdc_hil.bus.site import EmulatorSite
     from sdc_hil.schema.scenario import Scenario
 
 
@@ -62,8 +62,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.loop:
         from .loop_bench import run_loop_bench
 
-        placement, realtime = _live_host(args.virtual)
-        run_loop_bench(sys.stdout, placement, realtime, seconds=args.seconds,
+        site, realtime = _live_host(args.virtual)
+        run_loop_bench(sys.stdout, site, realtime, seconds=args.seconds,
                        rates=tuple(args.rates),
                        json_path=Path(args.json) if args.json else None)
         return 0
@@ -78,15 +78,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
 LIVE_FIFO_PRIORITY = 50
 
 
-def _live_host(in_process_only: bool) -> tuple[Placement, str]:
+def _live_host(in_process_only: bool) -> tuple[EmulatorSite, str]:
     """Where the emulator runs, and the real-time scheduling, for a live run (demo, bench
     --loop). Both are per thread: taken here, before any thread or the emulator starts, so
     those inherit them."""
-    from sdc_hil.bus.placement import place_emulator
+    from sdc_hil.bus.site import place_emulator
     from sdc_hil.runtime.realtime import RealtimeSettings, apply
 
-    placement = place_emulator(in_process_only=in_process_only)
-    return placement, apply(RealtimeSettings(fifo_priority=LIVE_FIFO_PRIORITY)).summary()
+    site = place_emulator(in_process_only=in_process_only)
+    return site, apply(RealtimeSettings(fifo_priority=LIVE_FIFO_PRIORITY)).summary()
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -105,11 +105,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise SdcError("demo: --latency-s places a command in a lockstep period; under "
                        "--clock realtime the command lands when it arrives")
     seconds = args.seconds if args.seconds is not None else s.duration
-    placement, realtime = _live_host(args.virtual)
+    site, realtime = _live_host(args.virtual)
     return run_demo(s, args.controller, seconds, sys.stdout,
                     Path(args.plot) if args.plot else None,
                     Path(args.json) if args.json else None,
-                    placement=placement, realtime=realtime,
+                    site=site, realtime=realtime,
                     clock=Clock(args.clock), capture=args.capture,
                     watchdog_cycles=args.watchdog_cycles or DEMO_WATCHDOG_CYCLES)
 

@@ -1,6 +1,6 @@
 """`sdc-hil demo`: the drive emulator and the controller loop, the Table 2 scenario at 1 kHz.
 
-The emulator runs as its own process where the host allows (sdc_hil/bus/placement.py: vcan0,
+The emulator runs as its own process where the host allows (sdc_hil/bus/site.py: vcan0,
 else a private network namespace as root), else in this process; the first line says which.
 
 By default the drive is synchronous (CiA 402 cyclic synchronous torque: the command answering
@@ -23,8 +23,8 @@ import numpy as np
 
 from firmware_sim.emulator import Clock
 from sdc_hil.bus.frames import bus_load
-from sdc_hil.bus.placement import Placement
 from sdc_hil.bus.session import InProcess
+from sdc_hil.bus.site import EmulatorSite
 from sdc_hil.core.registry import SHORT
 from sdc_hil.fileio import write_json_atomic
 from sdc_hil.runtime.jitter import format_summary
@@ -53,7 +53,7 @@ TRACKING = (("rmse", 1e3, " mrad"), ("mae", 1e3, " mrad"), ("mad", 1e3, " mrad")
 
 
 def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
-             plot: Path | None, json_path: Path | None, placement: Placement,
+             plot: Path | None, json_path: Path | None, site: EmulatorSite,
              realtime: str = "none", clock: Clock = Clock.REALTIME, capture: Path | None = None,
              watchdog_cycles: int = DEMO_WATCHDOG_CYCLES) -> int:
     # Feedback until 0.8 of the period: in one process the virtual bus round trip alone takes
@@ -61,11 +61,11 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
     settings = LoopSettings(period_s=s.ts, watchdog_cycles=watchdog_cycles,
                             feedback_budget=0.8, summary_every_s=0)
     cycles = int(round(seconds / s.ts))
-    out.write(placement.line + "\n")
+    out.write(site.line + "\n")
     out.write(f"real time: {realtime}\n")
     out.flush()
-    if not isinstance(placement.transport, InProcess):
-        run: BusRun = run_against_process(s, controller, s.seed, transport=placement.transport,
+    if not isinstance(site.transport, InProcess):
+        run: BusRun = run_against_process(s, controller, s.seed, transport=site.transport,
                                           settings=settings, cycles=cycles, clock=clock,
                                           capture=capture)
     else:
@@ -94,7 +94,7 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
         out.write(f"wrote {plot_scenario(s, [result], plot, skipped=skipped)}\n")
     if json_path is not None:
         write_json_atomic(json_path, {"scenario": s.name, "controller": controller,
-                                      "placement": placement.where.value,
+                                      "emulator": site.where.value,
                                       "realtime": realtime, "period_s": s.ts,
                                       "metrics": m, "jitter": run.loop.jitter,
                                       "rejects": run.loop.rejects, "fault": run.loop.fault})

@@ -1,7 +1,7 @@
 """`sdc-hil bench --loop`: the loop in real time against the emulator, timing only (cyclictest's
 figures: wake-up lateness, feedback latency, compute, cycle total, deadline misses).
 
-The emulator runs where placement.py puts it (its own process on vcan0 or in a private network
+The emulator runs where site.py puts it (its own process on vcan0 or in a private network
 namespace, else in this process, which the first line says), the plant on the wall clock and a
 synchronous drive, as in the demo; 1 kHz and 2 kHz by default. The JSON has each rate's
 figures with the host's load average and the real-time settings that took effect.
@@ -18,8 +18,8 @@ from typing import TextIO
 
 from firmware_sim.emulator import Clock
 from sdc_hil.bus.frames import bus_load, cycle_bits
-from sdc_hil.bus.placement import Placement
 from sdc_hil.bus.session import InProcess
+from sdc_hil.bus.site import EmulatorSite
 from sdc_hil.fileio import write_json_atomic
 from sdc_hil.runtime.jitter import format_summary
 from sdc_hil.runtime.loop import LoopSettings
@@ -32,7 +32,7 @@ TARGET_MISS_RATIO = 1e-3  # deadline misses <= 0.1 %
 RATES_HZ = (1000.0, 2000.0)
 
 
-def _one_rate(rate: float, seconds: float, placement: Placement) -> tuple[BusRun, float, float]:
+def _one_rate(rate: float, seconds: float, site: EmulatorSite) -> tuple[BusRun, float, float]:
     base = load_named("table2_group1", trials=None)
     s = replace(base, ts=1.0 / rate, drive=DriveTiming(Application.SYNCHRONOUS))
     settings = LoopSettings(period_s=s.ts, watchdog_cycles=10**9, feedback_budget=0.8,
@@ -40,11 +40,11 @@ def _one_rate(rate: float, seconds: float, placement: Placement) -> tuple[BusRun
     cycles = int(round(seconds * rate))
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.monotonic()
-    if isinstance(placement.transport, InProcess):
+    if isinstance(site.transport, InProcess):
         run = run_paced_in_process(s, "sdc_mpc", s.seed, settings=settings, cycles=cycles,
                                    clock=Clock.REALTIME)
     else:
-        run = run_against_process(s, "sdc_mpc", s.seed, transport=placement.transport,
+        run = run_against_process(s, "sdc_mpc", s.seed, transport=site.transport,
                                   settings=settings, cycles=cycles, clock=Clock.REALTIME)
     wall = time.monotonic() - t0
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
@@ -52,16 +52,16 @@ def _one_rate(rate: float, seconds: float, placement: Placement) -> tuple[BusRun
     return run, wall, cpu
 
 
-def run_loop_bench(out: TextIO, placement: Placement, realtime: str, seconds: float = 10.0,
+def run_loop_bench(out: TextIO, site: EmulatorSite, realtime: str, seconds: float = 10.0,
                    rates: tuple[float, ...] = RATES_HZ,
                    json_path: Path | None = None) -> dict[str, object]:
     """Each rate for `seconds`; the report (also written to `json_path`)."""
-    out.write(placement.line + "\n")
+    out.write(site.line + "\n")
     out.write(f"real time: {realtime}\n")
     runs: list[dict[str, object]] = []
     for rate in rates:
         load = os.getloadavg()
-        run, wall, cpu = _one_rate(rate, seconds, placement)
+        run, wall, cpu = _one_rate(rate, seconds, site)
         j = run.loop.jitter
         ratio = float(j["deadline_miss_ratio"])  # type: ignore[arg-type]
         runs.append({"rate_hz": rate, "seconds": seconds, "wall_s": wall,
@@ -76,7 +76,7 @@ def run_loop_bench(out: TextIO, placement: Placement, realtime: str, seconds: fl
         out.write(f"{'PASS' if ratio <= TARGET_MISS_RATIO else 'MISS'}  deadline misses <= "
                   f"{100 * TARGET_MISS_RATIO:g} % (measured {100 * ratio:.3f} %); the "
                   f"controller's process used {cpu:.2f} cores\n")
-    report: dict[str, object] = {"placement": placement.where.value, "realtime": realtime,
+    report: dict[str, object] = {"emulator": site.where.value, "realtime": realtime,
                                  "target_miss_ratio": TARGET_MISS_RATIO, "runs": runs}
     if json_path is not None:
         write_json_atomic(json_path, report)

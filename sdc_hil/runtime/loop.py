@@ -250,6 +250,11 @@ class ControlLoop:
         return self._u_last
 
     # -- the cycle --------------------------------------------------------------------------
+    def _log_summary(self) -> None:
+        """The periodic timing summary; read while the loop writes on, so a figure of the
+        newest cycles may be missing (the summary at exit is exact)."""
+        log.info("loop timing:\n%s", format_summary(self.jitter.summary()))
+
     async def run(self, stop: asyncio.Event | None = None,
                   abort: asyncio.Event | None = None) -> LoopResult:
         """`cycles` cycles, or until `stop` (ramp to zero, then end) or `abort` (end now)."""
@@ -296,7 +301,9 @@ class ControlLoop:
                 i += 1
                 self.cycle = i
                 if time.monotonic() >= next_summary:
-                    log.info("loop timing:\n%s", format_summary(self.jitter.summary()))
+                    # Percentiles over the whole record take 5-30 ms: on a worker thread
+                    # (numpy releases the interpreter lock while it sorts), between cycles.
+                    asyncio.get_running_loop().run_in_executor(None, self._log_summary)
                     next_summary += s.summary_every_s
         finally:
             self.idle.release()

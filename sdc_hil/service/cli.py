@@ -6,6 +6,8 @@ Building the parser imports nothing of the daemon; the handler imports it when i
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -83,15 +85,41 @@ def _service_config(args: argparse.Namespace) -> ServiceConfig:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from sdc_hil.schema.drive import Application
+
     from .daemon import ServiceOptions, run_daemon
     from .logs import setup_logging
 
     setup_logging(verbose=args.verbose)
+    cfg = _service_config(args)
+    site = None
+    if args.emulate:
+        # Chosen first: a private network namespace holds the threads and processes started
+        # after it, and nothing else may be in one (site.py says what runs where).
+        from sdc_hil.bus.site import Where, place_emulator
+
+        site = place_emulator(in_process_only=args.emulate_in_process,
+                              why_in_process=_why_in_process(cfg))
+        logging.getLogger("sdc_hil.service").log(
+            logging.WARNING if site.where is Where.IN_PROCESS and not args.emulate_in_process
+            else logging.INFO, "%s", site.line)
     options = ServiceOptions(
         emulate=args.emulate, emulate_trace=Path(args.emulate_trace) if args.emulate_trace
         else None, emulate_watchdog_s=args.emulate_watchdog_ms / 1e3
-        if args.emulate_watchdog_ms is not None else None)
-    return run_daemon(_service_config(args), sys.stdout, options)
+        if args.emulate_watchdog_ms is not None else None,
+        emulate_drive=Application(args.emulate_drive), emulate_clock=args.emulate_clock,
+        emulate_site=site)
+    return run_daemon(cfg, sys.stdout, options)
+
+
+def _why_in_process(cfg: ServiceConfig) -> str | None:
+    """What a private network namespace would cut off: an abstract-namespace systemd notify
+    socket, a live Rerun viewer over TCP."""
+    if os.environ.get("NOTIFY_SOCKET", "").startswith("@"):
+        return "systemd's notify socket is in the host's network namespace"
+    if cfg.recording.live is not None:
+        return "a live Rerun viewer is reached over the host's network"
+    return None
 
 
 
@@ -151,8 +179,19 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                     "36-55 ms, past the drive's 50 ms command watchdog)")
     em = u.add_argument_group("without a drive")
     em.add_argument("--emulate", action="store_true",
-                    help="run firmware_sim's drive emulator in this process on a virtual bus "
-                    "(replaces --interface/--channel)")
+                    help="run firmware_sim's drive emulator in place of a drive: its own "
+                    "process on vcan0 or in a private network namespace where the host "
+                    "allows, else in this process (replaces --interface/--channel)")
+    em.add_argument("--emulate-in-process", action="store_true",
+                    help="with --emulate: in this process on a virtual bus, in any case")
+    em.add_argument("--emulate-drive", choices=("synchronous", "on_receipt"),
+                    default="synchronous",
+                    help="with --emulate: the drive applies a torque at the next SYNC "
+                    "(default, CiA 402 cyclic synchronous) or when it arrives; the "
+                    "controller predicts with that delay")
+    em.add_argument("--emulate-clock", choices=("realtime", "lockstep"), default="realtime",
+                    help="with --emulate: the plant follows the wall clock (default, as a "
+                    "rig) or steps exactly one period per SYNC")
     em.add_argument("--emulate-trace", metavar="OUT.npz",
                     help="with --emulate: write the emulated rig's true trace at exit")
     em.add_argument("--emulate-watchdog-ms", type=positive_float, default=None, metavar="MS",

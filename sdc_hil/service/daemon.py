@@ -12,10 +12,12 @@ once the drive has answered with valid feedback, WATCHDOG=1 from inside the cont
 half of WATCHDOG_USEC, so a hung loop stops pinging and gets restarted, and STOPPING=1.
 Real-time knobs (realtime.py) are applied before the loop and reported in STATUS and the summary.
 
-`--emulate` runs firmware_sim's drive emulator in this process, on its own thread and a
-python-can virtual bus, in place of a drive: for operators without hardware and for testing
-the service end to end (a virtual bus does not cross processes, and not every machine has
-vcan). It is the one path from the daemon into firmware_sim, imported only then.
+`--emulate` runs firmware_sim's drive emulator in place of a drive, for operators without
+hardware and for testing the service end to end: as its own process where the host allows
+(sdc_hil/bus/site.py: vcan0, else a private network namespace as root), else in this process
+on its own thread and a python-can virtual bus. By default its drive is synchronous and its
+plant follows the wall clock, as a rig; `--emulate-clock lockstep` steps it once per SYNC. It
+is the one path from the daemon into firmware_sim, imported only then.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopResult
 from sdc_hil.runtime.realtime import RealtimeReport, apply, gc_frozen
 from sdc_hil.runtime.references import Scripted
 from sdc_hil.runtime.supervisor import Mode, Supervisor
+from sdc_hil.schema.drive import Application, DriveTiming
 from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.loop import LoopSettings
 from sdc_hil.schema.scenario import Scenario, find_scenario
@@ -50,10 +53,12 @@ from sdc_hil.service.command.operator import Operator, ServiceInfo, load_soft_li
 from sdc_hil.threads import background_thread
 
 from .config import BusSpec, RecordingSettings, ServiceConfig, Start, loop_settings
+from .logs import logging_off_the_loop
 from .notify import SystemdNotify, WatchdogPinger, watchdog_interval
 
 if TYPE_CHECKING:
-    from sdc_hil.bus.emulated import EmulatedDrive
+    from sdc_hil.bus.emulated import EmulatedDrive, EmulatorProcess
+    from sdc_hil.bus.site import EmulatorSite
     from sdc_hil.service.command.server import CommandServer
     from sdc_hil.telemetry.recorder import Recorder
 
@@ -67,9 +72,17 @@ END_STOP_MARGIN = 0.1  # rad: where the emulated rig's end stops sit beyond the 
 class ServiceOptions:
     """What the configuration file does not say: emulation."""
 
-    emulate: bool = False  # firmware_sim in this process stands in for the drive
+    emulate: bool = False  # firmware_sim stands in for the drive
     emulate_trace: Path | None = None  # with emulate: the emulated rig's trace (.npz) at exit
     emulate_watchdog_s: float | None = None  # with emulate: the drive's command watchdog
+    # with emulate: its drive's timing and its plant's clock (firmware_sim's Clock values)
+    emulate_drive: Application = Application.SYNCHRONOUS
+    emulate_clock: str = "realtime"
+    emulate_site: EmulatorSite | None = None  # where it runs (site.py); None: in this process
+
+    @property
+    def lockstep_plant(self) -> bool:
+        return self.emulate and self.emulate_clock == "lockstep"
 
 
 def at_period(s: Scenario, period_s: float) -> Scenario:
@@ -134,13 +147,13 @@ class ServeResult:
 
 
 def emulated_drive(s: Scenario, node_id: int, watchdog_s: float | None, scripted: bool,
-                   hard: AngleLimits) -> EmulatedDrive:
+                   hard: AngleLimits, clock: str = "lockstep") -> EmulatedDrive:
     """The scenario's rig, with end stops END_STOP_MARGIN beyond the hard limits (a joint left
     unpowered under load comes to rest there, as on a rig); its load profile only when the
     scenario runs from the start (the profile's times count from the emulator's start, which
     an operator's enable is not tied to: a load step on a disabled joint would only push it
-    into the end stop). Its plant steps once per SYNC."""
-    from sdc_hil.bus.emulated import EmulatedDrive, rig_of, unloaded
+    into the end stop). Its drive applies torque as the scenario's drive timing says."""
+    from sdc_hil.bus.emulated import Clock, EmulatedDrive, rig_of, unloaded
 
     rig = rig_of(s, s.seed, node_id=node_id)
     stops = (hard.lower - END_STOP_MARGIN, hard.upper + END_STOP_MARGIN)
@@ -149,7 +162,7 @@ def emulated_drive(s: Scenario, node_id: int, watchdog_s: float | None, scripted
         rig = unloaded(rig)
     if watchdog_s is not None:
         rig = replace(rig, drive=replace(rig.drive, watchdog_s=watchdog_s))
-    return EmulatedDrive(rig)
+    return EmulatedDrive(rig, Clock(clock))
 
 
 @dataclass(frozen=True)
@@ -164,8 +177,11 @@ class Plan:
     zero: np.ndarray | None  # encoder zero offsets to subtract, from the calibration
 
 
-def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
+def plan(cfg: ServiceConfig, emulate: bool,
+         emulated_drive: Application = Application.SYNCHRONOUS) -> Plan:
     s = find_scenario(cfg.scenario)
+    if emulate:  # the controller predicts with the emulated drive's delay
+        s = replace(s, drive=DriveTiming(emulated_drive))
     zero = None
     if cfg.calibration is not None:
         from sdc_hil.calibration.file import apply_calibration, load_calibration, zero_offsets
@@ -252,7 +268,7 @@ def _close_recorder(recorder: Recorder) -> None:
 
 
 def _control_loop(cfg: ServiceConfig, p: Plan, link: ControllerLink, events: ServiceEvents,
-                  stack: contextlib.AsyncExitStack, emulated: bool) -> ControlLoop:
+                  stack: contextlib.AsyncExitStack, lockstep_plant: bool) -> ControlLoop:
     """The scenario's controller within the soft limits, the supervisor (with the scenario's
     reference when it starts enabled) and the recorder, closed with `stack`."""
     s = p.scenario
@@ -265,11 +281,15 @@ def _control_loop(cfg: ServiceConfig, p: Plan, link: ControllerLink, events: Ser
     if recorder is not None:
         stack.callback(_close_recorder, recorder)
     return ControlLoop(link, ctrl, supervisor.reference, p.settings, p.cycles, events,
-                       supervisor, recorder, p.zero, plant_waits=emulated)  # a lockstep plant
+                       supervisor, recorder, p.zero, plant_waits=lockstep_plant)
 
 
-def _emulator_at_exit(drive: DriveSession, trace: Path | None) -> dict[str, object] | None:
-    """The emulated drive's state once it has stopped; its trace written to `trace`."""
+def _emulator_at_exit(drive: DriveSession, process: EmulatorProcess | None,
+                      trace: Path | None) -> dict[str, object] | None:
+    """The emulated drive's state once it has stopped; its trace written to `trace` (an
+    emulator process has written it itself)."""
+    if process is not None:
+        return process.final_state()
     if drive.emulated is None:
         return None
     emulator = drive.emulated.emulator
@@ -288,21 +308,32 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, transport: Transport
         max_workers=2, thread_name_prefix="worker", initializer=background_thread))
     settings = p.settings
     emulate = (emulated_drive(p.scenario, bus.node_id, options.emulate_watchdog_s,
-                              cfg.start is Start.SCENARIO, p.hard) if options.emulate else None)
+                              cfg.start is Start.SCENARIO, p.hard, options.emulate_clock)
+               if options.emulate else None)
+    own_process = emulate is not None and not isinstance(transport, InProcess)
     capture = Path(cfg.recording.capture) if cfg.recording.capture else None
-    drive = DriveSession(transport, FrameIds(bus.node_id), emulate=emulate, capture=capture)
+    drive = DriveSession(transport, FrameIds(bus.node_id),
+                         emulate=None if own_process else emulate, capture=capture)
+    process: EmulatorProcess | None = None
     # Closed in reverse: the command server, the recorder, the link, the bus, the emulator,
     # then the signal handlers. The drive is disabled by then (the loop's own finally).
     async with contextlib.AsyncExitStack() as stack:
         stop, abort = _stop_signals(stack, events, settings.stop_ramp_s)
         events.notify.status("starting: opening the bus")
+        if emulate is not None and not isinstance(transport, InProcess):
+            from sdc_hil.bus.emulated import emulator_process
+
+            process = await stack.enter_async_context(
+                emulator_process(emulate, transport, options.emulate_trace))
         stack.push_async_exit(drive)
         await drive.start_drive()  # before the real-time knobs: its thread does not inherit
         if emulate is not None:
-            log.info("emulated drive (firmware_sim, plant in lockstep with SYNC) on %s",
-                     transport)
+            log.info("emulated drive (firmware_sim%s): %s drive, plant clock %s, on %s",
+                     f", pid {process.pid}" if process is not None else ", in this process",
+                     p.scenario.drive.application.value, options.emulate_clock, transport)
         rt = apply(cfg.realtime)  # before the link: its receive thread inherits them
-        control = _control_loop(cfg, p, drive.connect(), events, stack, emulate is not None)
+        control = _control_loop(cfg, p, drive.connect(), events, stack,
+                                options.lockstep_plant)
         events.running = (f"running: {cfg.controller} at {1 / p.scenario.ts:g} Hz on "
                           f"{bus.interface}:{bus.channel}; real time: {rt.summary()}")
         if cfg.socket is not None:
@@ -312,7 +343,7 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, transport: Transport
                              f"{bus.channel} (node {bus.node_id})")
         with gc_frozen(disable=cfg.realtime.freeze_gc):
             result = await control.run(stop, abort)
-    emulated = _emulator_at_exit(drive, options.emulate_trace)
+    emulated = _emulator_at_exit(drive, process, options.emulate_trace)
     return ServeResult(result, rt, events.pinger.pings, emulated)
 
 
@@ -345,9 +376,12 @@ def _how_it_ended(result: LoopResult) -> str:
 
 def run_daemon(cfg: ServiceConfig, out: TextIO, options: ServiceOptions | None = None) -> int:
     options = options or ServiceOptions()
-    p = plan(cfg, options.emulate)
-    transport: Transport = (InProcess.named("sdc-hil-emulated") if options.emulate
-                            else BusChannel(cfg.bus.interface, cfg.bus.channel))
+    p = plan(cfg, options.emulate, options.emulate_drive)
+    site = options.emulate_site
+    transport: Transport = (
+        BusChannel(cfg.bus.interface, cfg.bus.channel) if not options.emulate
+        else site.transport if site is not None and not isinstance(site.transport, InProcess)
+        else InProcess.named("sdc-hil-emulated"))
     bus = replace(cfg.bus, interface=transport.interface, channel=transport.channel)
     notify = SystemdNotify()
     watchdog_s = watchdog_interval()
@@ -358,7 +392,8 @@ def run_daemon(cfg: ServiceConfig, out: TextIO, options: ServiceOptions | None =
     events = ServiceEvents(notify, watchdog_s)
     previous = {sig: signal.getsignal(sig) for sig in STOP_SIGNALS}
     try:
-        served = asyncio.run(_serve(cfg, p, bus, transport, options, events))
+        with logging_off_the_loop():
+            served = asyncio.run(_serve(cfg, p, bus, transport, options, events))
         return _report(cfg, p, bus, served, events, out)
     except SdcError as exc:
         notify.status(f"failed: {exc}")

@@ -12,9 +12,12 @@ one entry per line.
 from __future__ import annotations
 
 import logging
+import logging.handlers
 import os
+import queue
 import sys
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from typing import TextIO
 
 # sd-daemon(3): SD_ERR, SD_WARNING, SD_INFO, SD_DEBUG (CRITICAL maps to SD_CRIT).
@@ -74,3 +77,29 @@ def setup_logging(verbose: bool = False, stream: TextIO | None = None,
     root.addHandler(handler)
     root.setLevel(logging.DEBUG if verbose else logging.INFO)
     return handler
+
+
+@contextmanager
+def logging_off_the_loop() -> Iterator[None]:
+    """Within the block our handler writes from a listener thread (the standard library's
+    QueueHandler / QueueListener): a line to a slow journal or terminal never holds up a
+    cycle. On exit every queued record is written before the handler is put back."""
+    root = logging.getLogger()
+    ours = [h for h in root.handlers if getattr(h, "_sdc_hil", False)]
+    if not ours:
+        yield
+        return
+    records: queue.SimpleQueue[logging.LogRecord] = queue.SimpleQueue()
+    listener = logging.handlers.QueueListener(records, *ours, respect_handler_level=True)
+    forward = logging.handlers.QueueHandler(records)
+    for h in ours:
+        root.removeHandler(h)
+    root.addHandler(forward)
+    listener.start()
+    try:
+        yield
+    finally:
+        root.removeHandler(forward)
+        listener.stop()  # writes what is queued
+        for h in ours:
+            root.addHandler(h)

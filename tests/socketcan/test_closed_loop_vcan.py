@@ -42,7 +42,7 @@ import pytest
 from firmware_sim.drive import DriveConfig
 from firmware_sim.emulator import Clock
 from firmware_sim.trace import RigTrace
-from sdc_hil.bus.emulated import rig_of, write_rig
+from sdc_hil.bus.emulated import EmulatorProcess, rig_of, write_rig
 from sdc_hil.bus.frames import (
     ControlWord,
     EmcyCode,
@@ -62,7 +62,6 @@ from sdc_hil.bus.frames import (
 from sdc_hil.bus.session import BusChannel, DriveSession
 from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import FrameError
-from sdc_hil.experiments.bus_runner import EmulatorProcess
 from sdc_hil.experiments.metrics import compute
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.experiments.runner import Trace, run

@@ -32,7 +32,7 @@ class Where(Enum):
 
 
 @dataclass(frozen=True)
-class Placement:
+class EmulatorSite:
     where: Where
     transport: Transport
     line: str  # what the command says first
@@ -42,20 +42,24 @@ def vcan_available(channel: str = VCAN) -> bool:
     return os.path.exists(f"/sys/class/net/{channel}")
 
 
-def in_process(reason: str) -> Placement:
-    return Placement(Where.IN_PROCESS, InProcess(),
+def in_process(reason: str) -> EmulatorSite:
+    return EmulatorSite(Where.IN_PROCESS, InProcess(),
                      f"drive emulator: in this process on python-can's virtual bus ({reason}); "
                      "WARNING: both ends share one interpreter lock, so timing figures are not "
                      "meaningful for a rig")
 
 
-def place_emulator(*, in_process_only: bool = False) -> Placement:
-    """The first placement of the module's list this host allows. With a namespace, this
-    thread has entered it (call before starting threads)."""
+def place_emulator(*, in_process_only: bool = False,
+                   why_in_process: str | None = None) -> EmulatorSite:
+    """The first site of the module's list this host allows (in this process when asked
+    for, or for `why_in_process`). With a namespace, this thread has entered it: call before
+    starting the threads and processes that should be in it."""
     if in_process_only:
         return in_process("asked for")
+    if why_in_process is not None:
+        return in_process(why_in_process)
     if vcan_available():
-        return Placement(Where.SOCKETCAN, BusChannel("socketcan", VCAN),
+        return EmulatorSite(Where.SOCKETCAN, BusChannel("socketcan", VCAN),
                          f"drive emulator: its own process on SocketCAN {VCAN}")
     reason = why_not_private_network()
     if reason is None:
@@ -65,7 +69,7 @@ def place_emulator(*, in_process_only: bool = False) -> Placement:
             reason = str(exc)
         else:
             m = Multicast()
-            return Placement(Where.NAMESPACE, m,
+            return EmulatorSite(Where.NAMESPACE, m,
                              "drive emulator: its own process, in a private network namespace "
                              f"(only lo) on python-can's udp_multicast {m.channel}:{m.port}")
     return in_process(f"no {VCAN}, and no private network namespace: {reason}")
