@@ -113,9 +113,12 @@ def test_dead_controller_trips_the_drive_watchdog_and_latches() -> None:
 @pytest.mark.slow
 def test_dropped_feedback_is_counted_and_sdc_mpc_still_holds_the_limit() -> None:
     s = dataclasses.replace(load_named("table1_limit_0.50", trials=None), trials=1)
-    # K = 50: the host watchdog is tested above; here a 50 ms scheduler stall of a loaded CI
-    # machine (10 cycles x 5 ms) must not end the run that the drop statistics are about.
-    settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=0.005,
+    # A lost frame is known lost only when the wait for it ends: 0.1 s, above the scheduler
+    # stalls of a loaded host (up to ~70 ms seen), so only the drops count as misses, not the
+    # host's speed (with 5 ms, a loaded host added misses and crossed the limit). About half
+    # of the misses wait it out (a lost FEEDBACK_VEL; a lost FEEDBACK_POS is known at once).
+    # K = 50: the host watchdog is tested above.
+    settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=0.1,
                             watchdog_cycles=50)
     b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings, faults=FaultInjection(drop=0.05))
     loop = b.loop

@@ -1,12 +1,14 @@
 """The emulator in its own process, the two ends on udp_multicast in a private network
 namespace (sdc_hil/bus/netns.py, multicast.py, site.py).
 
-The closed-loop test needs root and iproute2 (CI runs as root); elsewhere it skips and says why.
+The closed-loop test needs root and iproute2; it skips elsewhere and says why, except under
+CI, which runs as root and installs iproute2 (tools/test): there it must run.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -41,6 +43,8 @@ def test_asked_for_in_process_says_so_and_warns() -> None:
 def test_namespace_closed_loop_carries_the_frames_both_ways(tmp_path: Path) -> None:
     reason = why_not_private_network()
     if reason is not None:
+        if os.environ.get("CI") == "true":  # CI runs as root with iproute2 (tools/test)
+            pytest.fail(f"no private network namespace under CI: {reason}")
         pytest.skip(f"no private network namespace here: {reason}")
     done = subprocess.run([sys.executable, str(CHILD), str(CYCLES)], capture_output=True,
                           text=True, timeout=540, check=False)
