@@ -8,7 +8,8 @@ test's event loop next to a 1 ms heartbeat task, the in-process stand-in for the
 while the client (another process) misbehaves, no tick may be held up by more than
 HEARTBEAT_MAX_LATE_S of work on the loop's thread. That is its CPU time within the tick, not
 the tick's wall-clock lateness: other processes of a loaded host delay a tick too, which is
-not the server's doing. The permission tests need root (to chown the socket, to run a client as nobody).
+not the server's doing. The permission tests need root (to chown the socket, to run a client
+as nobody).
 """
 
 from __future__ import annotations
