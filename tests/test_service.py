@@ -51,7 +51,13 @@ from sdc_hil.bus.frames import ControlWord, Sync, decode_message
 from sdc_hil.bus.session import DriveSession, InProcess
 from sdc_hil.runtime import realtime
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
-from sdc_hil.service.logs import JournalFormatter, priority, setup_logging, stderr_is_journal
+from sdc_hil.service.logs import (
+    JournalFormatter,
+    logging_off_the_loop,
+    priority,
+    setup_logging,
+    stderr_is_journal,
+)
 from sdc_hil.service.notify import SystemdNotify, WatchdogPinger, watchdog_interval
 from tests.harness import IDS, responding
 from tests.test_loop_link import Constant, Responder
@@ -714,6 +720,32 @@ def test_plain_format_outside_systemd() -> None:
         logging.getLogger().removeHandler(handler)
         logging.getLogger().setLevel(logging.WARNING)
     assert TIMESTAMP.match(out.getvalue()) and "DEBUG   sdc_hil.test: shown" in out.getvalue()
+
+
+def test_log_lines_are_written_off_the_loops_thread() -> None:
+    """Within logging_off_the_loop our handler runs on the listener's thread, not the caller's;
+    every record is written by the block's end, in order, and the handler is put back."""
+    writers: list[str] = []
+
+    class Out(io.StringIO):
+        def write(self, text: str) -> int:
+            writers.append(threading.current_thread().name)
+            return super().write(text)
+
+    out = Out()
+    handler = setup_logging(stream=out, environ={})
+    try:
+        with logging_off_the_loop():
+            assert handler not in logging.getLogger().handlers
+            for i in range(100):
+                logging.getLogger("sdc_hil.test").info("line %d", i)
+        assert handler in logging.getLogger().handlers
+    finally:
+        logging.getLogger().removeHandler(handler)
+        logging.getLogger().setLevel(logging.WARNING)
+    lines = out.getvalue().splitlines()
+    assert [line.rsplit(" ", 1)[1] for line in lines] == [str(i) for i in range(100)]
+    assert writers and threading.current_thread().name not in writers
 
 
 def test_writer_threads_drop_to_background_priority() -> None:
