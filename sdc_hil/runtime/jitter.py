@@ -2,7 +2,9 @@
 
 Four figures per cycle, in microseconds: wake-up lateness (wake - deadline), feedback latency
 (SYNC sent -> feedback complete), compute (the controller step), cycle total (deadline -> the
-torque command sent). Summaries give min / mean / p50 / p99 / p99.9 / max, a histogram with
+torque command sent). What the cycle total has beyond the other three is the loop's own
+work (`loop_own`: sending the frames, the measurement and the supervisor, and the event loop's
+turn back to the cycle once the feedback is in): the per-cycle profile of the period. Summaries give min / mean / p50 / p99 / p99.9 / max, a histogram with
 1 us buckets up to `histogram_us` plus an overflow count (as cyclictest prints), and deadline
 misses: cycles whose total exceeded the period, plus periods skipped by an overrun.
 
@@ -18,7 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SERIES = ("wake_lateness", "feedback_latency", "compute", "cycle_total", "command_offset")
+SERIES = ("wake_lateness", "feedback_latency", "compute", "loop_own", "cycle_total",
+          "command_offset")
 
 
 @dataclass
@@ -48,6 +51,8 @@ class JitterLog:
         d["wake_lateness"][i] = wake
         d["feedback_latency"][i] = feedback
         d["compute"][i] = compute
+        # nan where a part is missing (a missed feedback, a cycle that did not step)
+        d["loop_own"][i] = total - wake - feedback - compute
         d["cycle_total"][i] = total
         d["command_offset"][i] = command
         if total > self.period_us:
