@@ -4,7 +4,8 @@ Four figures per cycle, in microseconds: wake-up lateness (wake - deadline), fee
 (SYNC sent -> feedback complete), compute (the controller step), cycle total (deadline -> the
 torque command sent). What the cycle total has beyond the other three is the loop's own
 work (`loop_own`: sending the frames, the measurement and the supervisor, and the event loop's
-turn back to the cycle once the feedback is in): the per-cycle profile of the period. Summaries give min / mean / p50 / p99 / p99.9 / max, a histogram with
+turn back to the cycle once the feedback is in): the per-cycle profile of the period.
+Summaries give min / mean / p50 / p99 / p99.9 / max, a histogram with
 1 us buckets up to `histogram_us` plus an overflow count (as cyclictest prints), and deadline
 misses: cycles whose total exceeded the period, plus periods skipped by an overrun.
 
