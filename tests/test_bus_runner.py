@@ -59,11 +59,11 @@ def test_lockstep_bus_run_reproduces_the_no_bus_metrics(name: str) -> None:
 
 
 def test_silent_emulator_gives_safe_stop_within_k_plus_one_cycles() -> None:
-    # Lockstep, each feedback awaited up to 5 ms: the watchdog logic is under test, not the
-    # rate a loaded CI machine holds with both ends in one process (that is `bench --loop`).
+    # Lockstep, each feedback awaited up to 0.1 s, above a loaded host's stalls: the watchdog
+    # logic is under test, counted in SYNCs, not the rate the host holds (`bench --loop`).
     s = load_named("table2_group1", trials=None)
     k = 10
-    settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=0.005,
+    settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=0.1,
                             watchdog_cycles=k)
     b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings,
                    faults=FaultInjection(silent_after_syncs=300), cycles=1500)

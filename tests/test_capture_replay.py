@@ -169,7 +169,10 @@ def test_replay_cli_reports_the_metrics_and_agreement(
 
 def test_replay_predicts_through_dropped_feedback_as_the_loop_did(tmp_path: Path) -> None:
     s = load_named("table1_limit_0.50", trials=None)
-    settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=0.005)
+    # A lost frame is known lost when the wait ends: 0.1 s, above a loaded host's stalls, so
+    # the misses are the drops, not the host's speed (tests/test_bus_runner.py, the same).
+    settings = LoopSettings(period_s=s.ts, lockstep=True, lockstep_timeout_s=0.1,
+                            watchdog_cycles=50)
     path = tmp_path / "drop.blf"
     b = run_on_bus(s, "sdc_mpc", s.seed, settings=settings, faults=FaultInjection(drop=0.05),
                    cycles=1500, capture=path)

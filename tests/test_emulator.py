@@ -9,6 +9,7 @@ fault injection, control words) is checked on the frames that really crossed the
 from __future__ import annotations
 
 import asyncio
+import json
 import contextlib
 import itertools
 import math
@@ -720,7 +721,10 @@ def test_cli_runs_for_a_duration_and_writes_the_trace(tmp_path: Path) -> None:
         "--duration", "0.5", "--trace", str(trace),
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    assert result.stdout == "READY\n"
+    ready, stopped = result.stdout.splitlines()
+    assert ready == "READY"
+    assert json.loads(stopped.removeprefix("STOPPED ")) == {
+        "state": "disabled", "applied_torque": 0.0, "fault": "NONE"}
     assert "Traceback" not in result.stderr
     assert len(RigTrace.from_file(trace)) == 0  # nobody sent a SYNC on the virtual bus
 
