@@ -200,13 +200,44 @@ def test_parse_request(obj: dict[str, Any], expected: Request) -> None:
     assert parse_request(encode_request(obj["cmd"], **args)) == expected
 
 
+# Numbers Python cannot convert, wrong types, deep nesting: once, a 400-digit integer raised
+# OverflowError in the handler (no reply, a traceback in the log).
+HUGE = b"9" * 400
+CLASS_2 = [
+    (b'{"cmd": "jog", "to": ' + HUGE + b'}\n', "jog: 'to' must be a finite number, got an "
+     "integer too large"),
+    (b'{"cmd": "jog", "by": -' + HUGE + b', "speed": 1}\n', "jog: 'by' must be a finite"),
+    (b'{"cmd": "jog", "to": 0.1, "speed": ' + HUGE + b'}\n', "jog: 'speed' must be a finite"),
+    (b'{"cmd": "limits", "action": "set", "lower": -' + HUGE + b', "upper": ' + HUGE + b'}\n',
+     "limits: 'lower' must be a finite number, got an integer too large"),
+    (b'{"cmd": "reference", "kind": "sine", "amplitude": ' + HUGE + b', "frequency": 1}\n',
+     "reference sine: 'amplitude' must be a finite number, got an integer too large"),
+    (b'{"cmd": "reference", "kind": "step", "value": ' + HUGE + b'}\n', "reference step: "),
+    (b'{"cmd": "status", "id": ' + HUGE + b'}\n', "'id' must be a 64-bit integer"),
+    (b'{"cmd": "status", "id": "' + b"x" * 200 + b'"}\n', "'id' must be a 64-bit integer"),
+    (b'{"cmd": ["jog"]}\n', "unknown command a JSON array; expected"),
+    (b'{"cmd": {"jog": 1}}\n', "unknown command a JSON object; expected"),
+    (b'{"cmd": "jog", "to": {"a": 1}}\n', "jog: 'to' must be a finite number, got a JSON object"),
+    (b'{"cmd": "jog", "to": ' + b"[" * 500 + b"]" * 500 + b'}\n',
+     "jog: 'to' must be a finite number, got a JSON array"),
+    (b'{"cmd": "limits", "action": ' + b"[" * 900 + b"]" * 900 + b'}\n',
+     "limits: 'action' must be \"show\" or \"set\", got a JSON array"),
+    (b'{"cmd": "reference", "kind": "file", "path": ["/etc/shadow"]}\n',
+     "reference file: 'path' must be a non-empty string, got a JSON array"),
+    (b'{"cmd": "reference", "kind": "x' + b"y" * 3000 + b'"}\n',
+     "reference: 'kind' must be one of"),
+    (b'{"cmd": "enable", "' + b"k" * 3000 + b'": 1}\n', "enable: unexpected argument 'kkkk"),
+]
+
+
 BAD = [
     (b"{not json\n", "request is not valid JSON"),
     (b"[1, 2]\n", "request must be a JSON object, got list"),
     (b'"status"\n', "request must be a JSON object, got str"),
     (b'{"id": 1}\n', "missing 'cmd'; expected one of status, enable"),
     (b'{"cmd": "fly"}\n', "unknown command 'fly'; expected one of status, enable, disable"),
-    (b'{"cmd": "status", "id": 1.5}\n', "'id' must be an integer or a string, got 1.5"),
+    (b'{"cmd": "status", "id": 1.5}\n', "'id' must be a 64-bit integer or a string of at most "
+     "128 characters, got 1.5"),
     (b'{"cmd": "enable", "now": true}\n', "enable: unexpected argument 'now'"),
     (b'{"cmd": "jog", "to": "abc"}\n', "jog: 'to' must be a finite number, got 'abc'"),
     (b'{"cmd": "jog", "to": true}\n', "jog: 'to' must be a finite number, got True"),
@@ -235,7 +266,8 @@ BAD = [
     (b"[" * 4000 + b"]" * 4000 + b"\n", "request larger than 4096 bytes"),
     (b"[" * 2000 + b"]" * 2000 + b"\n", "request is not valid JSON: nested too deeply"),
     (b"[" * 100 + b"]" * 100 + b"\n", "request must be a JSON object, got list"),
-]
+] + CLASS_2
+
 
 
 @pytest.mark.parametrize(("line", "message"), BAD)
@@ -263,7 +295,9 @@ def test_parse_request_only_raises_request_error_on_bytes(line: bytes) -> None:
         parse_request(line)
 
 
-JSON = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(),
+NUMBERS = (st.integers() | st.integers(min_value=10**300, max_value=10**1000).map(
+    lambda n: n * (-1) ** (n % 2)) | st.floats())
+JSON = st.recursive(st.none() | st.booleans() | NUMBERS | st.text(),
                     lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(), c, max_size=3),
                     max_leaves=10)
 
@@ -353,6 +387,33 @@ def test_bad_requests_get_a_reason_and_the_connection_stays(server: CommandServe
     assert replies[3]["error"].startswith("request is not valid UTF-8")
     assert [c.verb for c in handler.calls] == ["status"]  # nothing malformed reached it
     assert f"bad request from pid {os.getpid()} uid {os.getuid()}" in caplog.text
+
+
+def test_unconvertible_numbers_wrong_types_and_nesting_are_bad_requests(
+        sock_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Every member of CLASS_2 over the socket: one error reply each (its id echoed where it
+    has a valid one), counted as a bad request, and nothing logged at ERROR or with a
+    traceback; the handler never sees one."""
+    handler = FakeHandler()
+    lines = [line[:-1].replace(b'{"cmd"', b'{"id": %d, "cmd"' % i, 1) + b"\n"
+             if b'"id"' not in line else line for i, (line, _) in enumerate(CLASS_2)]
+    with caplog.at_level(logging.DEBUG), serving(sock_path, handler, max_bad=1000) as server:
+        with connect(server.path) as s:
+            s.sendall(b"".join(lines) + b'{"id": "last", "cmd": "status"}\n')
+            replies = read_lines(s, len(lines) + 1)
+        for _ in range(100):  # the disconnect is logged once the server has seen it
+            if "bad requests in all" in caplog.text:
+                break
+            time.sleep(0.01)
+    assert len(replies) == len(lines) + 1
+    for i, (reply, (line, message)) in enumerate(zip(replies, CLASS_2, strict=False)):
+        assert reply["ok"] is False and reply["error"].startswith(message), line[:60]
+        assert "\n" not in reply["error"] and len(reply["error"]) < 200
+        assert reply["id"] == (i if b'"id"' not in line else None)
+    assert replies[-1]["ok"] is True and [c.verb for c in handler.calls] == ["status"]
+    assert f"sent {len(CLASS_2)} bad requests in all" in caplog.text
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR or r.exc_info]
+    assert "Traceback" not in caplog.text
 
 
 def test_oversized_request_is_refused_and_closed(server: CommandServer,

@@ -12,6 +12,7 @@ and soft limits move the CBF bound live and are persisted atomically.
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -26,7 +27,7 @@ from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import ConfigError
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
-from sdc_hil.runtime.references import Jog, Sine
+from sdc_hil.runtime.references import Jog, Sine, Trajectory
 from sdc_hil.runtime.supervisor import Mode, Supervisor
 from sdc_hil.schema.drive import Application, DriveTiming
 from sdc_hil.schema.limits import AngleLimits
@@ -432,3 +433,95 @@ def test_an_old_loop_key_is_one_line_naming_the_new_ones(tmp_path):
     message = str(info.value)
     assert message.startswith(f"{cfg}: loop.period_ms: unknown key (allowed: ")
     assert "period_s" in message and "\n" not in message
+
+
+class _Raises:
+    """A reference that fails from t_bad on, as a bug in one would."""
+
+    def __init__(self, t_bad: float) -> None:
+        self.t_bad = t_bad
+
+    def __call__(self, t: float) -> float:
+        if t >= self.t_bad:
+            raise ValueError("math domain error")
+        return 0.0
+
+    def describe(self) -> str:
+        return "a failing reference"
+
+    def span(self) -> tuple[float, float]:
+        return 0.0, 0.0
+
+
+def _nan_limits() -> AngleLimits:
+    lim = AngleLimits(-0.5, 0.5)
+    object.__setattr__(lim, "lower", float("nan"))  # past its own check, as a bug would
+    return lim
+
+
+@pytest.mark.parametrize("bad, cause", [
+    (lambda op: op._sup.set_reference(_Raises(op._now() + 0.05)), "ValueError: math domain"),
+    (lambda op: op._sup.set_reference(Sine(0.0, math.inf, 0.0, op._now())), "gave nan"),
+    (lambda op: op._sup.set_reference(Jog(0.0, 0.1, math.nan, op._now())), "gave nan"),
+    (lambda op: op._sup.set_reference(Trajectory(np.array([0.0, 1.0]),
+                                                 np.array([0.0, math.inf]), op._now())),
+     "gave inf"),
+    (lambda op: op._sup.set_limits(_nan_limits()), "soft limits not taken"),
+], ids=["raises", "sine", "jog", "trajectory", "limits"])
+def test_a_reference_or_limit_the_loop_cannot_evaluate_fades_into_a_safe_stop(bad, cause):
+    """Whatever goes wrong evaluating the reference or the limits inside a cycle: the loop
+    holds the last good reference, fades the torque to zero, then safe-stops with the cause;
+    it goes on running and the drive ends disabled (once, the daemon died of it)."""
+    load = LoadProfile(kind=LoadKind.STEP, time=0.1, magnitude=2.0)  # a torque to fade
+    shown: list[dict] = []
+    loop, result, _, emulator = run({
+        10: lambda op: op.enable(),
+        300: bad,
+        301: lambda op: shown.append(op.status()),
+    }, cycles=600, load=load)
+    rec = loop.record
+    assert result.cycles == 600 and result.fault is not None and cause in result.fault
+    assert result.fault.startswith(("reference error", "soft limits not taken"))
+    first = int(np.argmax(rec.mode == Mode.DISABLING))
+    n = loop.settings.ramp_cycles
+    assert 300 < first < 360 and np.all(rec.mode[first:first + n - 1] == Mode.DISABLING)
+    assert np.all(rec.mode[first + n:600] == Mode.FAULT) and np.all(rec.u[first + n:] == 0.0)
+    assert np.all(np.isfinite(rec.reference[:600]))
+    u = np.abs(rec.u[first - 1:first + n])  # u[k]: the k-th command of the fade
+    envelope = (1 - np.arange(n + 1) / n) * loop.controller.limits.torque_max  # the ramp's
+    assert u[0] > 1.0 and np.all(u <= envelope + 1e-9) and u[n // 2] > 0.3 * u[0]  # not cut
+    assert np.all(rec.reference[first - 1:first + n] == rec.reference[first - 1])  # held
+    assert emulator.drive.state.value == "disabled"
+    assert shown and shown[0]["state"] in ("enabled", "disabling")  # status did not fail
+
+
+def test_references_are_checked_as_the_loop_evaluates_them():
+    """Non-finite anywhere the loop would evaluate it means refusal, with one line."""
+    traj = Trajectory(np.array([0.0, 1.0]), np.array([0.0, math.nan]))
+    replies: dict[int, object] = {}
+
+    def ask(i, args):
+        def act(op):
+            replies[i] = asyncio.ensure_future(op.reference(args))
+        return act
+
+    _, result, script, _ = run({
+        10: lambda op: op.enable(),
+        20: ask(0, proto.SineReference(0.0, 1e308, 0.0)),  # 2 pi f A = inf * 0 = nan
+        21: ask(1, proto.SineReference(1e-300, 1e300, 0.0)),  # above Nyquist
+        22: ask(2, proto.SineReference(1e308, 1e-310, 0.0)),  # slow, to a huge angle
+        23: lambda op: op.set_reference(replace(traj, t0=op._now())),
+        24: lambda op: op.jog(by=1.7e308),
+        30: ask(3, proto.SineReference(0.01, 2.0, 0.0)),  # 0.13 rad/s: taken
+    }, cycles=60)
+    assert "Nyquist" in str(replies[0].exception())
+    assert "Nyquist" in str(replies[1].exception())
+    assert "beyond the soft limits" in str(replies[2].exception())
+    assert isinstance(script.results[23], CommandRefused)
+    assert "not a finite angle" in str(script.results[23])
+    assert isinstance(script.results[24], CommandRefused)
+    for error in [replies[i].exception() for i in range(3)] + [script.results[23],
+                                                                 script.results[24]]:
+        assert "\n" not in str(error)
+    assert replies[3].result().startswith("sine 0.0100 rad")
+    assert result.fault is None

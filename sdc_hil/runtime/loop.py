@@ -5,7 +5,10 @@ instead of queueing them, and they are counted. Feedback is awaited until a dead
 period. A cycle without valid feedback steps the controller on its own one-step prediction
 (so the observer stays consistent) and keeps commanding the drive; K such cycles in a row,
 a drive fault, or an error in the step put the loop into safe stop: zero torque, drive
-disabled, the cause reported. The loop itself never dies of a bad step or frame.
+disabled, the cause reported. A reference or soft limits the loop cannot evaluate (an error, a
+value that is not finite) end in the same safe stop after a fade: the joint held where the
+last good reference had it while the torque ramps to zero. The loop itself never dies of a
+bad step, reference or frame.
 
 Before the first cycle the loop sends SYNCs until the drive answers one (the drive stays
 disabled meanwhile); no answer within startup_timeout_s is a fault before anything moved.
@@ -37,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sdc_hil.bus.frames import COUNTER_FIRST, ControlWord, StatusBits, next_counter
+from sdc_hil.bus.frames import COUNTER_FIRST, ControlWord, FaultCode, StatusBits, next_counter
 from sdc_hil.bus.link import ControllerLink, Feedback
 from sdc_hil.core.controller import Controller
 from sdc_hil.core.model import N_JOINT
@@ -163,8 +166,9 @@ class _Fade:
     "Running it")."""
 
     n: int
-    then: str  # "end" | "disable"
+    then: str  # "end" | "disable" | "fault" (a safe stop for `cause` after the fade)
     k: int = 0
+    cause: str = ""
 
     @property
     def left(self) -> int:
@@ -234,6 +238,7 @@ class ControlLoop:
         self._x_last: np.ndarray | None = None
         self._u_last = self._u_before = 0.0  # the last torque sent, and the one before it
         self._fade: _Fade | None = None  # stopping or disabling
+        self._ref_good: float | None = None  # the last reference value that was finite
         self._resetting = 0  # cycles the drive still has to clear its fault after a reset
         self._stop: asyncio.Event | None = None
         self._abort: asyncio.Event | None = None
@@ -339,6 +344,8 @@ class ControlLoop:
             self.stopped = "ramp"
             log.info("stop ramp done at cycle %d: disabling the drive", i)
             return False
+        if self._fade is not None and self._fade.then == "fault":
+            return True  # runs out into its safe stop, asked to stop or not
         if self._stop is not None and self._stop.is_set():
             self.stop_cycle = i
             enabled = self.fault is None and self.supervisor.mode in (Mode.ENABLED,
@@ -402,15 +409,15 @@ class ControlLoop:
         self.t = t
         sup = self.supervisor
         if sup.take("limits_changed"):
-            self.controller.set_angle_limits(sup.limits.lower, sup.limits.upper)
+            self._take_limits(i)
         asked = sup.reference
-        ref = float(asked(t))
+        ref = self._reference_at(i, t)
         # An abort that came while this cycle waited for feedback: no torque any more.
         x = self._measurement(i, fb) if self.fault is None and not self._aborted() else None
         c0 = time.monotonic_ns()
         word, u = self._command(i, x, ref, fb is not None and bool(fb.status & StatusBits.FAULT))
         if sup.reference is not asked:  # an enable or a fade began to hold: record the hold
-            ref = float(sup.reference(t))
+            ref = self._reference_at(i, t)
         c1 = time.monotonic_ns()
         link.send_torque(u, word, counter)
         done = time.monotonic_ns()
@@ -449,6 +456,9 @@ class ControlLoop:
                 self._misses_in_row = 0
                 self._resetting = RESET_GRACE_CYCLES
                 sup.mode = Mode.DISABLED
+                # What it followed before the fault is gone: disabled, it holds nothing yet.
+                sup.reference = Hold(joint_angle(self.controller, self._x_last)
+                                     if self._x_last is not None else 0.0)
                 self.events.reset()
                 return ControlWord.FAULT_RESET, 0.0
             return ControlWord.DISABLE, 0.0
@@ -463,7 +473,7 @@ class ControlLoop:
             sup.disable_requested = False  # disabled already
             if not sup.take("enable_requested") or not self._enable(i, x):
                 return ControlWord.DISABLE, 0.0
-            ref = sup.reference(self.t)  # the hold, not what was asked before the enable
+            ref = self._reference_at(i, self.t)  # the hold, not what was asked before
         if sup.take("disable_requested"):
             n = self.settings.ramp_cycles
             if n <= 1:
@@ -482,7 +492,7 @@ class ControlLoop:
         assert fade is not None
         if fade.k == 0:  # hold the reference where it is now
             sup.reference = Hold(ref)
-        u = fade.next() * self._step(i, x, sup.reference(self.t))
+        u = fade.next() * self._step(i, x, self._reference_at(i, self.t))
         if self.fault is not None:
             return ControlWord.DISABLE, 0.0
         self.controller.applied(u)
@@ -491,16 +501,72 @@ class ControlLoop:
             sup.mode = Mode.DISABLED
             log.info("disabled by the operator at cycle %d", i)
             return ControlWord.DISABLE, 0.0
+        if fade.left == 0 and fade.then == "fault":
+            self._safe_stop(i, fade.cause)
+            return ControlWord.DISABLE, 0.0
         return ControlWord.ENABLE, u
+
+    def _reference_at(self, i: int, t: float) -> float:
+        """The supervisor's reference at t. One that raises or is not finite is replaced by a
+        hold of the last good value, and the torque fades into a safe stop (_fail_softly)."""
+        reference = self.supervisor.reference
+        try:
+            value = float(reference(t))
+            bad = None if math.isfinite(value) else f"gave {value}"
+        except Exception as exc:  # noqa: BLE001 - whatever it is, the loop goes on
+            bad = f"{type(exc).__name__}: {exc}"
+        if bad is None:
+            self._ref_good = value
+            return value
+        held = self._ref_good
+        if held is None:
+            held = joint_angle(self.controller, self._x_last) if self._x_last is not None else 0.0
+        self.supervisor.reference = Hold(held)
+        self._fail_softly(i, f"reference error: {reference.describe()} {bad} at t = {t:g} s")
+        return held
+
+    def _take_limits(self, i: int) -> None:
+        """The operator's new soft limits into the controller; if they cannot be taken the old
+        ones stay in force and the torque fades into a safe stop."""
+        lim = self.supervisor.limits
+        try:
+            if not (math.isfinite(lim.lower) and math.isfinite(lim.upper)
+                    and lim.lower < lim.upper):
+                raise ValueError(f"[{lim.lower}, {lim.upper}] is not a finite band")
+            self.controller.set_angle_limits(lim.lower, lim.upper)
+        except Exception as exc:  # noqa: BLE001
+            self._fail_softly(i, f"soft limits not taken: {type(exc).__name__}: {exc}")
+
+    def _fail_softly(self, i: int, cause: str) -> None:
+        """A fault the controller can still hold the joint through: enabled, the torque fades
+        to zero with the reference held, then the safe stop for `cause`; otherwise (nothing
+        commanded, or no ramp) the safe stop at once."""
+        sup = self.supervisor
+        if self.fault is not None or (self._fade is not None and self._fade.then == "fault"):
+            return
+        enabled = sup.mode in (Mode.ENABLED, Mode.DISABLING, Mode.STOPPING)
+        if not enabled or self.settings.ramp_cycles <= 1:
+            self._safe_stop(i, cause)
+            return
+        log.error("%s at cycle %d: fading the torque to zero, then safe stop", cause, i)
+        if self._fade is None:
+            self._fade = _Fade(self.settings.ramp_cycles, "fault", cause=cause)
+        else:  # a stop or disable fading already: it ends in the safe stop instead
+            self._fade.then, self._fade.cause = "fault", cause
+        sup.mode = Mode.DISABLING
 
     def _step(self, i: int, x: np.ndarray, ref: float) -> float:
         # A bug in a step must stop the joint, not the loop.
         try:
-            return self.controller.step(x, ref)
+            u = self.controller.step(x, ref)
         except Exception as exc:  # noqa: BLE001
             log.exception("controller step failed")
             self._safe_stop(i, f"controller error: {exc}")
             return 0.0
+        if not math.isfinite(u):
+            self._safe_stop(i, f"controller error: a torque of {u}")
+            return 0.0
+        return u
 
     def _enable(self, i: int, x: np.ndarray) -> bool:
         """Start the controller afresh, holding the angle the joint is at; refused (the
@@ -524,12 +590,12 @@ class ControlLoop:
                 if self._resetting:  # a reset the drive has not taken yet (a lost frame)
                     self._resetting -= 1
                     if not self._resetting:
-                        self._safe_stop(i, f"reset failed: the drive still reports fault "
-                                           f"code {fb.fault_code} after {RESET_GRACE_CYCLES} "
-                                           "cycles")
+                        self._safe_stop(i, f"reset failed: the drive still reports "
+                                           f"{fault_name(fb.fault_code)} after "
+                                           f"{RESET_GRACE_CYCLES} cycles")
                         return None
                 else:
-                    self._safe_stop(i, f"drive fault (code {fb.fault_code})")
+                    self._safe_stop(i, f"drive fault {fault_name(fb.fault_code)}")
                     return None
             else:
                 self._resetting = 0
@@ -547,7 +613,7 @@ class ControlLoop:
             self.fault, self.fault_cycle = cause, i
             self.faults += 1
             self.supervisor.mode = Mode.FAULT
-            if self._fade is not None and self._fade.then == "disable":
+            if self._fade is not None and self._fade.then in ("disable", "fault"):
                 self._fade = None
             log.error("safe stop at cycle %d: %s", i, cause)
             self.events.safe_stop(cause)
@@ -561,3 +627,11 @@ def joint_angle(controller: Controller, x: np.ndarray) -> float:
     """The limited angle y = C x of the controller's model (the link angle without one)."""
     m = controller.model  # C of a delayed model has a fifth entry, 0, for the torque in flight
     return float(m.C[:N_JOINT] @ x[:N_JOINT]) if m is not None else float(x[2])
+
+
+def fault_name(code: int) -> str:
+    """A drive fault code as status names it (FaultCode), so a fault has one name everywhere."""
+    try:
+        return FaultCode(code).name
+    except ValueError:
+        return f"fault code {code}"

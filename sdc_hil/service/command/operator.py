@@ -18,10 +18,10 @@ from typing import Any
 
 import yaml
 
-from sdc_hil.bus.frames import FaultCode, StatusBits
+from sdc_hil.bus.frames import StatusBits
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.fileio import write_text_atomic
-from sdc_hil.runtime.loop import ControlLoop, joint_angle
+from sdc_hil.runtime.loop import ControlLoop, fault_name, joint_angle
 from sdc_hil.runtime.references import Hold, Jog, Reference, Sine
 from sdc_hil.runtime.supervisor import Mode, Supervisor
 from sdc_hil.schema.limits import AngleLimits
@@ -31,6 +31,7 @@ from . import wire as proto
 from .trajectory import load_elsewhere
 
 START_TOLERANCE = 1e-3  # rad: how far a new sine or trajectory may start from the present
+FAR_FUTURE_S = 1e9  # s (30 years): a new reference is evaluated there too, as the loop would
 ENABLE_MAX_SPEED = 0.2  # rad/s (link side): a joint coasting faster is not enabled
 
 
@@ -105,7 +106,7 @@ class Operator:
             faulted = bool(fb.status & StatusBits.FAULT)
             drive = {"state": "fault" if faulted else "enabled" if fb.status & StatusBits.ENABLED
                      else "disabled",
-                     "fault": FaultCode(fb.fault_code).name if faulted else None}
+                     "fault": fault_name(fb.fault_code) if faulted else None}
         jitter = loop.jitter
         return {
             "service": "safe stop" if loop.fault is not None else "running",
@@ -118,7 +119,7 @@ class Operator:
             "drive": drive,
             "joint": None if x is None else {
                 "link": float(x[2]), "motor": self._angle(), "velocity": float(x[3])},
-            "reference": {"text": sup.reference.describe(), "value": sup.reference(self._now())},
+            "reference": {"text": sup.reference.describe(), "value": self._value_now()},
             "limits": self.limits(),
             "torque": loop.u_last,
             "disturbance": {"motor": float(d_hat[0]), "link": float(d_hat[1])},
@@ -148,7 +149,7 @@ class Operator:
             raise CommandRefused("the soft limits are being changed: try again")
         fb = loop.last_feedback
         if fb is not None and fb.status & StatusBits.FAULT:
-            raise CommandRefused(f"the drive still reports {FaultCode(fb.fault_code).name}: "
+            raise CommandRefused(f"the drive still reports {fault_name(fb.fault_code)}: "
                                  "wait for the reset to take, or `sdc-hil reset` again")
         y = self._angle()
         if y is None:
@@ -170,6 +171,11 @@ class Operator:
         if sup.mode is Mode.DISABLED and sup.enable_requested:
             sup.enable_requested = False
             return "enable cancelled: the drive stays disabled"
+        if sup.mode is Mode.FAULT:  # not "disabled": enable stays refused until a reset
+            raise CommandRefused(f"in safe stop ({self.loop.fault}): the drive is disabled "
+                                 "already and stays so; `sdc-hil reset` clears the fault")
+        if sup.mode is Mode.STOPPING:
+            return "the daemon is stopping: the torque is fading to zero already"
         if sup.mode is not Mode.ENABLED:
             return f"already {sup.mode.name.lower()}"
         sup.request_disable()
@@ -197,8 +203,43 @@ class Operator:
         if self._limits_pending:
             raise CommandRefused("the soft limits are being changed: try again")
 
+    def _value_now(self) -> float | None:
+        """The present reference at the next cycle; None if it cannot be evaluated (the loop
+        replaces such a reference at its next cycle)."""
+        try:
+            return float(self._sup.reference(self._now()))
+        except Exception:  # noqa: BLE001 - a status must not fail on it
+            return None
+
+    def _present(self) -> float:
+        value = self._value_now()
+        if value is None or not math.isfinite(value):
+            raise CommandRefused("the present reference cannot be evaluated: try again")
+        return value
+
+    def _check_values(self, what: str, ref: Reference) -> None:
+        """The reference evaluated as the loop will, at its first cycles, at its end and far
+        ahead: anything not finite there (or its span) is refused."""
+        t0, ts = self._now(), self.loop.period_s
+        times = [t0 + k * ts for k in range(3)] + [t0 + FAR_FUTURE_S]
+        duration = getattr(ref, "duration", None)
+        if duration is not None:
+            times.append(t0 + float(duration))
+        for t in times:
+            try:
+                value = float(ref(t))
+            except Exception:  # noqa: BLE001 - refused like a non-finite value
+                value = math.nan
+            if not math.isfinite(value):
+                raise CommandRefused(f"{what} is not a finite angle at t = {t - t0:g} s from "
+                                     "now: refused")
+        if not all(map(math.isfinite, ref.span())):
+            raise CommandRefused(f"{what} reaches a non-finite angle: refused")
+
     def _check_rate(self, what: str, rate: float) -> None:
         """References are held to the jog's speed limit, like a jog."""
+        if not math.isfinite(rate):
+            raise CommandRefused(f"{what} moves at a non-finite rate: refused")
         if rate > self.jog_settings.max_speed:
             raise CommandRefused(f"{what} moves at up to {rate:.3g} rad/s, faster than "
                                  f"jog.max_speed {self.jog_settings.max_speed:g} rad/s")
@@ -206,10 +247,14 @@ class Operator:
     def _check_start(self, what: str, start: float) -> None:
         """A reference must start where the present one is: a jump is a step the controller
         answers with full torque."""
-        present = float(self._sup.reference(self._now()))
+        present = self._present()
         if abs(start - present) > START_TOLERANCE:
-            raise CommandRefused(f"{what} starts at {start:.4f} rad, the joint is held at "
-                                 f"{present:.4f} rad: `sdc-hil jog --to {start:.4f}` first")
+            ref = self._sup.reference
+            where = (f"the joint is held at {present:.4f} rad" if isinstance(ref, Hold) else
+                     f"the present reference ({ref.describe()}) is at {present:.4f} rad")
+            then = (f"`sdc-hil jog --to {start:.4f}` first" if isinstance(ref, Hold | Jog)
+                    else f"`sdc-hil reference hold`, then `sdc-hil jog --to {start:.4f}`")
+            raise CommandRefused(f"{what} starts at {start:.4f} rad, {where}: {then}")
 
     def _check_span(self, what: str, lo: float, hi: float) -> None:
         lim = self._sup.limits
@@ -226,16 +271,18 @@ class Operator:
             raise CommandRefused(f"jog speed {speed:g} rad/s outside (0, "
                                  f"{self.jog_settings.max_speed:g}]")
         t0 = self._now()
-        start = float(self._sup.reference(t0))
+        start = self._present()
         target = to if to is not None else start + (by or 0.0)
         self._check_span("jog", min(start, target), max(start, target))
         ref = Jog(start, target, speed, t0)
+        self._check_values("jog", ref)
         self._sup.set_reference(ref)
         return ref.describe()
 
     def set_reference(self, reference: Reference) -> str:
         """A reference whose times count from the next cycle (built with t0 = `now`)."""
         self._require_enabled("a new reference")
+        self._check_values("the reference", reference)
         self._check_span("the reference", *reference.span())
         self._sup.set_reference(reference)
         return reference.describe()
@@ -244,11 +291,16 @@ class Operator:
         t0 = self._now()
         ref: Reference
         if isinstance(args, proto.HoldReference):
-            ref = Hold(float(self._sup.reference(t0)))
+            self._require_enabled("a new reference")
+            ref = Hold(self._present())
         elif isinstance(args, proto.StepReference):
             return self.jog(to=args.value)  # a step is taken at the jog speed
         elif isinstance(args, proto.SineReference):
             self._require_enabled("a new reference")
+            nyquist = 0.5 / self.loop.period_s
+            if args.frequency > nyquist:
+                raise CommandRefused(f"a sine at {args.frequency:g} Hz is above the loop's "
+                                     f"Nyquist frequency {nyquist:g} Hz")
             self._check_rate("the sine", 2 * math.pi * args.frequency * args.amplitude)
             self._check_start("the sine", args.offset)
             ref = Sine(args.amplitude, args.frequency, args.offset, t0)

@@ -4,9 +4,10 @@ One request per line, a UTF-8 JSON object of at most MAX_LINE bytes with its new
 
     {"id": 7, "cmd": "jog", "to": 0.2, "speed": 0.5}
 
-``id`` (optional, an integer or a string) is echoed in the reply. Verbs and their arguments
-(angles are link angles in rad, speeds in rad/s, frequencies in Hz; only the form is checked
-here, what the rig allows is the daemon's business):
+``id`` (optional, a 64-bit integer or a string of at most 128 characters) is echoed in the
+reply. Every number must be finite as a float. Verbs and their arguments (angles are link
+angles in rad, speeds in rad/s, frequencies in Hz; only the form is checked here, what the rig
+allows is the daemon's business):
 
     status | enable | disable | stop (quick stop) | reset (clear a drive fault)
     jog        exactly one of  to: angle | by: delta;  speed: > 0 (optional)
@@ -59,6 +60,7 @@ from sdc_hil.errors import SdcError
 from sdc_hil.fileio import finite_or_null
 
 MAX_LINE = 4096
+MAX_ID_CHARS = 128
 VERBS = ("status", "enable", "disable", "stop", "reset", "jog", "limits", "reference")
 RequestId = int | str
 
@@ -136,17 +138,39 @@ class Request:
     peer: Peer | None = None
 
 
+def shown(value: object) -> str:
+    """A value from a request as an error message may show it: short, one line, and never a
+    conversion that can fail (a 4000-digit integer, a structure nested a thousand deep)."""
+    if isinstance(value, bool) or value is None:
+        return repr(value)
+    if isinstance(value, int):
+        return repr(value) if abs(value) < 10**20 else "an integer too large"
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, str):
+        return repr(value) if len(value) <= 40 else repr(value[:40]) + "..."
+    return "a JSON object" if isinstance(value, dict) else "a JSON array"
+
+
 def _number(verb: str, obj: Mapping[str, Any], key: str, *, positive: bool = False,
             non_negative: bool = False) -> float:
+    """The one path every number of a request takes: finite as a float (JSON's integers are
+    unbounded: float() of a 400-digit one overflows), then its sign."""
     value = obj[key]
+    number: float | None = None
     # bool is an int in Python, but `true` is not an angle.
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise RequestError(f"{verb}: {key!r} must be a finite number, got {value!r}")
-    if positive and not value > 0:
-        raise RequestError(f"{verb}: {key!r} must be positive, got {value!r}")
-    if non_negative and value < 0:
-        raise RequestError(f"{verb}: {key!r} must not be negative, got {value!r}")
-    return float(value)
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        try:
+            number = float(value)
+        except OverflowError:
+            number = None
+    if number is None or not math.isfinite(number):
+        raise RequestError(f"{verb}: {key!r} must be a finite number, got {shown(value)}")
+    if positive and not number > 0:
+        raise RequestError(f"{verb}: {key!r} must be positive, got {shown(value)}")
+    if non_negative and number < 0:
+        raise RequestError(f"{verb}: {key!r} must not be negative, got {shown(value)}")
+    return number
 
 
 def _keys(verb: str, obj: Mapping[str, Any], required: tuple[str, ...],
@@ -157,7 +181,8 @@ def _keys(verb: str, obj: Mapping[str, Any], required: tuple[str, ...],
         raise RequestError(f"{verb}: missing {', '.join(map(repr, missing))}")
     extra = sorted(set(obj) - set(required) - set(optional))
     if extra:
-        raise RequestError(f"{verb}: unexpected argument {', '.join(map(repr, extra))}")
+        raise RequestError(f"{verb}: unexpected argument {', '.join(map(shown, extra[:3]))}"
+                           + (f" and {len(extra) - 3} more" if len(extra) > 3 else ""))
 
 
 def _jog(obj: Mapping[str, Any]) -> Jog:
@@ -181,7 +206,7 @@ def _limits(obj: Mapping[str, Any]) -> LimitsShow | LimitsSet:
         if not lower < upper:
             raise RequestError(f"limits: lower {lower:g} must be below upper {upper:g}")
         return LimitsSet(lower, upper)
-    raise RequestError(f"limits: 'action' must be \"show\" or \"set\", got {action!r}")
+    raise RequestError(f"limits: 'action' must be \"show\" or \"set\", got {shown(action)}")
 
 
 def _reference(obj: Mapping[str, Any]) -> Reference:
@@ -202,10 +227,11 @@ def _reference(obj: Mapping[str, Any]) -> Reference:
         _keys(v, obj, ("kind", "path"))
         path = obj["path"]
         if not isinstance(path, str) or not path or "\0" in path:
-            raise RequestError(f"{v}: 'path' must be a non-empty string, got {path!r}")
+            raise RequestError(f"{v}: 'path' must be a non-empty string, got {shown(path)}")
         return FileReference(path)
     raise RequestError(
-        f"reference: 'kind' must be one of \"hold\", \"step\", \"sine\", \"file\", got {kind!r}")
+        f"reference: 'kind' must be one of \"hold\", \"step\", \"sine\", \"file\", got "
+        f"{shown(kind)}")
 
 
 _NO_ARGS = ("status", "enable", "disable", "stop", "reset")
@@ -216,7 +242,9 @@ def request_id(obj: object) -> RequestId | None:
     """The request's id if it has a valid one: a reply to a bad request still echoes it."""
     if isinstance(obj, dict):
         rid = obj.get("id")
-        if isinstance(rid, str) or (isinstance(rid, int) and not isinstance(rid, bool)):
+        if isinstance(rid, str) and len(rid) <= MAX_ID_CHARS:
+            return rid
+        if isinstance(rid, int) and not isinstance(rid, bool) and abs(rid) < 2**63:
             return rid
     return None
 
@@ -236,6 +264,8 @@ def decode_line(line: bytes) -> object:
         raise RequestError(f"request is not valid JSON: {exc}") from None
     except RecursionError:  # deeply nested [[[[...: a hostile line, not a crash
         raise RequestError("request is not valid JSON: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer past sys.get_int_max_str_digits()
+        raise RequestError(f"request is not valid JSON: {str(exc)[:80]}") from None
 
 
 def parse_request(line: bytes) -> Request:
@@ -248,10 +278,11 @@ def request_from(obj: object) -> Request:
         raise RequestError(f"request must be a JSON object, got {type(obj).__name__}")
     rid = obj.get("id")
     if "id" in obj and request_id(obj) is None:
-        raise RequestError(f"'id' must be an integer or a string, got {rid!r}")
+        raise RequestError(f"'id' must be a 64-bit integer or a string of at most "
+                           f"{MAX_ID_CHARS} characters, got {shown(rid)}")
     verb = obj.get("cmd")
-    if verb not in VERBS:
-        what = "missing 'cmd'" if verb is None else f"unknown command {verb!r}"
+    if not isinstance(verb, str) or verb not in VERBS:
+        what = "missing 'cmd'" if verb is None else f"unknown command {shown(verb)}"
         raise RequestError(f"{what}; expected one of {', '.join(VERBS)}")
     args = {k: v for k, v in obj.items() if k not in ("id", "cmd")}
     if verb in _NO_ARGS:
