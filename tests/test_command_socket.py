@@ -713,7 +713,7 @@ def test_a_fifo_is_not_read_as_a_trajectory(tmp_path: Path) -> None:
     fifo = tmp_path / "t.csv"
     os.mkfifo(fifo)  # opening it to read would wait for a writer forever
     with pytest.raises(ConfigError, match="not a regular file"):
-        asyncio.run(asyncio.wait_for(trajectory.load_elsewhere(fifo), 30))
+        asyncio.run(asyncio.wait_for(trajectory.load_elsewhere(fifo, [tmp_path]), 30))
 
 
 @root_only
@@ -747,9 +747,63 @@ def test_socket_mode_and_removal(sock_path: Path) -> None:
 
 @root_only
 def test_owner_and_group_applied(sock_path: Path) -> None:
-    with serving(sock_path, owner="nobody", group=grp.getgrnam("daemon").gr_gid, mode=0o640):
+    with serving(sock_path, owner="root", group=grp.getgrnam("daemon").gr_gid, mode=0o640):
         st_ = os.stat(sock_path)
-        assert (st_.st_uid, st_.st_gid, stat.S_IMODE(st_.st_mode)) == (NOBODY, 1, 0o640)
+        assert (st_.st_uid, st_.st_gid, stat.S_IMODE(st_.st_mode)) == (0, 1, 0o640)
+
+
+@pytest.mark.parametrize("mode", [0o666, 0o777, 0o662, 0o604, 0o661, 0o7777])
+def test_a_socket_mode_open_to_every_user_is_refused(sock_path: Path, mode: int) -> None:
+    with pytest.raises(CommandSocketError, match="(lets every local user|not a permission)"):
+        asyncio.run(CommandServer(sock_path, FakeHandler(), mode=mode).start())
+    assert not sock_path.exists()
+
+
+def test_an_owner_other_than_the_daemons_user_is_refused(sock_path: Path) -> None:
+    other = NOBODY if os.geteuid() != NOBODY else 0
+    for owner in (other, "nobody" if other == NOBODY else "root"):
+        with pytest.raises(CommandSocketError, match="is not the daemon's user .* `group:`"):
+            asyncio.run(CommandServer(sock_path, FakeHandler(), owner=owner).start())
+    assert not sock_path.exists()
+    with serving(sock_path, owner=os.geteuid(), mode=0o600):  # its own: taken
+        assert stat.S_IMODE(os.stat(sock_path).st_mode) == 0o600
+
+
+def test_trajectory_files_are_confined_to_their_directories(tmp_path: Path) -> None:
+    """What a client names is read only inside the configured directories (symlinks
+    resolved, before and after the open), and no error shows a byte of what was read or a
+    descriptor number."""
+    allowed, outside = tmp_path / "trajectories", tmp_path / "elsewhere"
+    allowed.mkdir()
+    outside.mkdir()
+    secret = outside / "secret.csv"
+    secret.write_text("0, 0\n1, 0.1\n")
+    (allowed / "link.csv").symlink_to(secret)
+    (allowed / "ok.csv").write_text("\ufeff0, 0\n1, 0.05\n")  # a byte-order mark: skipped
+    (allowed / "binary.csv").write_bytes(b"0, 0\n\xff\xfe\x00secret\n")
+    (allowed / "adir").mkdir()
+    dirs = [allowed]
+    assert list(load_trajectory(allowed / "ok.csv", dirs).angle) == [0.0, 0.05]
+    for path in (secret, allowed / "link.csv", allowed / ".." / "elsewhere" / "secret.csv",
+                 Path("/etc/shadow"), Path("/dev/zero")):
+        with pytest.raises(ConfigError, match="not inside the trajectory directories"):
+            load_trajectory(path, dirs)
+    with pytest.raises(ConfigError, match="no points|not inside|file not found"):
+        load_trajectory(allowed / "missing.csv", [])
+    with pytest.raises(ConfigError) as binary:
+        load_trajectory(allowed / "binary.csv", dirs)
+    assert str(binary.value).endswith("not UTF-8 text (at byte 5)")
+    assert "0xff" not in str(binary.value) and "secret" not in str(binary.value)
+    with pytest.raises(ConfigError) as a_dir:
+        load_trajectory(allowed / "adir", dirs)
+    assert str(a_dir.value) == f"{allowed / 'adir'}: not a regular file"
+    # The daemon's loader process is confined the same way.
+    with pytest.raises(ConfigError, match="not inside the trajectory directories"):
+        asyncio.run(trajectory.load_elsewhere(allowed / "link.csv", dirs))
+    with pytest.raises(ConfigError, match=r"not inside the trajectory directories \(none"):
+        asyncio.run(trajectory.load_elsewhere(allowed / "ok.csv"))
+    traj, _ = asyncio.run(trajectory.load_elsewhere(allowed / "ok.csv", dirs))
+    assert list(traj.angle) == [0.0, 0.05]
 
 
 def test_unknown_owner_group_and_missing_directory(tmp_path: Path) -> None:

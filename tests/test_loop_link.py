@@ -134,7 +134,8 @@ def test_drive_fault_status_stops_the_loop() -> None:
     result, resp = asyncio.run(run_loop(
         Constant(), {"status": StatusBits.FAULT | StatusBits.WATCHDOG_TRIPPED}, 10,
         LoopSettings(period_s=1e-3, lockstep=True)))
-    assert result.fault is not None and "drive fault" in result.fault
+    # One fault, one name: the cause says what status says (FaultCode's name).
+    assert result.fault == "drive fault WATCHDOG_TIMEOUT"
     assert all(c.control_word is ControlWord.DISABLE for c in resp.commands)
 
 

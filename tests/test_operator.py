@@ -74,7 +74,8 @@ class Script(LoopEvents):
 def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
         limits_file: Path | None = None, words: list[int] | None = None,
         load: LoadProfile | None = None, stop_at: int | None = None, start_at: float = 0.0,
-        until: Callable[[], bool] | None = None, drive: DriveTiming | None = None):
+        until: Callable[[], bool] | None = None, drive: DriveTiming | None = None,
+        trajectory_dirs: tuple[Path, ...] = ()):
     s = load_named("table2_group1", None)
     s = replace(s, drive=drive) if drive is not None else s
     rig = rig_of(s, 1)
@@ -97,7 +98,8 @@ def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
                                LoopSettings(period_s=s.ts, lockstep=True, stop_ramp_s=0.05),
                                cycles, script, sup)
             script.operator = Operator(loop, HARD, limits_file, JogSettings(),
-                                       ServiceInfo("sdc_mpc", "virtual:test", "none"))
+                                       ServiceInfo("sdc_mpc", "virtual:test", "none"),
+                                       trajectory_dirs)
             try:
                 result = await loop.run(stop_event)
                 await asyncio.sleep(0.02)
@@ -335,7 +337,8 @@ def test_references_are_held_to_the_jog_speed_and_must_start_where_the_joint_is(
         22: ask(2, proto.FileReference(str(fast))),  # 30 rad/s, loaded in a process
         23: ask(3, proto.FileReference(str(fast))),  # while the first is loading
         24: ask(4, proto.SineReference(0.05, 0.5, 0.0)),  # 0.16 rad/s from here: taken
-    }, cycles=30_000, until=lambda: len(replies) == 5 and all(r.done() for r in replies.values()))
+    }, cycles=30_000, until=lambda: len(replies) == 5 and all(r.done() for r in replies.values()),
+        trajectory_dirs=(tmp_path,))
     assert "faster than jog.max_speed" in str(replies[0].exception())
     assert "jog --to 0.3000" in str(replies[1].exception())
     assert "faster than jog.max_speed" in str(replies[2].exception())
@@ -356,7 +359,8 @@ def test_a_trajectory_file_is_taken_from_the_loader_process(tmp_path):
                 op.reference(proto.FileReference(str(paths[len(replies)])))))
 
     run({10: lambda op: op.enable()} | dict.fromkeys(range(20, 30_000), next_one),
-        cycles=30_000, until=lambda: len(replies) == 3 and replies[-1].done())
+        cycles=30_000, until=lambda: len(replies) == 3 and replies[-1].done(),
+        trajectory_dirs=(tmp_path,))
     assert str(replies[0].exception()) == f"{bad}: line 2: expected two numbers"
     assert str(replies[1].exception()) == f"{tmp_path / 'missing.csv'}: file not found"
     assert replies[2].result() == f"file {slow} (3 points over 2 s)"  # what the reply says
@@ -525,3 +529,51 @@ def test_references_are_checked_as_the_loop_evaluates_them():
         assert "\n" not in str(error)
     assert replies[3].result().startswith("sine 0.0100 rad")
     assert result.fault is None
+
+
+def test_after_a_fault_the_answers_say_what_is_so():
+    """A quick stop during a jog: status names the fault as the drive does, disable says the
+    joint is in safe stop (refused: it is not `disabled`), and after the reset the reference
+    is a hold, not the jog it followed before."""
+    shown: dict[str, dict] = {}
+    loop, result, script, _ = run({
+        10: lambda op: op.enable(),
+        20: lambda op: op.jog(to=0.3, speed=0.2),
+        100: lambda op: op.quick_stop(),
+        120: lambda op: shown.setdefault("fault", op.status()),
+        121: lambda op: op.disable(),
+        122: lambda op: op.reset(),
+        160: lambda op: shown.setdefault("reset", op.status()),
+        161: lambda op: op.disable(),
+    }, cycles=180)
+    assert shown["fault"]["drive"]["fault"] == "QUICK_STOP"
+    assert shown["fault"]["fault"] == "quick stop by the operator"
+    assert isinstance(script.results[121], CommandRefused)
+    assert "in safe stop (quick stop by the operator)" in str(script.results[121])
+    assert "`sdc-hil reset`" in str(script.results[121])
+    after = shown["reset"]
+    assert after["state"] == "disabled" and after["reference"]["text"].startswith("hold")
+    np.testing.assert_allclose(after["reference"]["value"], after["joint"]["motor"], atol=5e-3)
+    assert script.results[161] == "already disabled"
+    assert result.faults == 1
+
+
+def test_a_reference_refused_while_a_trajectory_runs_says_what_runs(tmp_path):
+    """Not "the joint is held at": the joint follows a sine."""
+    replies: dict[int, asyncio.Task] = {}
+
+    def ask(i, args):
+        def act(op):
+            replies[i] = asyncio.ensure_future(op.reference(args))
+        return act
+
+    run({
+        10: lambda op: op.enable(),
+        20: ask(0, proto.SineReference(0.05, 0.5, 0.0)),
+        300: ask(1, proto.SineReference(0.05, 0.5, 0.2)),
+    }, cycles=320)
+    assert replies[0].result().startswith("sine")
+    message = str(replies[1].exception())
+    assert "held at" not in message
+    assert "the present reference (sine 0.0500 rad at 0.5 Hz about 0.0000 rad) is at" in message
+    assert "`sdc-hil reference hold`" in message

@@ -456,9 +456,10 @@ class ControlLoop:
                 self._misses_in_row = 0
                 self._resetting = RESET_GRACE_CYCLES
                 sup.mode = Mode.DISABLED
-                # What it followed before the fault is gone: disabled, it holds nothing yet.
-                sup.reference = Hold(joint_angle(self.controller, self._x_last)
-                                     if self._x_last is not None else 0.0)
+                # What it followed before the fault is gone: status shows where the joint is.
+                fb = self.last_feedback
+                at = (fb.x - self.zero if self.zero is not None else fb.x) if fb else self._x_last
+                sup.reference = Hold(joint_angle(self.controller, at) if at is not None else 0.0)
                 self.events.reset()
                 return ControlWord.FAULT_RESET, 0.0
             return ControlWord.DISABLE, 0.0

@@ -19,6 +19,8 @@ from sdc_hil.schema.loop import LoopSettings
 from sdc_hil.schema.values import DEFAULT_SOCKET
 from sdc_hil.service.command.operator import JogSettings
 
+DEFAULT_TRAJECTORY_DIR = "/var/lib/sdc-hil/trajectories"  # in the unit's StateDirectory
+
 
 @dataclass(frozen=True)
 class BusSpec:
@@ -41,6 +43,8 @@ class SocketSettings:
     mode: int = 0o660  # YAML 1.1 reads 0660 as octal
     owner: str | None = None  # user name or id (None: the daemon's)
     group: str | None = None  # group name or id: its members may command the joint
+    # `reference file` reads only files inside these (relative: to the config file's directory)
+    trajectory_dirs: tuple[str, ...] = (DEFAULT_TRAJECTORY_DIR,)
 
     def __post_init__(self) -> None:
         if not 0 <= self.mode <= 0o777:
@@ -112,7 +116,8 @@ def load_service_config(path: str | Path) -> ServiceConfig:
     r = cfg.recording
     return replace(
         cfg, scenario=scenario, calibration=opt(cfg.calibration), json=opt(cfg.json),
-        socket=replace(cfg.socket, path=rel(cfg.socket.path)) if cfg.socket else None,
+        socket=replace(cfg.socket, path=rel(cfg.socket.path), trajectory_dirs=tuple(
+            map(rel, cfg.socket.trajectory_dirs))) if cfg.socket else None,
         limits=replace(cfg.limits, soft_file=opt(cfg.limits.soft_file)),
         recording=replace(r, rrd=opt(r.rrd), summary_png=opt(r.summary_png),
                           capture=opt(r.capture)))

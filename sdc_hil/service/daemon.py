@@ -206,7 +206,7 @@ def plan(cfg: ServiceConfig, emulate: bool,
         # truncate the capture or the recording a running daemon is writing.
         from sdc_hil.service.command.server import check_socket
 
-        check_socket(cfg.socket.path, cfg.socket.owner, cfg.socket.group)
+        check_socket(cfg.socket.path, cfg.socket.owner, cfg.socket.group, cfg.socket.mode)
     cycles = None if cfg.seconds is None else max(1, int(round(cfg.seconds / s.ts)))
     return Plan(s, settings, cycles, hard, soft, zero)
 
@@ -226,7 +226,8 @@ async def start_command_server(cfg: ServiceConfig, p: Plan, control: ControlLoop
     assert cfg.socket is not None
     soft_file = Path(cfg.limits.soft_file) if cfg.limits.soft_file else None
     operator = Operator(control, p.hard, soft_file, cfg.jog,
-                        ServiceInfo(cfg.controller, f"{bus.interface}:{bus.channel}", realtime))
+                        ServiceInfo(cfg.controller, f"{bus.interface}:{bus.channel}", realtime),
+                        trajectory_dirs=cfg.socket.trajectory_dirs)
     server = CommandServer(cfg.socket.path, operator.handle, mode=cfg.socket.mode,
                            owner=cfg.socket.owner, group=cfg.socket.group, loop_idle=control.idle)
     await server.start()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -72,9 +73,12 @@ class ServiceInfo:
 
 class Operator:
     def __init__(self, loop: ControlLoop, hard: AngleLimits, limits_file: Path | None,
-                 jog: JogSettings, info: ServiceInfo) -> None:
+                 jog: JogSettings, info: ServiceInfo,
+                 trajectory_dirs: Sequence[str | Path] = ()) -> None:
+        """`trajectory_dirs`: `reference file` reads only files inside these (none: no file)."""
         self.loop, self.hard, self.limits_file, self.jog_settings = loop, hard, limits_file, jog
         self.info = info
+        self.trajectory_dirs = tuple(trajectory_dirs)
         self._limits_lock = asyncio.Lock()  # one persist-then-apply at a time
         self._limits_pending = False
         self._loading: str | None = None  # the trajectory file being loaded
@@ -310,7 +314,7 @@ class Operator:
                 raise CommandRefused(f"still loading {self._loading}: try again")
             self._loading = args.path
             try:  # in a process of its own: a large file takes a while to parse
-                traj, fastest = await load_elsewhere(args.path)
+                traj, fastest = await load_elsewhere(args.path, self.trajectory_dirs)
             except ConfigError as exc:
                 raise CommandRefused(str(exc)) from None
             finally:

@@ -101,16 +101,35 @@ class _Client:
         return f"pid {p.pid} uid {p.uid} gid {p.gid}" if p else "unknown peer"
 
 
+def check_access(mode: int, owner: str | int | None) -> int:
+    """Whoever may connect may move the joint: a mode that lets every local user in is
+    refused, and so is an owner other than the daemon's own user (the owner may chmod the
+    socket open). Access for others is the group's. The owner's uid (-1: leave) for chown."""
+    if not 0 <= mode <= 0o777:
+        raise CommandSocketError(f"command socket mode {mode:o} is not a permission mode")
+    if mode & 0o007:
+        raise CommandSocketError(
+            f"command socket mode {mode:04o} lets every local user command the joint: refused "
+            "(0660 with `group:` gives access to that group's members)")
+    uid = _resolve(owner, "user")
+    if uid not in (-1, os.geteuid()):
+        raise CommandSocketError(
+            f"command socket owner {owner!r} is not the daemon's user (uid {os.geteuid()}): "
+            "refused, its owner could open it to everyone; give access with `group:`")
+    return uid
+
+
 def check_socket(path: str | Path, owner: str | int | None = None,
-                 group: str | int | None = None) -> tuple[int, int]:
+                 group: str | int | None = None, mode: int = 0o660) -> tuple[int, int]:
     """What start() needs before it binds, as (uid, gid) for chown (-1: leave): the directory,
-    the owner and group, and the path free (a stale socket removed). The daemon calls it before
-    it opens anything else, so a refused start touches none of a running daemon's files."""
+    the mode, owner and group (check_access), and the path free (a stale socket removed). The
+    daemon calls it before it opens anything else, so a refused start touches none of a running
+    daemon's files."""
     path = Path(path)
     if not path.parent.is_dir():
         raise CommandSocketError(f"directory {path.parent} for the command socket does not "
                                  "exist (under systemd, RuntimeDirectory=sdc-hil creates it)")
-    uid, gid = _resolve(owner, "user"), _resolve(group, "group")
+    uid, gid = check_access(mode, owner), _resolve(group, "group")
     _claim(path)
     return uid, gid
 
@@ -170,7 +189,7 @@ class CommandServer:
         await self.close()
 
     async def start(self) -> None:
-        uid, gid = check_socket(self.path, self.owner, self.group)
+        uid, gid = check_socket(self.path, self.owner, self.group, self.mode)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             try:

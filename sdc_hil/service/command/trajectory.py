@@ -5,8 +5,11 @@
     0.5, 0.2
     2.0, 0.2
 
-Errors name the line but never echo it: the daemon reads a path a client names, and a reply
-must not show what some other file holds.
+Errors name the line but never echo it (nor a byte of it): the daemon reads a path a client
+names, and a reply must not show what some other file holds. For the same reason the daemon
+reads only files inside its trajectory directories (`socket.trajectory_dirs`), checked on the
+path with every symlink resolved, before it is opened and again on what was opened. A UTF-8
+byte-order mark at the start is skipped.
 
 t in s from the moment the reference is taken (first t >= 0, strictly increasing), angle in
 rad (link angle). Between points the reference is interpolated linearly; before the first
@@ -24,6 +27,7 @@ import stat
 import subprocess
 import sys
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -73,23 +77,47 @@ def parse_trajectory(text: str, source: str = "<trajectory>") -> Trajectory:
     return Trajectory(data[:, 0].copy(), data[:, 1].copy(), source=source)
 
 
-def load_trajectory(path: str | Path) -> Trajectory:
+def _inside(real: str, dirs: Sequence[str | Path]) -> bool:
+    return any(Path(real).is_relative_to(os.path.realpath(d)) for d in dirs)
+
+
+def _confine(path: str, real: str, dirs: Sequence[str | Path] | None) -> None:
+    if dirs is not None and not _inside(real, dirs):
+        where = ", ".join(map(str, dirs)) or "none configured"
+        raise ConfigError(path, "", f"not inside the trajectory directories ({where}: "
+                          "socket.trajectory_dirs)")
+
+
+def load_trajectory(path: str | Path, dirs: Sequence[str | Path] | None = None) -> Trajectory:
     """Reads and parses up to a few seconds' worth for a large file: the daemon has it done
-    in a process of its own (load_elsewhere)."""
+    in a process of its own (load_elsewhere). `dirs`: only a file inside one of them."""
+    name = str(path)
+    _confine(name, os.path.realpath(path), dirs)
     try:
         # O_NONBLOCK: a FIFO at the path must not hang the open (it is refused just below).
-        with open(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:
-            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-                raise ConfigError(str(path), "", "not a regular file")
-            data = f.read(MAX_BYTES + 1)
-        if len(data) > MAX_BYTES:
-            raise ConfigError(str(path), "", f"larger than {MAX_BYTES} bytes")
-        text = data.decode("utf-8")
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except FileNotFoundError:
-        raise ConfigError(str(path), "", "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(str(path), "", f"cannot read: {exc}") from exc
-    return parse_trajectory(text, str(path))
+        raise ConfigError(name, "", "file not found") from None
+    except OSError as exc:  # its strerror only: str(exc) may name a descriptor
+        raise ConfigError(name, "", f"cannot open: {exc.strerror}") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ConfigError(name, "", "not a regular file")
+        with contextlib.suppress(OSError):  # what was opened, if a symlink was swapped in
+            _confine(name, os.readlink(f"/proc/self/fd/{fd}"), dirs)
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(MAX_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError(name, "", f"cannot read: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    if len(data) > MAX_BYTES:
+        raise ConfigError(name, "", f"larger than {MAX_BYTES} bytes")
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:  # its message shows the byte: not the file's business
+        raise ConfigError(name, "", f"not UTF-8 text (at byte {exc.start})") from None
+    return parse_trajectory(text, name)
 
 
 def steepest(traj: Trajectory) -> float:
@@ -105,14 +133,15 @@ _LOADER = ("import sys; sys.path.append(sys.argv.pop(1)); "
            "from sdc_hil.service.command.trajectory import _child; sys.exit(_child(sys.argv[1:]))")
 
 
-async def load_elsewhere(path: str | Path) -> tuple[Trajectory, float]:
-    """load_trajectory and steepest in a child process: in a thread of the daemon the Python
-    parse would hold the GIL from the control loop for up to sys.getswitchinterval() (5 ms) at
-    a time. Raises ConfigError as load_trajectory does."""
-    return await asyncio.to_thread(_load_in_child, str(path))
+async def load_elsewhere(path: str | Path, dirs: Sequence[str | Path] = ()
+                         ) -> tuple[Trajectory, float]:
+    """load_trajectory (confined to `dirs`) and steepest in a child process: in a thread of
+    the daemon the Python parse would hold the GIL from the control loop for up to
+    sys.getswitchinterval() (5 ms) at a time. Raises ConfigError as load_trajectory does."""
+    return await asyncio.to_thread(_load_in_child, str(path), [str(d) for d in dirs])
 
 
-def _load_in_child(path: str) -> tuple[Trajectory, float]:
+def _load_in_child(path: str, dirs: Sequence[str] = ()) -> tuple[Trajectory, float]:
     """Run in a worker thread made ordinary first (SCHED_OTHER, nice 10, every CPU; the
     daemon's workers are so already, but not every caller's): the child it forks inherits
     that, not the loop thread's SCHED_FIFO and CPU. Its output goes to a file that numpy reads
@@ -125,7 +154,7 @@ def _load_in_child(path: str) -> tuple[Trajectory, float]:
     with tempfile.TemporaryFile() as out:
         try:
             child = subprocess.run(
-                [sys.executable, "-P", "-c", _LOADER, str(_PACKAGE_ROOT), path], env=env,
+                [sys.executable, "-P", "-c", _LOADER, str(_PACKAGE_ROOT), path, *dirs], env=env,
                 stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.PIPE,
                 timeout=LOAD_TIMEOUT_S, check=False)
         except subprocess.TimeoutExpired:
@@ -147,10 +176,10 @@ def _load_in_child(path: str) -> tuple[Trajectory, float]:
 
 
 def _child(argv: list[str]) -> int:
-    """The loader process: [steepest, n, t..., angle...] as float64 on stdout, or exit 2
-    with the reason on stderr."""
+    """The loader process, for argv [path, dir...]: [steepest, n, t..., angle...] as float64
+    on stdout, or exit 2 with the reason on stderr."""
     try:
-        traj = load_trajectory(argv[0])
+        traj = load_trajectory(argv[0], argv[1:])
     except ConfigError as exc:
         print(f"{exc.key}: {exc.reason}" if exc.key else exc.reason, file=sys.stderr)
         return 2
