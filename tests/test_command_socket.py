@@ -491,6 +491,7 @@ def test_an_evicted_client_makes_room_once(sock_path: Path) -> None:
         idle = [connect(server.path), connect(server.path)]
         time.sleep(0.4)
         burst = [connect(server.path) for _ in range(3)]  # at once: in the same accept
+        time.sleep(0.1)  # all three accepted before any request
         try:
             for s in burst:
                 s.sendall(b'{"cmd": "status"}\n')
@@ -506,6 +507,61 @@ def test_an_evicted_client_makes_room_once(sock_path: Path) -> None:
                 s.close()
 
 
+@pytest.mark.parametrize("others", ["pollers", "pollers and silent connects", "deaf clients"])
+def test_stop_and_disable_get_through_whatever_the_other_clients_do(
+        sock_path: Path, others: str) -> None:
+    """Every slot held by clients that poll status (never idle long enough to be closed), and
+    then also every overflow place by connections that send nothing, or by clients that send
+    requests and never read the replies: stop and disable are carried out on every try, while
+    any other verb is refused as too many clients. (Once, 8 pollers locked `stop` out.)"""
+    handler = FakeHandler()
+    with serving(sock_path, handler, max_clients=3, idle_timeout_s=1.0,
+                 evict_after_s=10.0) as server:
+        quit_ = threading.Event()
+
+        def poll(s: socket.socket) -> None:
+            with contextlib.suppress(OSError):
+                while not quit_.wait(0.02):
+                    s.sendall(b'{"cmd": "status"}\n')
+                    read_lines(s, 1)
+
+        held = [connect(server.path) for _ in range(3)]
+        for s in held:
+            s.sendall(b'{"cmd": "status"}\n')
+            assert read_lines(s, 1)[0]["ok"] is True
+        if others == "deaf clients":
+            for s in held:  # asks on and on, reads nothing
+                s.setblocking(False)
+                with contextlib.suppress(BlockingIOError):
+                    s.sendall(b'{"cmd": "status"}\n' * 200)
+            pollers = []
+        else:
+            pollers = [threading.Thread(target=poll, args=(s,)) for s in held]
+        for t in pollers:
+            t.start()
+        silent = ([connect(server.path) for _ in range(6)]
+                  if others == "pollers and silent connects" else [])
+        try:
+            for attempt in range(4):
+                for verb in ("stop", "disable"):
+                    reply = request(server.path, verb)
+                    assert reply["ok"] is True, (attempt, verb, reply)
+                    assert reply["message"] == f"{verb}: done"
+                if others == "pollers and silent connects":  # the flood goes on meanwhile
+                    silent += [connect(server.path) for _ in range(3)]
+            if others != "deaf clients":
+                refused = request(server.path, "enable")
+                assert refused["ok"] is False and "too many clients (3)" in refused["error"]
+        finally:
+            quit_.set()
+            for t in pollers:
+                t.join(5)
+            for s in held + silent:
+                s.close()
+    assert [c.verb for c in handler.calls].count("stop") == 4
+    assert [c.verb for c in handler.calls].count("disable") == 4
+
+
 def test_a_flood_of_refused_connections_logs_one_warning_a_second(
         server: CommandServer, caplog: pytest.LogCaptureFixture) -> None:
     held = [connect(server.path) for _ in range(3)]
@@ -516,6 +572,7 @@ def test_a_flood_of_refused_connections_logs_one_warning_a_second(
         with caplog.at_level(logging.WARNING, logger="sdc_hil.service.command.server"):
             for _ in range(20):
                 with connect(server.path) as extra:
+                    extra.sendall(b'{"cmd": "enable"}\n')
                     assert "too many clients" in read_lines(extra, 1)[0]["error"]
         refusals = [r for r in caplog.records if "refused" in r.getMessage()]
         assert 1 <= len(refusals) <= 3, [r.getMessage() for r in refusals]
@@ -548,10 +605,15 @@ def test_too_many_clients_are_refused_politely(server: CommandServer) -> None:
         for s in held:  # each accepted and served
             s.sendall(b'{"cmd": "status"}\n')
             assert read_lines(s, 1)[0]["ok"] is True
+        too_many = {"id": None, "ok": False, "error": "too many clients (3): only stop and "
+                    "disable are taken now; try again later"}
         with connect(server.path) as extra:
-            assert read_lines(extra, 1) == [{"id": None, "ok": False,
-                                             "error": "too many clients (3): try again later"}]
+            extra.sendall(b'{"cmd": "status"}\n')
+            assert read_lines(extra, 1) == [too_many]
             assert closed_by_server(extra)
+        with connect(server.path) as silent:  # no request within idle_timeout_s
+            assert read_lines(silent, 1) == [too_many]
+            assert closed_by_server(silent)
     finally:
         for s in held:
             s.close()

@@ -8,8 +8,12 @@ max_line, one request is answered per event-loop iteration and at most rate_per_
 client, a connection is closed after max_bad malformed ones, replies are written without
 awaiting drain, and a client whose unread replies pass write_buffer_limit is dropped rather
 than waited for. A line without its newline idle_timeout_s after its first byte is taken as
-abandoned. Past max_clients a connection is refused at once (no waiting: a flood of connects
-would pile up), unless a client has sent nothing for evict_after_s: that one makes room.
+abandoned. Past max_clients a client that has sent nothing for evict_after_s is closed to
+make room. Failing that, the newcomer is still read, for one request: `stop` and `disable`
+(SAFETY_VERBS) are carried out, anything else is refused ("too many clients"), then it is
+closed. So whatever the other clients do, an operator's stop gets through. At most another
+max_clients such connections are read at a time; past that the one waiting longest for its
+line is dropped, so a flood of silent connects cannot hold them either.
 
 The socket file is chmod/chowned between bind() and listen(): until listen() every connect() is
 refused, so nobody connects while the file still has the umask's mode and our group (os.umask
@@ -57,6 +61,7 @@ from .wire import (
 log = logging.getLogger(__name__)
 COST_HALF_LIFE_S = 0.5  # how fast the learnt cost of a piece of work is forgotten
 LISTEN_QUEUE = 128  # connections the kernel holds for us before refusing more
+SAFETY_VERBS = ("stop", "disable")  # taken from a client past max_clients too
 Handler = Callable[[Request], Awaitable[dict[str, Any]]]
 _UCRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
 
@@ -179,6 +184,8 @@ class CommandServer:
         self._server: asyncio.Server | None = None
         self._inode: int | None = None
         self._clients: dict[asyncio.StreamWriter, tuple[asyncio.Task[Any], _Client]] = {}
+        # Past max_clients: connections read for one safety request, oldest first.
+        self._overflow: dict[asyncio.StreamWriter, float] = {}
 
     async def __aenter__(self) -> CommandServer:
         await self.start()
@@ -244,12 +251,13 @@ class CommandServer:
         now = time.monotonic()
         client = _Client(_peer(writer.get_extra_info("socket")), tokens=self.burst, stamp=now,
                          active=now)
-        live = {w: c for w, (_, c) in self._clients.items() if not w.transport.is_closing()}
-        if len(live) >= self.max_clients and not self._evict_idle(live, now):
-            self._refuse_at_once(writer, client)
-            return
+        live = {w: c for w, (_, c) in self._clients.items()
+                if not w.transport.is_closing() and w not in self._overflow}
         task = asyncio.current_task()
         assert task is not None  # start_unix_server runs us as a task
+        if len(live) >= self.max_clients and not self._evict_idle(live, now):
+            await self._overflowing(reader, writer, client, task)
+            return
         self._clients[writer] = task, client
         log.debug("client connected: %s", client.who)
         try:
@@ -282,9 +290,64 @@ class CommandServer:
         writer.transport.abort()  # its task sees end of file and leaves _clients
         return True
 
+    async def _overflowing(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                           client: _Client, task: asyncio.Task[Any]) -> None:
+        """Past max_clients: one request read (within idle_timeout_s of the connect) and carried
+        out if it is a safety verb, else refused; then the connection is closed."""
+        if len(self._overflow) >= self.max_clients:  # a flood: the longest waiting goes
+            oldest = min(self._overflow, key=self._overflow.__getitem__)
+            del self._overflow[oldest]
+            oldest.transport.abort()
+        self._overflow[writer] = time.monotonic()
+        self._clients[writer] = task, client  # for close(); not live: never counted as one
+        try:
+            line = await self._first_line(reader)
+            if writer.transport.is_closing():
+                return
+            if line is None or self._verb(line) not in SAFETY_VERBS:
+                self._refuse_at_once(writer, client)
+                return
+            await self._pace(client)
+            began = await self._turn()
+            if not writer.transport.is_closing():
+                self._send(writer, await self._answer(line, client), client)
+            self._took(began)
+        except ConnectionError as exc:
+            log.debug("client %s: %s", client.who, exc)
+        except asyncio.CancelledError:
+            log.warning("%s: its request was cancelled at close", client.who)
+        finally:
+            self._overflow.pop(writer, None)
+            self._clients.pop(writer, None)
+            if not writer.transport.is_closing():
+                self._close(writer)
+
+    async def _first_line(self, reader: asyncio.StreamReader) -> bytes | None:
+        """A connection's first line, None if it does not come whole within idle_timeout_s."""
+        buf = bytearray()
+        try:
+            async with asyncio.timeout(self.idle_timeout_s):
+                while b"\n" not in buf and len(buf) < self.max_line:
+                    chunk = await reader.read(self.max_line)
+                    if not chunk:
+                        return None
+                    buf += chunk
+        except TimeoutError:
+            return None
+        end = buf.find(b"\n")
+        return bytes(buf[:end + 1]) if 0 <= end < self.max_line else None
+
+    @staticmethod
+    def _verb(line: bytes) -> object:
+        try:
+            obj = decode_line(line)
+        except RequestError:
+            return None
+        return obj.get("cmd") if isinstance(obj, dict) else None
+
     def _refuse_at_once(self, writer: asyncio.StreamWriter, client: _Client) -> None:
-        """Over max_clients: no waiting for idle time (a flood of connects would pile up), a
-        canned reply, and one warning a second at most."""
+        """Over max_clients, not a safety verb: no waiting for idle time (a flood of connects
+        would pile up), a canned reply, and one warning a second at most."""
         self._refused += 1
         now = time.monotonic()
         if now - self._refused_logged >= 1.0:
@@ -292,7 +355,8 @@ class CommandServer:
                         client.who, self._refused - 1, self.max_clients)
             self._refused, self._refused_logged = 0, now
         self._hang_up(writer, error_reply(
-            None, f"too many clients ({self.max_clients}): try again later"))
+            None, f"too many clients ({self.max_clients}): only "
+            f"{' and '.join(SAFETY_VERBS)} are taken now; try again later"))
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
                      client: _Client) -> None:
