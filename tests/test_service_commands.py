@@ -9,12 +9,14 @@ so they compete with the daemon as a real client would and not through this test
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -259,6 +261,63 @@ def test_a_second_daemon_on_the_same_socket_is_refused(tmp_path: Path,
     assert first.wait() == 0, first.stderr
     frames = list(can.LogReader(tmp_path / "run.blf"))
     assert len(frames) > 1000  # a few seconds of SYNC, feedback and torque frames
+
+
+@pytest.mark.parametrize("socket_keys", ["mode: 0666", "mode: 0604", "owner: nobody"])
+def test_a_socket_anyone_could_command_through_is_refused_at_start(
+        tmp_path: Path, daemons: list[Daemon], socket_keys: str) -> None:
+    cfg = write_config(tmp_path).read_text().replace("  mode: 0660", f"  {socket_keys}")
+    (tmp_path / "daemon.yaml").write_text(cfg)
+    d = start_daemon(tmp_path, None, "--config", str(tmp_path / "daemon.yaml"))
+    daemons.append(d)
+    assert d.wait() == 2
+    said = d.stderr.strip().splitlines()
+    assert len(said) == 1 and said[0].startswith("sdc-hil: error: command socket "), said
+    assert "refused" in said[0] and not (tmp_path / "sdc-hil.sock").exists()
+
+
+def test_stop_gets_through_eight_pollers(tmp_path: Path, daemons: list[Daemon]) -> None:
+    """Eight clients polling status hold every slot (none idle long enough to be closed):
+    `sdc-hil stop` and `disable` still work, every try; `status` is refused meanwhile."""
+    d, sock = start(tmp_path, daemons)
+    assert cli(sock, "enable").returncode == 0
+    wait_for(sock, lambda s: s["state"] == "enabled")
+    quit_, held = threading.Event(), []
+
+    def poll() -> None:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(30)
+            s.connect(str(sock))
+            held.append(s)
+            f = s.makefile("rb")
+            with contextlib.suppress(OSError):
+                while not quit_.is_set():
+                    s.sendall(b'{"cmd": "status"}\n')
+                    assert f.readline().startswith(b'{"id":null,"ok":true')
+                    quit_.wait(0.5)
+
+    pollers = [threading.Thread(target=poll) for _ in range(8)]
+    for t in pollers:
+        t.start()
+    try:
+        while len(held) < 8:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        status = cli(sock, "status")
+        assert status.returncode == 1 and "too many clients (8)" in status.stderr
+        disabled = cli(sock, "disable")
+        assert disabled.returncode == 0, disabled.stderr
+        assert disabled.stdout.startswith("disabling: torque to zero")
+        for _ in range(3):
+            stopped = cli(sock, "stop")
+            assert stopped.returncode == 0, stopped.stderr
+    finally:
+        quit_.set()
+        for t in pollers:
+            t.join(30)
+    s = wait_for(sock, lambda s: s["state"] == "fault")
+    assert s["fault"] == "quick stop by the operator"
+    assert "Traceback" not in d.stderr
 
 
 def test_sigterm_in_motion_leaves_complete_recordings(tmp_path: Path, daemons: list[Daemon],

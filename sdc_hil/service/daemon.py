@@ -92,13 +92,14 @@ def at_period(s: Scenario, period_s: float) -> Scenario:
 
 
 def measured_tracking(s: Scenario, result: LoopResult) -> dict[str, float | None]:
-    """Tracking as the daemon sees it (measured angles, not the true plant) while enabled."""
+    """Tracking as the daemon sees it (measured angles, not the true plant) while enabled,
+    against the soft limits in force at each cycle (an operator may change them)."""
     _, rec = result.record.chronological(result.cycles)
     valid = rec.valid & np.isfinite(rec.x[:, 0]) & (rec.mode == Mode.ENABLED)
     if not valid.any():
         return {"rmse": None, "mae": None, "max_violation": None}
     y = rec.x[:, 0][valid] / s.nominal.N_m
-    lower, upper = result.limits
+    lower, upper = rec.lower[valid], rec.upper[valid]
     r = np.clip(rec.reference[valid], lower, upper)
     e = y - r
     return {

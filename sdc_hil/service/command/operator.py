@@ -29,7 +29,7 @@ from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.loader import build, load_yaml
 
 from . import wire as proto
-from .trajectory import load_elsewhere
+from .trajectory import confine, load_elsewhere
 
 START_TOLERANCE = 1e-3  # rad: how far a new sine or trajectory may start from the present
 FAR_FUTURE_S = 1e9  # s (30 years): a new reference is evaluated there too, as the loop would
@@ -310,6 +310,12 @@ class Operator:
             ref = Sine(args.amplitude, args.frequency, args.offset, t0)
         else:
             self._require_enabled("a new reference")  # before reading a file for nothing
+            if not Path(args.path).is_absolute():  # the daemon's working directory is not yours
+                raise CommandRefused(f"{args.path}: not an absolute path")
+            try:  # here already: no loader process for a path it would refuse
+                confine(args.path, self.trajectory_dirs)
+            except ConfigError as exc:
+                raise CommandRefused(str(exc)) from None
             if self._loading:
                 raise CommandRefused(f"still loading {self._loading}: try again")
             self._loading = args.path

@@ -81,6 +81,11 @@ def _inside(real: str, dirs: Sequence[str | Path]) -> bool:
     return any(Path(real).is_relative_to(os.path.realpath(d)) for d in dirs)
 
 
+def confine(path: str, dirs: Sequence[str | Path]) -> None:
+    """Refuse a path outside `dirs` (every symlink resolved) before anything opens it."""
+    _confine(path, os.path.realpath(path), dirs)
+
+
 def _confine(path: str, real: str, dirs: Sequence[str | Path] | None) -> None:
     if dirs is not None and not _inside(real, dirs):
         where = ", ".join(map(str, dirs)) or "none configured"
