@@ -33,6 +33,8 @@ socket:
   path: /run/sdc-hil/sdc-hil.sock
   mode: 0660
   group: sdc-hil          # members may command the joint (`usermod -aG sdc-hil NAME`)
+  # mode open to other users (0666, 0604) and an owner other than the daemon's user are refused
+  trajectory_dirs: [/var/lib/sdc-hil/trajectories]   # `reference file` reads only in these
 
 limits:
   hard: {lower: -0.6, upper: 0.6}   # rad: the rig's end stops less a margin; soft limits
