@@ -569,11 +569,15 @@ def test_a_reference_refused_while_a_trajectory_runs_says_what_runs(tmp_path):
 
     run({
         10: lambda op: op.enable(),
-        20: ask(0, proto.SineReference(0.05, 0.5, 0.0)),
+        20: lambda op: op.jog(to=0.05, speed=1.0),
+        150: ask(2, proto.SineReference(0.05, 0.5, 0.2)),  # the jog is done: held
+        160: ask(0, proto.SineReference(0.05, 0.5, 0.05)),
         300: ask(1, proto.SineReference(0.05, 0.5, 0.2)),
     }, cycles=320)
+    assert "the joint is held at 0.0500 rad: `sdc-hil jog --to 0.2000` first" in str(
+        replies[2].exception())
     assert replies[0].result().startswith("sine")
     message = str(replies[1].exception())
     assert "held at" not in message
-    assert "the present reference (sine 0.0500 rad at 0.5 Hz about 0.0000 rad) is at" in message
+    assert "the present reference (sine 0.0500 rad at 0.5 Hz about 0.0500 rad) is at" in message
     assert "`sdc-hil reference hold`" in message

@@ -254,7 +254,8 @@ class Operator:
         present = self._present()
         if abs(start - present) > START_TOLERANCE:
             ref = self._sup.reference
-            where = (f"the joint is held at {present:.4f} rad" if isinstance(ref, Hold) else
+            held = isinstance(ref, Hold) or (isinstance(ref, Jog) and present == ref.target)
+            where = (f"the joint is held at {present:.4f} rad" if held else
                      f"the present reference ({ref.describe()}) is at {present:.4f} rad")
             then = (f"`sdc-hil jog --to {start:.4f}` first" if isinstance(ref, Hold | Jog)
                     else f"`sdc-hil reference hold`, then `sdc-hil jog --to {start:.4f}`")
