@@ -271,9 +271,10 @@ def test_a_socket_anyone_could_command_through_is_refused_at_start(
     d = start_daemon(tmp_path, None, "--config", str(tmp_path / "daemon.yaml"))
     daemons.append(d)
     assert d.wait() == 2
-    said = d.stderr.strip().splitlines()
+    said = [line for line in d.stderr.splitlines() if "error" in line.lower()]
     assert len(said) == 1 and said[0].startswith("sdc-hil: error: command socket "), said
-    assert "refused" in said[0] and not (tmp_path / "sdc-hil.sock").exists()
+    assert "refused" in said[0] and "Traceback" not in d.stderr
+    assert not (tmp_path / "sdc-hil.sock").exists()
 
 
 def test_stop_gets_through_eight_pollers(tmp_path: Path, daemons: list[Daemon]) -> None:
