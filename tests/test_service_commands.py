@@ -126,6 +126,9 @@ def test_the_verbs_move_and_stop_the_emulated_joint(tmp_path: Path,
     assert cli(sock, "stop").returncode == 0
     s = wait_for(sock, lambda s: s["drive"]["state"] == "fault")
     assert s["state"] == "fault" and s["drive"]["fault"] == "QUICK_STOP" and s["torque"] == 0.0
+    in_fault = cli(sock, "disable")  # not "already fault", exit 0
+    assert in_fault.returncode == 1 and "in safe stop (quick stop by the operator)" in \
+        in_fault.stderr and "`sdc-hil reset`" in in_fault.stderr
     assert cli(sock, "reset").returncode == 0
     wait_for(sock, lambda s: s["state"] == "disabled" and s["drive"]["state"] == "disabled")
 
