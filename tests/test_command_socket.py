@@ -200,13 +200,44 @@ def test_parse_request(obj: dict[str, Any], expected: Request) -> None:
     assert parse_request(encode_request(obj["cmd"], **args)) == expected
 
 
+# Numbers Python cannot convert, wrong types, deep nesting: once, a 400-digit integer raised
+# OverflowError in the handler (no reply, a traceback in the log).
+HUGE = b"9" * 400
+CLASS_2 = [
+    (b'{"cmd": "jog", "to": ' + HUGE + b'}\n', "jog: 'to' must be a finite number, got an "
+     "integer too large"),
+    (b'{"cmd": "jog", "by": -' + HUGE + b', "speed": 1}\n', "jog: 'by' must be a finite"),
+    (b'{"cmd": "jog", "to": 0.1, "speed": ' + HUGE + b'}\n', "jog: 'speed' must be a finite"),
+    (b'{"cmd": "limits", "action": "set", "lower": -' + HUGE + b', "upper": ' + HUGE + b'}\n',
+     "limits: 'lower' must be a finite number, got an integer too large"),
+    (b'{"cmd": "reference", "kind": "sine", "amplitude": ' + HUGE + b', "frequency": 1}\n',
+     "reference sine: 'amplitude' must be a finite number, got an integer too large"),
+    (b'{"cmd": "reference", "kind": "step", "value": ' + HUGE + b'}\n', "reference step: "),
+    (b'{"cmd": "status", "id": ' + HUGE + b'}\n', "'id' must be a 64-bit integer"),
+    (b'{"cmd": "status", "id": "' + b"x" * 200 + b'"}\n', "'id' must be a 64-bit integer"),
+    (b'{"cmd": ["jog"]}\n', "unknown command a JSON array; expected"),
+    (b'{"cmd": {"jog": 1}}\n', "unknown command a JSON object; expected"),
+    (b'{"cmd": "jog", "to": {"a": 1}}\n', "jog: 'to' must be a finite number, got a JSON object"),
+    (b'{"cmd": "jog", "to": ' + b"[" * 500 + b"]" * 500 + b'}\n',
+     "jog: 'to' must be a finite number, got a JSON array"),
+    (b'{"cmd": "limits", "action": ' + b"[" * 900 + b"]" * 900 + b'}\n',
+     "limits: 'action' must be \"show\" or \"set\", got a JSON array"),
+    (b'{"cmd": "reference", "kind": "file", "path": ["/etc/shadow"]}\n',
+     "reference file: 'path' must be a non-empty string, got a JSON array"),
+    (b'{"cmd": "reference", "kind": "x' + b"y" * 3000 + b'"}\n',
+     "reference: 'kind' must be one of"),
+    (b'{"cmd": "enable", "' + b"k" * 3000 + b'": 1}\n', "enable: unexpected argument 'kkkk"),
+]
+
+
 BAD = [
     (b"{not json\n", "request is not valid JSON"),
     (b"[1, 2]\n", "request must be a JSON object, got list"),
     (b'"status"\n', "request must be a JSON object, got str"),
     (b'{"id": 1}\n', "missing 'cmd'; expected one of status, enable"),
     (b'{"cmd": "fly"}\n', "unknown command 'fly'; expected one of status, enable, disable"),
-    (b'{"cmd": "status", "id": 1.5}\n', "'id' must be an integer or a string, got 1.5"),
+    (b'{"cmd": "status", "id": 1.5}\n', "'id' must be a 64-bit integer or a string of at most "
+     "128 characters, got 1.5"),
     (b'{"cmd": "enable", "now": true}\n', "enable: unexpected argument 'now'"),
     (b'{"cmd": "jog", "to": "abc"}\n', "jog: 'to' must be a finite number, got 'abc'"),
     (b'{"cmd": "jog", "to": true}\n', "jog: 'to' must be a finite number, got True"),
@@ -235,7 +266,8 @@ BAD = [
     (b"[" * 4000 + b"]" * 4000 + b"\n", "request larger than 4096 bytes"),
     (b"[" * 2000 + b"]" * 2000 + b"\n", "request is not valid JSON: nested too deeply"),
     (b"[" * 100 + b"]" * 100 + b"\n", "request must be a JSON object, got list"),
-]
+] + CLASS_2
+
 
 
 @pytest.mark.parametrize(("line", "message"), BAD)
@@ -263,7 +295,9 @@ def test_parse_request_only_raises_request_error_on_bytes(line: bytes) -> None:
         parse_request(line)
 
 
-JSON = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(),
+NUMBERS = (st.integers() | st.integers(min_value=10**300, max_value=10**1000).map(
+    lambda n: n * (-1) ** (n % 2)) | st.floats())
+JSON = st.recursive(st.none() | st.booleans() | NUMBERS | st.text(),
                     lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(), c, max_size=3),
                     max_leaves=10)
 
@@ -355,6 +389,33 @@ def test_bad_requests_get_a_reason_and_the_connection_stays(server: CommandServe
     assert f"bad request from pid {os.getpid()} uid {os.getuid()}" in caplog.text
 
 
+def test_unconvertible_numbers_wrong_types_and_nesting_are_bad_requests(
+        sock_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Every member of CLASS_2 over the socket: one error reply each (its id echoed where it
+    has a valid one), counted as a bad request, and nothing logged at ERROR or with a
+    traceback; the handler never sees one."""
+    handler = FakeHandler()
+    lines = [line[:-1].replace(b'{"cmd"', b'{"id": %d, "cmd"' % i, 1) + b"\n"
+             if b'"id"' not in line else line for i, (line, _) in enumerate(CLASS_2)]
+    with caplog.at_level(logging.DEBUG), serving(sock_path, handler, max_bad=1000) as server:
+        with connect(server.path) as s:
+            s.sendall(b"".join(lines) + b'{"id": "last", "cmd": "status"}\n')
+            replies = read_lines(s, len(lines) + 1)
+        for _ in range(100):  # the disconnect is logged once the server has seen it
+            if "bad requests in all" in caplog.text:
+                break
+            time.sleep(0.01)
+    assert len(replies) == len(lines) + 1
+    for i, (reply, (line, message)) in enumerate(zip(replies, CLASS_2, strict=False)):
+        assert reply["ok"] is False and reply["error"].startswith(message), line[:60]
+        assert "\n" not in reply["error"] and len(reply["error"]) < 200
+        assert reply["id"] == (i if b'"id"' not in line else None)
+    assert replies[-1]["ok"] is True and [c.verb for c in handler.calls] == ["status"]
+    assert f"sent {len(CLASS_2)} bad requests in all" in caplog.text
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR or r.exc_info]
+    assert "Traceback" not in caplog.text
+
+
 def test_oversized_request_is_refused_and_closed(server: CommandServer,
                                                  handler: FakeHandler) -> None:
     with connect(server.path) as s:
@@ -430,6 +491,7 @@ def test_an_evicted_client_makes_room_once(sock_path: Path) -> None:
         idle = [connect(server.path), connect(server.path)]
         time.sleep(0.4)
         burst = [connect(server.path) for _ in range(3)]  # at once: in the same accept
+        time.sleep(0.1)  # all three accepted before any request
         try:
             for s in burst:
                 s.sendall(b'{"cmd": "status"}\n')
@@ -445,6 +507,61 @@ def test_an_evicted_client_makes_room_once(sock_path: Path) -> None:
                 s.close()
 
 
+@pytest.mark.parametrize("others", ["pollers", "pollers and silent connects", "deaf clients"])
+def test_stop_and_disable_get_through_whatever_the_other_clients_do(
+        sock_path: Path, others: str) -> None:
+    """Every slot held by clients that poll status (never idle long enough to be closed), and
+    then also every overflow place by connections that send nothing, or by clients that send
+    requests and never read the replies: stop and disable are carried out on every try, while
+    any other verb is refused as too many clients. (Once, 8 pollers locked `stop` out.)"""
+    handler = FakeHandler()
+    with serving(sock_path, handler, max_clients=3, idle_timeout_s=1.0,
+                 evict_after_s=10.0) as server:
+        quit_ = threading.Event()
+
+        def poll(s: socket.socket) -> None:
+            with contextlib.suppress(OSError):
+                while not quit_.wait(0.02):
+                    s.sendall(b'{"cmd": "status"}\n')
+                    read_lines(s, 1)
+
+        held = [connect(server.path) for _ in range(3)]
+        for s in held:
+            s.sendall(b'{"cmd": "status"}\n')
+            assert read_lines(s, 1)[0]["ok"] is True
+        if others == "deaf clients":
+            for s in held:  # asks on and on, reads nothing
+                s.setblocking(False)
+                with contextlib.suppress(BlockingIOError):
+                    s.sendall(b'{"cmd": "status"}\n' * 200)
+            pollers = []
+        else:
+            pollers = [threading.Thread(target=poll, args=(s,)) for s in held]
+        for t in pollers:
+            t.start()
+        silent = ([connect(server.path) for _ in range(6)]
+                  if others == "pollers and silent connects" else [])
+        try:
+            for attempt in range(4):
+                for verb in ("stop", "disable"):
+                    reply = request(server.path, verb)
+                    assert reply["ok"] is True, (attempt, verb, reply)
+                    assert reply["message"] == f"{verb}: done"
+                if others == "pollers and silent connects":  # the flood goes on meanwhile
+                    silent += [connect(server.path) for _ in range(3)]
+            if others != "deaf clients":
+                refused = request(server.path, "enable")
+                assert refused["ok"] is False and "too many clients (3)" in refused["error"]
+        finally:
+            quit_.set()
+            for t in pollers:
+                t.join(5)
+            for s in held + silent:
+                s.close()
+    assert [c.verb for c in handler.calls].count("stop") == 4
+    assert [c.verb for c in handler.calls].count("disable") == 4
+
+
 def test_a_flood_of_refused_connections_logs_one_warning_a_second(
         server: CommandServer, caplog: pytest.LogCaptureFixture) -> None:
     held = [connect(server.path) for _ in range(3)]
@@ -455,6 +572,7 @@ def test_a_flood_of_refused_connections_logs_one_warning_a_second(
         with caplog.at_level(logging.WARNING, logger="sdc_hil.service.command.server"):
             for _ in range(20):
                 with connect(server.path) as extra:
+                    extra.sendall(b'{"cmd": "enable"}\n')
                     assert "too many clients" in read_lines(extra, 1)[0]["error"]
         refusals = [r for r in caplog.records if "refused" in r.getMessage()]
         assert 1 <= len(refusals) <= 3, [r.getMessage() for r in refusals]
@@ -487,10 +605,15 @@ def test_too_many_clients_are_refused_politely(server: CommandServer) -> None:
         for s in held:  # each accepted and served
             s.sendall(b'{"cmd": "status"}\n')
             assert read_lines(s, 1)[0]["ok"] is True
+        too_many = {"id": None, "ok": False, "error": "too many clients (3): only stop and "
+                    "disable are taken now; try again later"}
         with connect(server.path) as extra:
-            assert read_lines(extra, 1) == [{"id": None, "ok": False,
-                                             "error": "too many clients (3): try again later"}]
+            extra.sendall(b'{"cmd": "status"}\n')
+            assert read_lines(extra, 1) == [too_many]
             assert closed_by_server(extra)
+        with connect(server.path) as silent:  # no request within idle_timeout_s
+            assert read_lines(silent, 1) == [too_many]
+            assert closed_by_server(silent)
     finally:
         for s in held:
             s.close()
@@ -652,7 +775,7 @@ def test_a_fifo_is_not_read_as_a_trajectory(tmp_path: Path) -> None:
     fifo = tmp_path / "t.csv"
     os.mkfifo(fifo)  # opening it to read would wait for a writer forever
     with pytest.raises(ConfigError, match="not a regular file"):
-        asyncio.run(asyncio.wait_for(trajectory.load_elsewhere(fifo), 30))
+        asyncio.run(asyncio.wait_for(trajectory.load_elsewhere(fifo, [tmp_path]), 30))
 
 
 @root_only
@@ -686,9 +809,63 @@ def test_socket_mode_and_removal(sock_path: Path) -> None:
 
 @root_only
 def test_owner_and_group_applied(sock_path: Path) -> None:
-    with serving(sock_path, owner="nobody", group=grp.getgrnam("daemon").gr_gid, mode=0o640):
+    with serving(sock_path, owner="root", group=grp.getgrnam("daemon").gr_gid, mode=0o640):
         st_ = os.stat(sock_path)
-        assert (st_.st_uid, st_.st_gid, stat.S_IMODE(st_.st_mode)) == (NOBODY, 1, 0o640)
+        assert (st_.st_uid, st_.st_gid, stat.S_IMODE(st_.st_mode)) == (0, 1, 0o640)
+
+
+@pytest.mark.parametrize("mode", [0o666, 0o777, 0o662, 0o604, 0o661, 0o7777])
+def test_a_socket_mode_open_to_every_user_is_refused(sock_path: Path, mode: int) -> None:
+    with pytest.raises(CommandSocketError, match="(lets every local user|not a permission)"):
+        asyncio.run(CommandServer(sock_path, FakeHandler(), mode=mode).start())
+    assert not sock_path.exists()
+
+
+def test_an_owner_other_than_the_daemons_user_is_refused(sock_path: Path) -> None:
+    other = NOBODY if os.geteuid() != NOBODY else 0
+    for owner in (other, "nobody" if other == NOBODY else "root"):
+        with pytest.raises(CommandSocketError, match="is not the daemon's user .* `group:`"):
+            asyncio.run(CommandServer(sock_path, FakeHandler(), owner=owner).start())
+    assert not sock_path.exists()
+    with serving(sock_path, owner=os.geteuid(), mode=0o600):  # its own: taken
+        assert stat.S_IMODE(os.stat(sock_path).st_mode) == 0o600
+
+
+def test_trajectory_files_are_confined_to_their_directories(tmp_path: Path) -> None:
+    """What a client names is read only inside the configured directories (symlinks
+    resolved, before and after the open), and no error shows a byte of what was read or a
+    descriptor number."""
+    allowed, outside = tmp_path / "trajectories", tmp_path / "elsewhere"
+    allowed.mkdir()
+    outside.mkdir()
+    secret = outside / "secret.csv"
+    secret.write_text("0, 0\n1, 0.1\n")
+    (allowed / "link.csv").symlink_to(secret)
+    (allowed / "ok.csv").write_text("\ufeff0, 0\n1, 0.05\n")  # a byte-order mark: skipped
+    (allowed / "binary.csv").write_bytes(b"0, 0\n\xff\xfe\x00secret\n")
+    (allowed / "adir").mkdir()
+    dirs = [allowed]
+    assert list(load_trajectory(allowed / "ok.csv", dirs).angle) == [0.0, 0.05]
+    for path in (secret, allowed / "link.csv", allowed / ".." / "elsewhere" / "secret.csv",
+                 Path("/etc/shadow"), Path("/dev/zero")):
+        with pytest.raises(ConfigError, match="not inside the trajectory directories"):
+            load_trajectory(path, dirs)
+    with pytest.raises(ConfigError, match="no points|not inside|file not found"):
+        load_trajectory(allowed / "missing.csv", [])
+    with pytest.raises(ConfigError) as binary:
+        load_trajectory(allowed / "binary.csv", dirs)
+    assert str(binary.value).endswith("not UTF-8 text (at byte 5)")
+    assert "0xff" not in str(binary.value) and "secret" not in str(binary.value)
+    with pytest.raises(ConfigError) as a_dir:
+        load_trajectory(allowed / "adir", dirs)
+    assert str(a_dir.value) == f"{allowed / 'adir'}: not a regular file"
+    # The daemon's loader process is confined the same way.
+    with pytest.raises(ConfigError, match="not inside the trajectory directories"):
+        asyncio.run(trajectory.load_elsewhere(allowed / "link.csv", dirs))
+    with pytest.raises(ConfigError, match=r"not inside the trajectory directories \(none"):
+        asyncio.run(trajectory.load_elsewhere(allowed / "ok.csv"))
+    traj, _ = asyncio.run(trajectory.load_elsewhere(allowed / "ok.csv", dirs))
+    assert list(traj.angle) == [0.0, 0.05]
 
 
 def test_unknown_owner_group_and_missing_directory(tmp_path: Path) -> None:

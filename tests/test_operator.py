@@ -12,6 +12,7 @@ and soft limits move the CBF bound live and are persisted atomically.
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -26,7 +27,7 @@ from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import ConfigError
 from sdc_hil.experiments.reproduce import load_named
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopSettings
-from sdc_hil.runtime.references import Jog, Sine
+from sdc_hil.runtime.references import Jog, Sine, Trajectory
 from sdc_hil.runtime.supervisor import Mode, Supervisor
 from sdc_hil.schema.drive import Application, DriveTiming
 from sdc_hil.schema.limits import AngleLimits
@@ -73,7 +74,8 @@ class Script(LoopEvents):
 def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
         limits_file: Path | None = None, words: list[int] | None = None,
         load: LoadProfile | None = None, stop_at: int | None = None, start_at: float = 0.0,
-        until: Callable[[], bool] | None = None, drive: DriveTiming | None = None):
+        until: Callable[[], bool] | None = None, drive: DriveTiming | None = None,
+        trajectory_dirs: tuple[Path, ...] = ()):
     s = load_named("table2_group1", None)
     s = replace(s, drive=drive) if drive is not None else s
     rig = rig_of(s, 1)
@@ -96,7 +98,8 @@ def run(actions: dict[int, Callable[[Operator], object]], cycles: int,
                                LoopSettings(period_s=s.ts, lockstep=True, stop_ramp_s=0.05),
                                cycles, script, sup)
             script.operator = Operator(loop, HARD, limits_file, JogSettings(),
-                                       ServiceInfo("sdc_mpc", "virtual:test", "none"))
+                                       ServiceInfo("sdc_mpc", "virtual:test", "none"),
+                                       trajectory_dirs)
             try:
                 result = await loop.run(stop_event)
                 await asyncio.sleep(0.02)
@@ -334,7 +337,8 @@ def test_references_are_held_to_the_jog_speed_and_must_start_where_the_joint_is(
         22: ask(2, proto.FileReference(str(fast))),  # 30 rad/s, loaded in a process
         23: ask(3, proto.FileReference(str(fast))),  # while the first is loading
         24: ask(4, proto.SineReference(0.05, 0.5, 0.0)),  # 0.16 rad/s from here: taken
-    }, cycles=30_000, until=lambda: len(replies) == 5 and all(r.done() for r in replies.values()))
+    }, cycles=30_000, until=lambda: len(replies) == 5 and all(r.done() for r in replies.values()),
+        trajectory_dirs=(tmp_path,))
     assert "faster than jog.max_speed" in str(replies[0].exception())
     assert "jog --to 0.3000" in str(replies[1].exception())
     assert "faster than jog.max_speed" in str(replies[2].exception())
@@ -355,7 +359,8 @@ def test_a_trajectory_file_is_taken_from_the_loader_process(tmp_path):
                 op.reference(proto.FileReference(str(paths[len(replies)])))))
 
     run({10: lambda op: op.enable()} | dict.fromkeys(range(20, 30_000), next_one),
-        cycles=30_000, until=lambda: len(replies) == 3 and replies[-1].done())
+        cycles=30_000, until=lambda: len(replies) == 3 and replies[-1].done(),
+        trajectory_dirs=(tmp_path,))
     assert str(replies[0].exception()) == f"{bad}: line 2: expected two numbers"
     assert str(replies[1].exception()) == f"{tmp_path / 'missing.csv'}: file not found"
     assert replies[2].result() == f"file {slow} (3 points over 2 s)"  # what the reply says
@@ -432,3 +437,147 @@ def test_an_old_loop_key_is_one_line_naming_the_new_ones(tmp_path):
     message = str(info.value)
     assert message.startswith(f"{cfg}: loop.period_ms: unknown key (allowed: ")
     assert "period_s" in message and "\n" not in message
+
+
+class _Raises:
+    """A reference that fails from t_bad on, as a bug in one would."""
+
+    def __init__(self, t_bad: float) -> None:
+        self.t_bad = t_bad
+
+    def __call__(self, t: float) -> float:
+        if t >= self.t_bad:
+            raise ValueError("math domain error")
+        return 0.0
+
+    def describe(self) -> str:
+        return "a failing reference"
+
+    def span(self) -> tuple[float, float]:
+        return 0.0, 0.0
+
+
+def _nan_limits() -> AngleLimits:
+    lim = AngleLimits(-0.5, 0.5)
+    object.__setattr__(lim, "lower", float("nan"))  # past its own check, as a bug would
+    return lim
+
+
+@pytest.mark.parametrize("bad, cause", [
+    (lambda op: op._sup.set_reference(_Raises(op._now() + 0.05)), "ValueError: math domain"),
+    (lambda op: op._sup.set_reference(Sine(0.0, math.inf, 0.0, op._now())), "gave nan"),
+    (lambda op: op._sup.set_reference(Jog(0.0, 0.1, math.nan, op._now())), "gave nan"),
+    (lambda op: op._sup.set_reference(Trajectory(np.array([0.0, 1.0]),
+                                                 np.array([0.0, math.inf]), op._now())),
+     "gave inf"),
+    (lambda op: op._sup.set_limits(_nan_limits()), "soft limits not taken"),
+], ids=["raises", "sine", "jog", "trajectory", "limits"])
+def test_a_reference_or_limit_the_loop_cannot_evaluate_fades_into_a_safe_stop(bad, cause):
+    """Whatever goes wrong evaluating the reference or the limits inside a cycle: the loop
+    holds the last good reference, fades the torque to zero, then safe-stops with the cause;
+    it goes on running and the drive ends disabled (once, the daemon died of it)."""
+    load = LoadProfile(kind=LoadKind.STEP, time=0.1, magnitude=2.0)  # a torque to fade
+    shown: list[dict] = []
+    loop, result, _, emulator = run({
+        10: lambda op: op.enable(),
+        300: bad,
+        301: lambda op: shown.append(op.status()),
+    }, cycles=600, load=load)
+    rec = loop.record
+    assert result.cycles == 600 and result.fault is not None and cause in result.fault
+    assert result.fault.startswith(("reference error", "soft limits not taken"))
+    first = int(np.argmax(rec.mode == Mode.DISABLING))
+    n = loop.settings.ramp_cycles
+    assert 300 < first < 360 and np.all(rec.mode[first:first + n - 1] == Mode.DISABLING)
+    assert np.all(rec.mode[first + n:600] == Mode.FAULT) and np.all(rec.u[first + n:] == 0.0)
+    assert np.all(np.isfinite(rec.reference[:600]))
+    u = np.abs(rec.u[first - 1:first + n])  # u[k]: the k-th command of the fade
+    envelope = (1 - np.arange(n + 1) / n) * loop.controller.limits.torque_max  # the ramp's
+    assert u[0] > 1.0 and np.all(u <= envelope + 1e-9) and u[n // 2] > 0.3 * u[0]  # not cut
+    assert np.all(rec.reference[first - 1:first + n] == rec.reference[first - 1])  # held
+    assert emulator.drive.state.value == "disabled"
+    assert shown and shown[0]["state"] in ("enabled", "disabling")  # status did not fail
+
+
+def test_references_are_checked_as_the_loop_evaluates_them():
+    """Non-finite anywhere the loop would evaluate it means refusal, with one line."""
+    traj = Trajectory(np.array([0.0, 1.0]), np.array([0.0, math.nan]))
+    replies: dict[int, object] = {}
+
+    def ask(i, args):
+        def act(op):
+            replies[i] = asyncio.ensure_future(op.reference(args))
+        return act
+
+    _, result, script, _ = run({
+        10: lambda op: op.enable(),
+        20: ask(0, proto.SineReference(0.0, 1e308, 0.0)),  # 2 pi f A = inf * 0 = nan
+        21: ask(1, proto.SineReference(1e-300, 1e300, 0.0)),  # above Nyquist
+        22: ask(2, proto.SineReference(1e308, 1e-310, 0.0)),  # slow, to a huge angle
+        23: lambda op: op.set_reference(replace(traj, t0=op._now())),
+        24: lambda op: op.jog(by=1.7e308),
+        30: ask(3, proto.SineReference(0.01, 2.0, 0.0)),  # 0.13 rad/s: taken
+    }, cycles=60)
+    assert "Nyquist" in str(replies[0].exception())
+    assert "Nyquist" in str(replies[1].exception())
+    assert "beyond the soft limits" in str(replies[2].exception())
+    assert isinstance(script.results[23], CommandRefused)
+    assert "not a finite angle" in str(script.results[23])
+    assert isinstance(script.results[24], CommandRefused)
+    for error in [replies[i].exception() for i in range(3)] + [script.results[23],
+                                                                 script.results[24]]:
+        assert "\n" not in str(error)
+    assert replies[3].result().startswith("sine 0.0100 rad")
+    assert result.fault is None
+
+
+def test_after_a_fault_the_answers_say_what_is_so():
+    """A quick stop during a jog: status names the fault as the drive does, disable says the
+    joint is in safe stop (refused: it is not `disabled`), and after the reset the reference
+    is a hold, not the jog it followed before."""
+    shown: dict[str, dict] = {}
+    loop, result, script, _ = run({
+        10: lambda op: op.enable(),
+        20: lambda op: op.jog(to=0.3, speed=0.2),
+        100: lambda op: op.quick_stop(),
+        120: lambda op: shown.setdefault("fault", op.status()),
+        121: lambda op: op.disable(),
+        122: lambda op: op.reset(),
+        160: lambda op: shown.setdefault("reset", op.status()),
+        161: lambda op: op.disable(),
+    }, cycles=180)
+    assert shown["fault"]["drive"]["fault"] == "QUICK_STOP"
+    assert shown["fault"]["fault"] == "quick stop by the operator"
+    assert isinstance(script.results[121], CommandRefused)
+    assert "in safe stop (quick stop by the operator)" in str(script.results[121])
+    assert "`sdc-hil reset`" in str(script.results[121])
+    after = shown["reset"]
+    assert after["state"] == "disabled" and after["reference"]["text"].startswith("hold")
+    np.testing.assert_allclose(after["reference"]["value"], after["joint"]["motor"], atol=5e-3)
+    assert script.results[161] == "already disabled"
+    assert result.faults == 1
+
+
+def test_a_reference_refused_while_a_trajectory_runs_says_what_runs(tmp_path):
+    """Not "the joint is held at": the joint follows a sine."""
+    replies: dict[int, asyncio.Task] = {}
+
+    def ask(i, args):
+        def act(op):
+            replies[i] = asyncio.ensure_future(op.reference(args))
+        return act
+
+    run({
+        10: lambda op: op.enable(),
+        20: lambda op: op.jog(to=0.05, speed=1.0),
+        150: ask(2, proto.SineReference(0.05, 0.5, 0.2)),  # the jog is done: held
+        160: ask(0, proto.SineReference(0.05, 0.5, 0.05)),
+        300: ask(1, proto.SineReference(0.05, 0.5, 0.2)),
+    }, cycles=320)
+    assert "the joint is held at 0.0500 rad: `sdc-hil jog --to 0.2000` first" in str(
+        replies[2].exception())
+    assert replies[0].result().startswith("sine")
+    message = str(replies[1].exception())
+    assert "held at" not in message
+    assert "the present reference (sine 0.0500 rad at 0.5 Hz about 0.0500 rad) is at" in message
+    assert "`sdc-hil reference hold`" in message

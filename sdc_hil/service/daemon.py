@@ -92,13 +92,14 @@ def at_period(s: Scenario, period_s: float) -> Scenario:
 
 
 def measured_tracking(s: Scenario, result: LoopResult) -> dict[str, float | None]:
-    """Tracking as the daemon sees it (measured angles, not the true plant) while enabled."""
+    """Tracking as the daemon sees it (measured angles, not the true plant) while enabled,
+    against the soft limits in force at each cycle (an operator may change them)."""
     _, rec = result.record.chronological(result.cycles)
     valid = rec.valid & np.isfinite(rec.x[:, 0]) & (rec.mode == Mode.ENABLED)
     if not valid.any():
         return {"rmse": None, "mae": None, "max_violation": None}
     y = rec.x[:, 0][valid] / s.nominal.N_m
-    lower, upper = result.limits
+    lower, upper = rec.lower[valid], rec.upper[valid]
     r = np.clip(rec.reference[valid], lower, upper)
     e = y - r
     return {
@@ -206,7 +207,7 @@ def plan(cfg: ServiceConfig, emulate: bool,
         # truncate the capture or the recording a running daemon is writing.
         from sdc_hil.service.command.server import check_socket
 
-        check_socket(cfg.socket.path, cfg.socket.owner, cfg.socket.group)
+        check_socket(cfg.socket.path, cfg.socket.owner, cfg.socket.group, cfg.socket.mode)
     cycles = None if cfg.seconds is None else max(1, int(round(cfg.seconds / s.ts)))
     return Plan(s, settings, cycles, hard, soft, zero)
 
@@ -226,7 +227,8 @@ async def start_command_server(cfg: ServiceConfig, p: Plan, control: ControlLoop
     assert cfg.socket is not None
     soft_file = Path(cfg.limits.soft_file) if cfg.limits.soft_file else None
     operator = Operator(control, p.hard, soft_file, cfg.jog,
-                        ServiceInfo(cfg.controller, f"{bus.interface}:{bus.channel}", realtime))
+                        ServiceInfo(cfg.controller, f"{bus.interface}:{bus.channel}", realtime),
+                        trajectory_dirs=cfg.socket.trajectory_dirs)
     server = CommandServer(cfg.socket.path, operator.handle, mode=cfg.socket.mode,
                            owner=cfg.socket.owner, group=cfg.socket.group, loop_idle=control.idle)
     await server.start()
