@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from sdc_hil.core.cbf import AdaptiveMargin, horizon_rows
 from sdc_hil.core.model import Discretization, JointParams, continuous, discretize
+from sdc_hil.core.prediction import condense
 from sdc_hil.experiments.delays import delayed
 from sdc_hil.experiments.experiment import run_experiment
 from sdc_hil.runtime.jitter import JitterLog, format_summary
@@ -102,6 +104,36 @@ def test_delay_aware_sdc_mpc_holds_the_limit_where_the_unaware_one_crosses_it(
     assert aware["max_violation"] <= 1e-3
     assert unaware["max_violation"] > 1e-3  # the delay is what the aware model takes care of
     assert aware["rmse"] < 0.004  # undelayed: 0.0025 rad
+
+
+@pytest.mark.parametrize("lag", [1, 2])
+def test_the_adaptive_margin_is_exact_for_a_step_disturbance_from_lag_samples_on(
+        lag: int) -> None:
+    """After a step e0 the DOB error is e0 lam^t; the estimate from the increment over `lag`
+    samples equals it from t = lag on (lag 2 is what a delayed model uses)."""
+    rows = horizon_rows(condense(discretize(PARAMS, TS, "zoh", TS), 10), 0.5, 0.5, True)
+    lam, e0, d_old = 0.9, np.array([300.0, -40.0]), np.array([-50.0, 10.0])
+    margin = AdaptiveMargin(rows, lam, scale=1.0, cap=1.0, lag=lag)
+    for _ in range(3):  # converged on the old disturbance: no margin
+        assert_allclose(margin(d_old.copy()), 0.0, atol=0.0)
+    for t in range(8):
+        m = margin(d_old + e0 * (1.0 - lam**t))  # d_hat(t) = d_new - e0 lam^t
+        if t >= lag:
+            assert_allclose(m, rows.margin_gain @ np.abs(e0 * lam**t), rtol=1e-9)
+    with pytest.raises(ValueError, match="at least one sample"):
+        AdaptiveMargin(rows, lam, 1.0, 1.0, lag=0)
+
+
+@pytest.mark.slow
+def test_on_a_synchronous_drive_sdc_mpc_tracks_table1_better_than_lqr_cbf() -> None:
+    """Table 1's sine clipped at the limit, one period of input delay, both delay-aware. The
+    one-sample margin chattered at the limit here (MVF 18 rad/s, RMSE above LQR + CBF's)."""
+    s = replace(find_scenario("table1_limit_0.50"), trials=1)
+    sync = delayed(s, DriveTiming(Application.SYNCHRONOUS), aware=True)
+    lqr, sdc = (r.summary for r in run_experiment(sync, ("lqr_cbf", "sdc_mpc")))
+    assert sdc["rmse"] < lqr["rmse"] and sdc["mae"] < lqr["mae"]
+    assert sdc["mvf"] < 1.1 * lqr["mvf"]  # no chatter: the peak speed is the reference's
+    assert sdc["max_violation"] <= 1e-3
 
 
 def test_the_loop_counts_commands_sent_later_than_the_modelled_delay() -> None:

@@ -18,11 +18,15 @@ order observer with eigenvalue lam has error e(t) = lam^t e(0), so the present e
 estimated from the last increment of the estimate, e_hat = lam / (1 - lam) |d_hat(t) -
 d_hat(t-1)|. Its effect on the predicted output k steps ahead is bounded by |Od_k| e_hat,
 which tightens both barriers while the observer is still catching up with a disturbance and
-vanishes once it has converged.
+vanishes once it has converged. With an input delay the increment is taken over M = 2 samples,
+e_hat = lam^M / (1 - lam^M) |d_hat(t) - d_hat(t-M)|, as exact for a step: the margin reaches
+the torque through the disturbance its own torque changes cause (the inertia error), a loop
+the delay destabilizes at the one-sample gain (docs/controller.md, "Margin and input delay").
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,24 +116,34 @@ def horizon_rows(pred: Prediction, g1: float, g2: float, delayed: bool = False) 
 
 
 class AdaptiveMargin:
-    """Margin profile m_k = min(scale |Od_k| e_hat, cap) driven by the observer (see module doc)."""
+    """Margin profile m_k = min(scale |Od_k| e_hat, cap) driven by the observer (see module doc).
 
-    def __init__(self, rows: CbfRows, eigenvalue: float, scale: float, cap: float) -> None:
-        # scale |Od_k| lam / (1 - lam), applied to |d_hat(t) - d_hat(t-1)|: one product a step.
-        self._gain = rows.margin_gain * (scale * eigenvalue / (1.0 - eigenvalue))
+    `lag` M: e_hat from the increment over M samples, lam^M / (1 - lam^M) |d_hat(t) -
+    d_hat(t-M)|, exact for a step disturbance from M samples after it on; M = 1 is the
+    one-sample estimate.
+    """
+
+    def __init__(self, rows: CbfRows, eigenvalue: float, scale: float, cap: float,
+                 lag: int = 1) -> None:
+        if lag < 1:
+            raise ValueError(f"margin lag must be at least one sample, got {lag}")
+        # scale |Od_k| lam^M / (1 - lam^M), applied to |d_hat(t) - d_hat(t-M)|: one product.
+        lam = eigenvalue**lag
+        self._gain = rows.margin_gain * (scale * lam / (1.0 - lam))
         self._cap = cap
-        self._step = np.zeros(2)  # |d_hat(t) - d_hat(t-1)| of the two channels (d1, d2)
-        self._last: tuple[float, float] | None = None
+        self._step = np.zeros(2)  # |d_hat(t) - d_hat(t-M)| of the two channels (d1, d2)
+        self._past: deque[tuple[float, float]] = deque(maxlen=lag)  # d_hat(t-M) .. d_hat(t-1)
 
     def reset(self) -> None:
-        self._last = None
+        self._past.clear()
 
     def __call__(self, d_hat: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The profile m_0..m_N for this step's estimate, written into `out` when given."""
         # The two channels as Python floats: a third of the cost of three ufuncs on (2,).
         d1, d2 = d_hat.tolist()
-        l1, l2 = self._last if self._last is not None else (d1, d2)  # none yet: zero margin
-        self._last = (d1, d2)
+        past = self._past
+        l1, l2 = past[0] if past else (d1, d2)  # none yet: zero margin; the oldest kept
+        past.append((d1, d2))
         step = self._step
         step[0], step[1] = abs(d1 - l1), abs(d2 - l2)
         m = np.dot(self._gain, step, out=out)

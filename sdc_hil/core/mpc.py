@@ -183,9 +183,10 @@ class MpcController(Controller):
         margin_fixed = np.zeros(N + 1)
         if self.qp.cbf is not None:
             if features.margin is Margin.ADAPTIVE and self.observer is not None:
+                # With a torque in flight, the increment over two samples (cbf module doc).
                 self._margin_fn = AdaptiveMargin(
                     self.qp.cbf, self.observer.eigenvalue, settings.margin_scale,
-                    settings.margin_cap,
+                    settings.margin_cap, lag=2 if model.delayed else 1,
                 )
             elif features.margin is Margin.FIXED:
                 d_max = np.array([settings.robust_d1_max, settings.robust_d2_max])
