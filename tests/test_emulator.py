@@ -9,9 +9,9 @@ fault injection, control words) is checked on the frames that really crossed the
 from __future__ import annotations
 
 import asyncio
-import json
 import contextlib
 import itertools
+import json
 import math
 import os
 import signal
