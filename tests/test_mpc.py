@@ -15,6 +15,7 @@ import quadprog
 from numpy.testing import assert_allclose
 
 from sdc_hil.core.controller import Controller
+from sdc_hil.core.lqr import input_weight
 from sdc_hil.core.model import DiscreteModel, Discretization, JointParams, discretize
 from sdc_hil.core.mpc import MpcController, state_weight, terminal_weight
 from sdc_hil.core.registry import make_controller
@@ -76,8 +77,10 @@ def test_state_weight_is_output_weight_plus_velocity_weights() -> None:
     Q = state_weight(m, s)
     expected = np.zeros((4, 4))
     expected[0, 0] = 1e4 / 36.0  # C = [1/N_m 0 0 0]: the weight is on the joint angle
-    expected[1, 1] = expected[3, 3] = 0.5
+    expected[1, 1] = 0.5 / 36.0  # joint units: on theta_dot / N_m
+    expected[3, 3] = 0.5
     assert_allclose(Q, expected, rtol=1e-14, atol=0.0)
+    assert input_weight(m, s) == pytest.approx(s.r * 36.0, rel=1e-12)  # on the joint torque
 
 
 # --- the condensed QP ---------------------------------------------------------------------------

@@ -1,13 +1,23 @@
-"""Discrete high-order control barrier function on the joint angle, both limits.
+"""Discrete high-order control barrier functions along the horizon, both limits, on the motor
+angle over the gear, the link angle or both (limits.output).
 
-Barriers h_up(x) = y_max - m - C x and h_lo(x) = C x - y_min - m, with m >= 0 a margin.
-Following Zeng, Zhang & Sreenath (ACC 2021) rather than the single bound (30) of the paper,
-the second-order condition is imposed along the horizon on predicted outputs:
+Barriers h_up(x) = y_max - m - y and h_lo(x) = y - y_min - m, with m >= 0 a margin and y the
+bounded angle. For the motor angle theta / N_m (relative degree 2 in the torque), following
+Zeng, Zhang & Sreenath (ACC 2021) rather than the single bound (30) of the paper, the
+second-order condition is imposed along the horizon on predicted outputs:
 
     psi_1(k) = h(k+1) - (1 - g1) h(k)
     psi_2(k) = psi_1(k+1) - (1 - g2) psi_1(k)
              = h(k+2) - (2 - g1 - g2) h(k+1) + (1 - g1)(1 - g2) h(k)  >=  -s,   k = 0..N-2
     and psi_1(0) >= -s when u_0 enters h(1) (ZOH; see psi_matrix)
+
+The link angle q has relative degree 4 (torque -> motor -> spring -> link), so its barrier is
+the fourth-order chain psi_4(k) = prod_i (z - (1 - g)) h(k) >= -s, k = 0..N-4, with one rate
+g = 1 - exp(-link_rate ts) for the four factors (chain_psi): a rate per second, slower than the
+motor's, because the torque reaches q only through the flexible mode. No lower-order psi row is
+imposed on q: u_0 moves q(1) by ~ts^4 K / (J I), so such rows would be fixed by the state.
+Each link row is scaled so that its coefficients sum to g1 g2 like a motor row: a slack s then
+means the same steady violation on either angle, and the shared slack's exact penalty holds.
 
 With Y = Ox x0 + Ou U + Od d_hat each row is affine in the stacked inputs U, so the CBF stays a
 QP whatever the discretization: with ZOH, CB != 0 and u_1 enters h(1); the
@@ -18,7 +28,7 @@ order observer with eigenvalue lam has error e(t) = lam^t e(0), so the present e
 estimated from the last increment of the estimate, e_hat = lam / (1 - lam) |d_hat(t) -
 d_hat(t-1)|. Its effect on the predicted output k steps ahead is bounded by |Od_k| e_hat,
 which tightens both barriers while the observer is still catching up with a disturbance and
-vanishes once it has converged.
+vanishes once it has converged. Each bounded angle has its own profile (its own Od).
 """
 
 from __future__ import annotations
@@ -27,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .prediction import Prediction
+from .prediction import OutputPrediction, Prediction
 
 
 def psi_matrix(horizon: int, g1: float, g2: float, first_order_at: int | None) -> np.ndarray:
@@ -56,59 +66,116 @@ def psi_matrix(horizon: int, g1: float, g2: float, first_order_at: int | None) -
     return np.array(rows).reshape(len(rows), N + 1)
 
 
+LINK_ORDER = 4  # relative degree of the link angle q in the torque
+
+
+def chain_coefficients(rates: tuple[float, ...] | list[float]) -> np.ndarray:
+    """a_0..a_r with psi_r(k) = sum_i a_i h(k+i) = prod_i (z - (1 - g_i)) h(k); a_r = 1."""
+    poly = np.array([1.0])
+    for g in rates:
+        poly = np.convolve(poly, [1.0, -(1.0 - g)])
+    return poly[::-1].copy()
+
+
+def chain_psi(horizon: int, rate: float, order: int, scale_to: float) -> np.ndarray:
+    """Rows psi_order(k), k = 0..N-order, with every rate `rate`, scaled so that each row's
+    coefficients sum to `scale_to` (their sum is rate^order before)."""
+    if not 0 < rate <= 1:
+        raise ValueError(f"link CBF rate must lie in (0, 1] per step, got {rate}")
+    N = horizon
+    if order + 1 > N:
+        raise ValueError(f"horizon N = {N} is too short for the link angle's order-{order} "
+                         f"barrier: N >= {order + 1} needed")
+    a = chain_coefficients([rate] * order) * (scale_to / rate**order)
+    rows = np.zeros((N - order + 1, N + 1))
+    for k in range(N - order + 1):
+        rows[k, k : k + order + 1] = a
+    return rows
+
+
+def motor_psi(out: OutputPrediction, horizon: int, g1: float, g2: float,
+              delayed: bool) -> np.ndarray:
+    """psi_matrix for the motor angle's prediction: the psi_1 row where u_0 first moves it."""
+    # The first h(k) that u_0 moves: k = 1 under ZOH, 2 under Euler or on a synchronous drive.
+    first = next((k for k in range(1, horizon + 1)
+                  if np.any(np.abs(out.Ou[k]) > 1e-12)), None)
+    first_order_at = None  # Euler without delay: psi_1(0) is fixed by the measured state
+    if first == 1 or (delayed and first is not None):
+        first_order_at = first - 1
+    return psi_matrix(horizon, g1, g2, first_order_at)
+
+
 @dataclass(frozen=True)
 class CbfRows:
-    """G_u U - s <= base(limits, margin) + Hx x0 + Hd d_hat  (upper rows, then lower rows)."""
+    """G_u U - s <= base(limits, margin) + Hx x0 + Hd d_hat  (upper rows, then lower rows).
 
-    Gu: np.ndarray  # (2 rows, N): rows = N-1, plus one under ZOH
-    Hx: np.ndarray  # (2(N-1), n)
-    Hd: np.ndarray  # (2(N-1), n_d)
-    Psi: np.ndarray  # (N-1, N+1)
-    margin_gain: np.ndarray  # (N+1, n_d): |Od|, output effect of a unit disturbance error
+    With several bounded angles (limits.output both) their rows are stacked, and Psi is block
+    diagonal: each block maps that angle's [h(0) .. h(N)] to its rows, so the margin profile is
+    one m_0..m_N per angle, concatenated.
+    """
+
+    Gu: np.ndarray  # (2 rows, N)
+    Hx: np.ndarray  # (2 rows, n)
+    Hd: np.ndarray  # (2 rows, n_d)
+    Psi: np.ndarray  # (rows, B (N+1)) for B bounded angles
+    margin_gain: np.ndarray  # (B (N+1), n_d): |Od|, output effect of a unit disturbance error
 
     @property
     def rows(self) -> int:
         return self.Gu.shape[0]
 
     def base(self, y_min: float, y_max: float, margin: np.ndarray) -> np.ndarray:
-        """Constant part of the right-hand side for the limits and margin profile m_0..m_N.
+        """Constant part of the right-hand side for the limits and margin profile m.
 
         Affine in the margin: base(m) = base(0) + margin_map() @ m.
         """
-        g = self.Psi.sum(axis=1)  # g1 g2 on psi_2 rows, g1 on the psi_1 row
+        g = self.Psi.sum(axis=1)  # g1 g2 on psi_2 and link rows, g1 on the psi_1 row
         pm = self.Psi @ margin
         return np.concatenate([g * y_max - pm, -g * y_min - pm])
 
     def margin_map(self) -> np.ndarray:
-        """(rows, N+1): how the margin profile enters base, -Psi on both barriers' rows."""
+        """(rows, B (N+1)): how the margin profile enters base, -Psi on both barriers' rows."""
         return -np.vstack([self.Psi, self.Psi])
 
 
-def horizon_rows(pred: Prediction, g1: float, g2: float, delayed: bool = False) -> CbfRows:
-    """The rows for the horizon. `delayed`: the prediction carries an input delay, so u_0 may
-    first reach the output at h(2) (a synchronous drive); the psi_1 row goes there."""
-    # The first h(k) that u_0 moves: k = 1 under ZOH, 2 under Euler or on a synchronous drive.
-    first = next((k for k in range(1, pred.horizon + 1)
-                  if np.any(np.abs(pred.Ou[k]) > 1e-12)), None)
-    first_order_at = None  # Euler without delay: psi_1(0) is fixed by the measured state
-    if first == 1 or (delayed and first is not None):
-        first_order_at = first - 1
-    Psi = psi_matrix(pred.horizon, g1, g2, first_order_at)
-    # With an input delay the first rows can be fixed by the torque already in flight: no
-    # decision changes them, so they could only make the hard QP infeasible. They are left out.
-    PO_u = Psi @ pred.Ou
-    free = np.max(np.abs(PO_u), axis=1) <= 1e-12 * np.max(np.abs(PO_u))
-    if free.any():
+def stack_rows(blocks: list[tuple[OutputPrediction, np.ndarray]]) -> CbfRows:
+    """The rows of each (angle's prediction, its Psi), stacked.
+
+    With an input delay the first rows can be fixed by the torque already in flight: no
+    decision changes them, so they could only make the hard QP infeasible. They are left out.
+    """
+    psis, po_u, po_x, po_d, gains = [], [], [], [], []
+    for out, Psi in blocks:
+        PO_u = Psi @ out.Ou
+        free = np.max(np.abs(PO_u), axis=1) <= 1e-12 * np.max(np.abs(PO_u))
         Psi = Psi[~free]
-        PO_u = PO_u[~free]
-    PO_x, PO_d = Psi @ pred.Ox, Psi @ pred.Od
+        psis.append(Psi)
+        po_u.append(Psi @ out.Ou)
+        po_x.append(Psi @ out.Ox)
+        po_d.append(Psi @ out.Od)
+        gains.append(np.abs(out.Od))
+    n_rows = sum(p.shape[0] for p in psis)
+    Psi_all = np.zeros((n_rows, sum(p.shape[1] for p in psis)))
+    r = c = 0
+    for p in psis:
+        Psi_all[r : r + p.shape[0], c : c + p.shape[1]] = p
+        r, c = r + p.shape[0], c + p.shape[1]
+    PO_u, PO_x, PO_d = np.vstack(po_u), np.vstack(po_x), np.vstack(po_d)
     return CbfRows(
         Gu=np.vstack([PO_u, -PO_u]),
         Hx=np.vstack([-PO_x, PO_x]),
         Hd=np.vstack([-PO_d, PO_d]),
-        Psi=Psi,
-        margin_gain=np.abs(pred.Od),
+        Psi=Psi_all,
+        margin_gain=np.vstack(gains),
     )
+
+
+def horizon_rows(pred: Prediction, g1: float, g2: float, delayed: bool = False) -> CbfRows:
+    """The rows for the horizon on the prediction's own output, as a motor angle. `delayed`:
+    the prediction carries an input delay, so u_0 may first reach the output at h(2) (a
+    synchronous drive); the psi_1 row goes there."""
+    out = OutputPrediction(pred.Ox, pred.Ou, pred.Od)
+    return stack_rows([(out, motor_psi(out, pred.horizon, g1, g2, delayed))])
 
 
 class AdaptiveMargin:
@@ -185,3 +252,22 @@ def one_step_bounds(
         hi = min(hi, (g1 * y_max - y1 + (1 - g1) * y0) / b[j])
         lo = max(lo, (g1 * y_min - y1 + (1 - g1) * y0) / b[j])
     return lo, hi
+
+
+def held_chain_bounds(A: np.ndarray, B: np.ndarray, c: np.ndarray, x: np.ndarray,
+                      y_min: float, y_max: float, a: np.ndarray) -> tuple[float, float]:
+    """Input interval from psi_r(0) = sum_i a_i h(i) >= 0 with u held over the r samples, for
+    an output c x of any relative degree (the link angle's one-step filter). (-inf, inf) when
+    a held torque does not move psi_r(0)."""
+    r = a.size - 1
+    y_free, b = [float(c @ x)], [0.0]
+    xj, bj = x, np.zeros_like(B)
+    for _ in range(r):
+        xj, bj = A @ xj, A @ bj + B
+        y_free.append(float(c @ xj))
+        b.append(float(c @ bj))
+    gain = float(np.dot(a, b))
+    if abs(gain) <= 1e-15:
+        return -np.inf, np.inf
+    free, g = float(np.dot(a, y_free)), float(a.sum())
+    return (g * y_min - free) / gain, (g * y_max - free) / gain

@@ -6,10 +6,15 @@ terminal weight and K its fallback law.
 The LQR tracks the target (42) computed without a disturbance estimate (no DOB), and a CBF
 filter clips its torque to the interval of `cbf.one_step_bounds`. When that interval and the
 torque bounds do not intersect the filter keeps the torque bound on the side of the violated
-limit ("filter-dependent" feasibility, Table 4) and counts the step as relaxed.
+limit ("filter-dependent" feasibility, Table 4) and counts the step as relaxed. A bounded link
+angle (limits.output link or both) adds the interval of its fourth-order condition with the
+torque held over four samples (cbf.held_chain_bounds), and the LQR then tracks the link.
 """
 
 from __future__ import annotations
+
+import math
+from dataclasses import replace
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
@@ -17,17 +22,24 @@ from scipy.linalg import solve_discrete_are
 from sdc_hil.schema.controller import ControllerSettings
 from sdc_hil.schema.limits import Limits
 
-from .cbf import one_step_bounds
+from .cbf import LINK_ORDER, chain_coefficients, held_chain_bounds, one_step_bounds
 from .controller import Controller, StepInfo
 from .model import DiscreteModel, steady_state_map
+from .prediction import gear_ratio, link_row
 
 
 def state_weight(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
-    """Q = q_angle C^T C + q_velocity on both velocities (C^T C weights the joint angle only)."""
+    """Q = q_angle C^T C + q_velocity on both joint-side velocities theta_dot / N_m and q_dot
+    (C^T C weights the tracked joint angle only): joint units, the same for any gear ratio."""
     Q = s.q_angle * np.outer(m.C, m.C)
-    Q[1, 1] += s.q_velocity
+    Q[1, 1] += s.q_velocity / gear_ratio(m) ** 2
     Q[3, 3] += s.q_velocity
     return Q
+
+
+def input_weight(m: DiscreteModel, s: ControllerSettings) -> float:
+    """The weight on the motor torque u for s.r on the joint torque N_m u."""
+    return s.r * gear_ratio(m) ** 2
 
 
 def terminal_weight(m: DiscreteModel, Q: np.ndarray, r: float) -> np.ndarray:
@@ -43,7 +55,8 @@ def feedback_gain(m: DiscreteModel, F: np.ndarray, r: float) -> np.ndarray:
 
 def lqr_gain(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
     """K of u = u_bar - K (x - x_bar), the infinite-horizon law behind F (eq. (47))."""
-    return feedback_gain(m, terminal_weight(m, state_weight(m, s), s.r), s.r)
+    r = input_weight(m, s)
+    return feedback_gain(m, terminal_weight(m, state_weight(m, s), r), r)
 
 
 class LqrCbfController(Controller):
@@ -54,6 +67,15 @@ class LqrCbfController(Controller):
         self, name: str, model: DiscreteModel, settings: ControllerSettings, limits: Limits
     ) -> None:
         super().__init__(name, model.n)
+        out = limits.output
+        self._motor_c = model.C if out.bounds_motor else None
+        if out.bounds_link:
+            model = replace(model, C=link_row(model))
+            g = 1.0 - math.exp(-settings.link_rate * model.ts)
+            self._link_a: np.ndarray | None = (chain_coefficients([g] * LINK_ORDER)
+                                               * (settings.gamma1 * settings.gamma2 / g**4))
+        else:
+            self._link_a = None
         self.model, self.settings, self.limits = model, settings, limits
         self.K = lqr_gain(model, settings)
         T = steady_state_map(model)
@@ -65,7 +87,20 @@ class LqrCbfController(Controller):
         reference = min(max(reference, lim.lower), lim.upper)  # as MpcController with a CBF
         u_nom = self._u_bar_r * reference - float(self.K @ (x - self._x_bar_r * reference))
         info.status = "filtered"
-        return cbf_filter(m, x, u_nom, lim.lower, lim.upper, lim.torque_min, lim.torque_max,
+        u_min, u_max = lim.torque_min, lim.torque_max
+        y = float(m.C @ x)
+        if self._link_a is not None:
+            lo, hi = held_chain_bounds(m.A, m.B, m.C, x, lim.lower, lim.upper, self._link_a)
+            u_min, u_max = max(lo, u_min), min(hi, u_max)
+            if u_min > u_max:  # the link's interval misses the torque bounds: brake away
+                info.h_upper, info.h_lower = lim.upper - y, y - lim.lower
+                info.slack = u_min - u_max
+                return lim.torque_min if info.h_upper < info.h_lower else lim.torque_max
+        if self._motor_c is None:
+            info.h_upper, info.h_lower = lim.upper - y, y - lim.lower
+            return min(max(u_nom, u_min), u_max)
+        motor = m if self._link_a is None else replace(m, C=self._motor_c)
+        return cbf_filter(motor, x, u_nom, lim.lower, lim.upper, u_min, u_max,
                           s.gamma1, s.gamma2, info)
 
 

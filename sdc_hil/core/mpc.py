@@ -24,21 +24,30 @@ there").
 
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import piqp
 
 from sdc_hil.schema.controller import ControllerSettings, Margin
-from sdc_hil.schema.limits import Limits
+from sdc_hil.schema.limits import LimitOutput, Limits
 
-from .cbf import AdaptiveMargin, CbfRows, fixed_margin, horizon_rows
+from .cbf import (
+    LINK_ORDER,
+    AdaptiveMargin,
+    CbfRows,
+    chain_psi,
+    fixed_margin,
+    motor_psi,
+    stack_rows,
+)
 from .controller import Controller, StepInfo
-from .lqr import feedback_gain, state_weight, terminal_weight
+from .lqr import feedback_gain, input_weight, state_weight, terminal_weight
 from .model import DiscreteModel, steady_state_map
 from .observer import DisturbanceObserver
-from .prediction import condense
+from .prediction import OutputPrediction, condense, link_row, output_prediction
 
 # Solver scaling (module docstring): row scales of 10..30 gave PIQP the fewest iterations in
 # every scenario and horizon; 32 is a power of two, so exact. Ruiz on top only adds iterations.
@@ -97,14 +106,42 @@ class QpData:
     k_lqr: np.ndarray  # LQR gain of (Q, R, F): the unconstrained law, used as the fallback
 
 
-def build_qp(m: DiscreteModel, s: ControllerSettings, with_cbf: bool) -> QpData:
+def tracked_model(m: DiscreteModel, output: LimitOutput) -> DiscreteModel:
+    """The model with the output the controller tracks: the link angle unless the limits
+    bound the motor angle alone (the paper's theta / N_m, the model's own C)."""
+    return m if output.tracked is LimitOutput.MOTOR else replace(m, C=link_row(m))
+
+
+def cbf_rows(m: DiscreteModel, s: ControllerSettings, output: LimitOutput,
+             motor_c: np.ndarray) -> CbfRows:
+    """The horizon rows of every bounded angle: the motor angle motor_c x (second order) and
+    the link angle q (fourth order), for the model m (whatever its own output)."""
+    N = s.horizon
+    pred = condense(m, N)
+    blocks: list[tuple[OutputPrediction, np.ndarray]] = []
+    if output.bounds_motor:
+        out = output_prediction(pred.Sx, pred.Su, pred.Sd, N, motor_c)
+        blocks.append((out, motor_psi(out, N, s.gamma1, s.gamma2, m.delayed)))
+    if output.bounds_link:
+        out = output_prediction(pred.Sx, pred.Su, pred.Sd, N, link_row(m))
+        rate = 1.0 - math.exp(-s.link_rate * m.ts)
+        blocks.append((out, chain_psi(N, rate, LINK_ORDER, s.gamma1 * s.gamma2)))
+    return stack_rows(blocks)
+
+
+def build_qp(m: DiscreteModel, s: ControllerSettings, with_cbf: bool,
+             output: LimitOutput = LimitOutput.MOTOR,
+             motor_c: np.ndarray | None = None) -> QpData:
+    """The QP for the model m (its C the tracked angle); motor_c: the motor angle's row when
+    the motor angle is bounded but not m's output."""
     N, n = s.horizon, m.n
     pred = condense(m, N)
     Q = state_weight(m, s)
-    F = terminal_weight(m, Q, s.r)
+    r = input_weight(m, s)
+    F = terminal_weight(m, Q, r)
     Qbar = np.kron(np.eye(N + 1), Q)
     Qbar[N * n :, N * n :] = F
-    P = 2.0 * (pred.Su.T @ Qbar @ pred.Su + s.r * np.eye(N))
+    P = 2.0 * (pred.Su.T @ Qbar @ pred.Su + r * np.eye(N))
     P = 0.5 * (P + P.T)
     Gx = 2.0 * pred.Su.T @ Qbar @ pred.Sx  # gradient w.r.t. U per unit (x0 - x_bar)
     p1 = P @ np.ones(N)
@@ -117,9 +154,11 @@ def build_qp(m: DiscreteModel, s: ControllerSettings, with_cbf: bool) -> QpData:
     # c = Gx (x0 - x_bar) - P 1 u_bar
     c_d = -Gx @ x_bar_d - np.outer(p1, u_bar_d)
     c_r = -Gx @ x_bar_r - p1 * u_bar_r
-    cbf = horizon_rows(pred, s.gamma1, s.gamma2, m.delayed) if with_cbf and N >= 2 else None
+    cbf = None
+    if with_cbf and N >= 2:
+        cbf = cbf_rows(m, s, output, m.C if motor_c is None else motor_c)
     return QpData(P, Gx, c_d, c_r, x_bar_d, x_bar_r, u_bar_d, u_bar_r, cbf,
-                  feedback_gain(m, F, s.r))
+                  feedback_gain(m, F, r))
 
 
 @dataclass(frozen=True)
@@ -172,15 +211,18 @@ class MpcController(Controller):
         features: MpcFeatures,
     ) -> None:
         super().__init__(name)
+        motor_c = model.C  # discretize's: theta / N_m
+        model = tracked_model(model, limits.output)
         self.model, self.settings, self.limits, self.features = model, settings, limits, features
-        self.qp = build_qp(model, settings, features.cbf)
+        self.qp = build_qp(model, settings, features.cbf, limits.output, motor_c)
         N = settings.horizon
         self._n_u = N
         self._soft = self.qp.cbf is not None and features.soft
         self._nv = N + (1 if self._soft else 0)
         self.observer = DisturbanceObserver(model, settings.pole) if features.dob else None
         self._margin_fn: AdaptiveMargin | None = None
-        margin_fixed = np.zeros(N + 1)
+        n_profile = self.qp.cbf.margin_gain.shape[0] if self.qp.cbf is not None else N + 1
+        margin_fixed = np.zeros(n_profile)  # m_0..m_N for each bounded angle
         if self.qp.cbf is not None:
             if features.margin is Margin.ADAPTIVE and self.observer is not None:
                 self._margin_fn = AdaptiveMargin(
@@ -213,7 +255,7 @@ class MpcController(Controller):
         """
         qp, N, nv, n = self.qp, self._n_u, self._nv, self.model.n
         n_d = self.model.Bd.shape[1]
-        n_m = N + 1 if self._margin_fn is not None else 0
+        n_m = margin_fixed.size if self._margin_fn is not None else 0
         i_one, i_x, i_d = n_m, n_m + 2, n_m + 2 + n
         cbf = qp.cbf
         n_h = cbf.rows if cbf is not None else 0

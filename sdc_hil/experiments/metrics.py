@@ -1,21 +1,28 @@
 """Metrics of a closed-loop run (SI units; defined in docs/controller.md, "Metrics").
 
-y is the true gear-output angle theta / N_m, e = y - r_c with r_c the reference clipped to
-the limits (or the raw reference, per scenario). MVF and MSF are peak joint speeds max |y_dot|
-(the paper: "the lowest peak velocity", "the peak speed after the disturbance").
+y is the true tracked joint angle (the motor angle over the gear theta / N_m when the limits
+bound it alone, as in the paper; else the link angle q), e = y - r_c with r_c the reference
+clipped to the limits (or the raw reference, per scenario). MVF and MSF are peak joint speeds
+max |y_dot| (the paper: "the lowest peak velocity", "the peak speed after the disturbance").
+max_violation is the largest excursion past the limits of the bounded angle(s); link_violation
+and motor_violation are those of q and theta / N_m, whichever is bounded.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from sdc_hil.schema.limits import LimitOutput
 from sdc_hil.schema.load import LoadKind
 from sdc_hil.schema.scenario import ErrorReference, Scenario
 
 from .runner import Trace
 
 METRICS = ("rmse", "mae", "iae", "mvf", "mad", "msf", "settling_time", "max_violation",
-           "steady_state_error", "solver_failures", "slack_steps")
+           "link_violation", "motor_violation", "steady_state_error", "solver_failures",
+           "slack_steps")
+# Worst trial, not the mean: the acceptance of a safety function is per trial.
+WORST = ("max_violation", "link_violation", "motor_violation")
 
 
 def tracking_reference(s: Scenario, reference: np.ndarray) -> np.ndarray:
@@ -26,8 +33,13 @@ def tracking_reference(s: Scenario, reference: np.ndarray) -> np.ndarray:
 
 def compute(s: Scenario, tr: Trace) -> dict[str, float | None]:
     ts = s.ts
-    y = tr.x[:, 0] / s.plant.N_m
-    y_dot = tr.x[:, 1] / s.plant.N_m
+    motor, link = tr.x[:, 0] / s.plant.N_m, tr.x[:, 2]
+    out_kind = s.limits.output
+    if out_kind.tracked is LimitOutput.MOTOR:
+        y, y_dot = motor, tr.x[:, 1] / s.plant.N_m
+    else:
+        y, y_dot = link, tr.x[:, 3]
+    link_v, motor_v = violation(s, link), violation(s, motor)
     r = tracking_reference(s, tr.reference)
     e = y - r
     v = y_dot
@@ -41,7 +53,10 @@ def compute(s: Scenario, tr: Trace) -> dict[str, float | None]:
         "mad": None,
         "msf": None,
         "settling_time": None,
-        "max_violation": float(max(0.0, np.max(y - s.limits.upper), np.max(s.limits.lower - y))),
+        "max_violation": max(link_v if out_kind.bounds_link else 0.0,
+                             motor_v if out_kind.bounds_motor else 0.0),
+        "link_violation": link_v,
+        "motor_violation": motor_v,
         "steady_state_error": abs(e_ss),
         "solver_failures": float(tr.solver_failures),
         "slack_steps": float(tr.slack_steps),
@@ -53,6 +68,11 @@ def compute(s: Scenario, tr: Trace) -> dict[str, float | None]:
         out["msf"] = float(np.max(np.abs(v[after])))
         out["settling_time"] = settling_time(tr.t, e, d.time, s.metrics.settle_band)
     return out
+
+
+def violation(s: Scenario, y: np.ndarray) -> float:
+    """Largest excursion of the angle y past either limit, rad (0 inside)."""
+    return float(max(0.0, np.max(y - s.limits.upper), np.max(s.limits.lower - y)))
 
 
 def settling_time(t: np.ndarray, e: np.ndarray, t0: float, band: float) -> float | None:
@@ -77,7 +97,8 @@ def step_time_us(traces: list[Trace]) -> dict[str, float]:
 
 
 def summarize(s: Scenario, traces: list[Trace]) -> dict[str, object]:
-    """Mean over trials of each metric (None stays None), plus pooled step-time percentiles."""
+    """Mean over trials of each metric (None stays None), the worst trial's violations
+    (`worst_*`: a safety bound holds per trial), and pooled step-time percentiles."""
     per_trial = [compute(s, tr) for tr in traces]
     out: dict[str, object] = {}
     for key in METRICS:
@@ -89,6 +110,8 @@ def summarize(s: Scenario, traces: list[Trace]) -> dict[str, object]:
     for key in ("solver_failures", "slack_steps"):
         if out[key] is not None:
             out[key] = int(round(sum(m[key] for m in per_trial)))  # type: ignore[misc]
+    for key in WORST:
+        out[f"worst_{key}"] = float(max(float(m[key]) for m in per_trial))  # type: ignore[arg-type]
     out["step_time_us"] = step_time_us(traces)
     out["trials"] = len(traces)
     return out

@@ -20,19 +20,31 @@ class Margin(str, Enum):
 
 @dataclass(frozen=True)
 class ControllerSettings:
-    """Controller tuning: the paper's N = 10, Q = 1e4, p = -100, but R = 1e-2 (see r)."""
+    """Controller tuning: the paper's N = 10, Q = 1e4, p = -100, but R = 1e-2 (see r).
+
+    The weights are in joint units, so one set works for any gear ratio N_m (for N_m = 1
+    they are the paper's): angles and velocities at the joint (theta / N_m, q), torque at the
+    joint (N_m u). A rig with the same joint-side dynamics at another gear ratio gets the same
+    closed loop.
+    """
 
     horizon: int = 10
-    q_angle: float = 1e4  # weight on the output angle error, 1/rad^2
-    # Small weight on both velocities; assumed, the paper gives none (docs/controller.md,
-    # "Assumptions").
+    q_angle: float = 1e4  # weight on the tracked joint angle error, 1/rad^2
+    # Small weight on both joint-side velocities theta_dot / N_m and q_dot, 1/(rad/s)^2;
+    # assumed, the paper gives none (docs/controller.md, "Assumptions").
     q_velocity: float = 1e-2
-    # Input weight, 1/(N m)^2. The paper's 1e-3 limit-cycles near the angle limits on the
-    # emulated rig (docs/controller.md, "Assumptions"); 1e-2 keeps the same tracking.
+    # Input weight on the joint torque N_m u, 1/(N m)^2. The paper's 1e-3 limit-cycles near
+    # the angle limits on the emulated rig (docs/controller.md, "Assumptions"); 1e-2 keeps the
+    # same tracking.
     r: float = 1e-2
     pole: float = -100.0  # DOB continuous pole, 1/s
     gamma1: float = 0.5  # CBF rates in (0, 1] (the paper's rho_1, rho_2)
     gamma2: float = 0.5
+    # 1/s: the rate of the link angle's fourth-order barrier (core/cbf.py), per second so it
+    # does not depend on ts. Above the flexible mode (~330 rad/s): a slower rate lets the mode's
+    # ripple dominate the fourth difference of q and the rows become infeasible (measured in
+    # docs/controller.md, "Link-side limits").
+    link_rate: float = 800.0
     slack_linear: float = 1e6  # exact-penalty weight of the CBF slack, per rad
     slack_quadratic: float = 1e8  # per rad^2
     margin_scale: float = 1.0  # multiplies the disturbance-aware margin
@@ -59,6 +71,8 @@ class ControllerSettings:
         if self.input_delay_s is not None and not (
                 math.isfinite(self.input_delay_s) and self.input_delay_s >= 0):
             raise ValueError(f"input_delay_s must be finite and >= 0, got {self.input_delay_s}")
+        if not (math.isfinite(self.link_rate) and self.link_rate > 0):
+            raise ValueError(f"link_rate must be finite and positive, got {self.link_rate}")
         for name in ("gamma1", "gamma2"):
             if not 0 < getattr(self, name) <= 1:
                 raise ValueError(f"{name} must lie in (0, 1], got {getattr(self, name)}")
