@@ -116,3 +116,31 @@ def test_link_rows_hold_the_nominal_link_inside_the_limit() -> None:
         q_max = max(q_max, x[2])
     assert q_max <= 0.5 + 1e-4
     assert x[2] > 0.49  # and it rides the limit rather than staying away
+
+
+def test_a_load_rise_ramps_the_torque() -> None:
+    from sdc_hil.schema.load import LoadKind, LoadProfile
+
+    p = LoadProfile(kind=LoadKind.STEP, time=1.0, magnitude=6.0, rise_time=0.1)
+    assert [p.torque(t) for t in (0.99, 1.0, 1.05, 1.1, 2.0)] == pytest.approx(
+        [0.0, 0.0, 3.0, 6.0, 6.0])
+    assert LoadProfile(kind=LoadKind.STEP, time=1.0, magnitude=6.0).torque(1.0) == 6.0
+
+
+@pytest.mark.parametrize("name", ["link_hold_upper", "link_hold_lower"])
+def test_riding_a_link_limit_under_load_holds_it_without_chatter(name: str) -> None:
+    """The emulated rig with the model mismatch and encoder noise: the load pushes the link
+    into the limit it holds; the link stays within 1 mrad and the torque never jumps from
+    one bound to the other between cycles."""
+    from dataclasses import replace
+
+    from sdc_hil.experiments.metrics import compute
+    from sdc_hil.experiments.runner import run
+    from sdc_hil.schema.scenario import find_scenario
+
+    s = replace(find_scenario(name), trials=1)
+    tr = run(s, "sdc_mpc", s.seed)
+    m = compute(s, tr)
+    assert m["link_violation"] <= 1e-3
+    span = s.limits.torque_max - s.limits.torque_min
+    assert int(np.sum(np.abs(np.diff(tr.u)) > 0.9 * span)) == 0

@@ -268,7 +268,8 @@ def test_handle_dispatches_protocol_requests():
     }, cycles=30)
     assert replies[0].result()["message"].startswith("enabling")
     assert replies[1].result()["message"].startswith("jog to 0.05")
-    assert replies[2].result() == {"soft": [-0.5, 0.5], "hard": [-0.6, 0.6]}
+    assert replies[2].result() == {"soft": [-0.5, 0.5], "hard": [-0.6, 0.6],
+                                   "angle": "motor angle / N"}
     assert replies[3].result()["message"] == "jog to 0.0200 rad at 0.20 rad/s"  # a step jogs
     assert replies[4].result()["reference"]["text"] == "jog to 0.0200 rad at 0.20 rad/s"
 
@@ -432,3 +433,27 @@ def test_an_old_loop_key_is_one_line_naming_the_new_ones(tmp_path):
     message = str(info.value)
     assert message.startswith(f"{cfg}: loop.period_ms: unknown key (allowed: ")
     assert "period_s" in message and "\n" not in message
+
+
+def test_the_daemon_bounds_the_link_and_refuses_soft_limits_the_link_cannot_reach(tmp_path):
+    from sdc_hil.schema.limits import LimitOutput
+    from sdc_hil.service.config import load_service_config
+    from sdc_hil.service.daemon import plan
+
+    cfg = tmp_path / "daemon.yaml"
+    cfg.write_text("scenario: table2_group1\nstart: scenario\n"
+                   "limits: {hard: {lower: -0.6, upper: 0.6}, soft_file: limits.yaml}\n")
+    p = plan(load_service_config(cfg), emulate=True)
+    # The scenario bounds the motor angle (the paper's); the daemon the link, by default.
+    assert load_named("table2_group1", None).limits.output is LimitOutput.MOTOR
+    assert p.hard.output is p.soft.output is p.scenario.limits.output is LimitOutput.LINK
+    assert scenario_controller(p.scenario, "sdc_mpc").model.C.tolist() == [0, 0, 1, 0]
+    (tmp_path / "limits.yaml").write_text("lower: -0.7\nupper: 0.3\n")
+    with pytest.raises(ConfigError, match="on the link angle outside the rig's hard limits "
+                                          r"\[-0.6, 0.6\]: the link cannot reach them"):
+        plan(load_service_config(cfg), emulate=True)
+    (tmp_path / "limits.yaml").write_text("lower: -0.4\nupper: 0.3\noutput: motor\n")
+    with pytest.raises(ConfigError, match="output: soft limits on the motor angle / N"):
+        plan(load_service_config(cfg), emulate=True)
+    cfg.write_text("scenario: table2_group1\nstart: scenario\nlimits: {output: motor}\n")
+    assert plan(load_service_config(cfg), emulate=True).hard.output is LimitOutput.MOTOR

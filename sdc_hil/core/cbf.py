@@ -77,16 +77,16 @@ def chain_coefficients(rates: tuple[float, ...] | list[float]) -> np.ndarray:
     return poly[::-1].copy()
 
 
-def chain_psi(horizon: int, rate: float, order: int, scale_to: float) -> np.ndarray:
-    """Rows psi_order(k), k = 0..N-order, with every rate `rate`, scaled so that each row's
-    coefficients sum to `scale_to` (their sum is rate^order before)."""
-    if not 0 < rate <= 1:
-        raise ValueError(f"link CBF rate must lie in (0, 1] per step, got {rate}")
-    N = horizon
+def chain_psi(horizon: int, rates: list[float], scale_to: float) -> np.ndarray:
+    """Rows psi_r(k), k = 0..N-r, for the r = len(rates) rates per step, scaled so that each
+    row's coefficients sum to `scale_to` (their sum is prod(rates) before)."""
+    if not all(0 < g <= 1 for g in rates):
+        raise ValueError(f"link CBF rates must lie in (0, 1] per step, got {rates}")
+    N, order = horizon, len(rates)
     if order + 1 > N:
         raise ValueError(f"horizon N = {N} is too short for the link angle's order-{order} "
                          f"barrier: N >= {order + 1} needed")
-    a = chain_coefficients([rate] * order) * (scale_to / rate**order)
+    a = chain_coefficients(rates) * (scale_to / float(np.prod(rates)))
     rows = np.zeros((N - order + 1, N + 1))
     for k in range(N - order + 1):
         rows[k, k : k + order + 1] = a
@@ -119,6 +119,9 @@ class CbfRows:
     Hd: np.ndarray  # (2 rows, n_d)
     Psi: np.ndarray  # (rows, B (N+1)) for B bounded angles
     margin_gain: np.ndarray  # (B (N+1), n_d): |Od|, output effect of a unit disturbance error
+    # (B (N+1),): True on the entries whose margin decays with the observer instead of
+    # following each step's increment (the link's: see AdaptiveMargin)
+    margin_held: np.ndarray
 
     @property
     def rows(self) -> int:
@@ -138,14 +141,15 @@ class CbfRows:
         return -np.vstack([self.Psi, self.Psi])
 
 
-def stack_rows(blocks: list[tuple[OutputPrediction, np.ndarray]]) -> CbfRows:
-    """The rows of each (angle's prediction, its Psi), stacked.
+def stack_rows(blocks: list[tuple[OutputPrediction, np.ndarray, float, bool]]) -> CbfRows:
+    """The rows of each (angle's prediction, its Psi, its margin's scale, whether its margin
+    is held), stacked.
 
     With an input delay the first rows can be fixed by the torque already in flight: no
     decision changes them, so they could only make the hard QP infeasible. They are left out.
     """
-    psis, po_u, po_x, po_d, gains = [], [], [], [], []
-    for out, Psi in blocks:
+    psis, po_u, po_x, po_d, gains, held = [], [], [], [], [], []
+    for out, Psi, margin_scale, hold in blocks:
         PO_u = Psi @ out.Ou
         free = np.max(np.abs(PO_u), axis=1) <= 1e-12 * np.max(np.abs(PO_u))
         Psi = Psi[~free]
@@ -153,7 +157,8 @@ def stack_rows(blocks: list[tuple[OutputPrediction, np.ndarray]]) -> CbfRows:
         po_u.append(Psi @ out.Ou)
         po_x.append(Psi @ out.Ox)
         po_d.append(Psi @ out.Od)
-        gains.append(np.abs(out.Od))
+        gains.append(margin_scale * np.abs(out.Od))
+        held.append(np.full(out.Od.shape[0], hold))
     n_rows = sum(p.shape[0] for p in psis)
     Psi_all = np.zeros((n_rows, sum(p.shape[1] for p in psis)))
     r = c = 0
@@ -167,6 +172,7 @@ def stack_rows(blocks: list[tuple[OutputPrediction, np.ndarray]]) -> CbfRows:
         Hd=np.vstack([-PO_d, PO_d]),
         Psi=Psi_all,
         margin_gain=np.vstack(gains),
+        margin_held=np.concatenate(held),
     )
 
 
@@ -175,11 +181,17 @@ def horizon_rows(pred: Prediction, g1: float, g2: float, delayed: bool = False) 
     the prediction carries an input delay, so u_0 may first reach the output at h(2) (a
     synchronous drive); the psi_1 row goes there."""
     out = OutputPrediction(pred.Ox, pred.Ou, pred.Od)
-    return stack_rows([(out, motor_psi(out, pred.horizon, g1, g2, delayed))])
+    return stack_rows([(out, motor_psi(out, pred.horizon, g1, g2, delayed), 1.0, False)])
 
 
 class AdaptiveMargin:
-    """Margin profile m_k = min(scale |Od_k| e_hat, cap) driven by the observer (see module doc)."""
+    """Margin profile m_k = min(scale |Od_k| e_hat, cap) driven by the observer (see module doc).
+
+    On held entries (the link's) the margin is max(that, lam m_k(t-1)): the estimation error
+    decays like lam^t, so its margin need not fall faster. Following the increment alone, a
+    load that rises over many steps made the link's margin jump by tens of mrad between
+    cycles, and the torque with it (from bound to bound while riding the limit).
+    """
 
     def __init__(self, rows: CbfRows, eigenvalue: float, scale: float, cap: float) -> None:
         # scale |Od_k| lam / (1 - lam), applied to |d_hat(t) - d_hat(t-1)|: one product a step.
@@ -187,9 +199,13 @@ class AdaptiveMargin:
         self._cap = cap
         self._step = np.zeros(2)  # |d_hat(t) - d_hat(t-1)| of the two channels (d1, d2)
         self._last: tuple[float, float] | None = None
+        self._decay = np.where(rows.margin_held, eigenvalue, 0.0) if rows.margin_held.any() \
+            else None
+        self._prev = np.zeros(rows.margin_held.size)
 
     def reset(self) -> None:
         self._last = None
+        self._prev[:] = 0.0
 
     def __call__(self, d_hat: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The profile m_0..m_N for this step's estimate, written into `out` when given."""
@@ -200,6 +216,11 @@ class AdaptiveMargin:
         step = self._step
         step[0], step[1] = abs(d1 - l1), abs(d2 - l2)
         m = np.dot(self._gain, step, out=out)
+        if self._decay is not None:
+            np.maximum(m, self._decay * self._prev, out=m)
+            np.minimum(m, self._cap, out=m)
+            self._prev[:] = m
+            return m
         return np.minimum(m, self._cap, out=m)
 
 

@@ -38,8 +38,10 @@ def state_weight(m: DiscreteModel, s: ControllerSettings) -> np.ndarray:
 
 
 def input_weight(m: DiscreteModel, s: ControllerSettings) -> float:
-    """The weight on the motor torque u for s.r on the joint torque N_m u."""
-    return s.r * gear_ratio(m) ** 2
+    """The weight on the motor torque u for s.r (s.r_link when m's output is the link angle)
+    on the joint torque N_m u."""
+    r = s.r_link if m.C[2] != 0.0 else s.r
+    return r * gear_ratio(m) ** 2
 
 
 def terminal_weight(m: DiscreteModel, Q: np.ndarray, r: float) -> np.ndarray:

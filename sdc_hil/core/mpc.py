@@ -118,15 +118,20 @@ def cbf_rows(m: DiscreteModel, s: ControllerSettings, output: LimitOutput,
     the link angle q (fourth order), for the model m (whatever its own output)."""
     N = s.horizon
     pred = condense(m, N)
-    blocks: list[tuple[OutputPrediction, np.ndarray]] = []
+    blocks: list[tuple[OutputPrediction, np.ndarray, float, bool]] = []
     if output.bounds_motor:
         out = output_prediction(pred.Sx, pred.Su, pred.Sd, N, motor_c)
-        blocks.append((out, motor_psi(out, N, s.gamma1, s.gamma2, m.delayed)))
+        blocks.append((out, motor_psi(out, N, s.gamma1, s.gamma2, m.delayed), 1.0, False))
     if output.bounds_link:
         out = output_prediction(pred.Sx, pred.Su, pred.Sd, N, link_row(m))
-        rate = 1.0 - math.exp(-s.link_rate * m.ts)
-        blocks.append((out, chain_psi(N, rate, LINK_ORDER, s.gamma1 * s.gamma2)))
+        blocks.append((out, chain_psi(N, link_rates(s, m.ts), s.gamma1 * s.gamma2),
+                       s.link_margin_scale, True))
     return stack_rows(blocks)
+
+
+def link_rates(s: ControllerSettings, ts: float) -> list[float]:
+    """The link barrier's LINK_ORDER rates per step (module core/cbf.py)."""
+    return [1.0 - math.exp(-s.link_rate * ts)] * LINK_ORDER
 
 
 def build_qp(m: DiscreteModel, s: ControllerSettings, with_cbf: bool,

@@ -37,6 +37,11 @@ class ControllerSettings:
     # the angle limits on the emulated rig (docs/controller.md, "Assumptions"); 1e-2 keeps the
     # same tracking.
     r: float = 1e-2
+    # Input weight (joint torque, 1/(N m)^2) when the controller tracks the link angle
+    # (limits.output link or both). The motor angle is then free in the cost but for its
+    # velocity, and with 1e-2 the optimizer spent the torque from bound to bound every cycle
+    # while riding a link limit under load (docs/controller.md, "Link-side limits").
+    r_link: float = 1e-1
     pole: float = -100.0  # DOB continuous pole, 1/s
     gamma1: float = 0.5  # CBF rates in (0, 1] (the paper's rho_1, rho_2)
     gamma2: float = 0.5
@@ -45,6 +50,10 @@ class ControllerSettings:
     # ripple dominate the fourth difference of q and the rows become infeasible (measured in
     # docs/controller.md, "Link-side limits").
     link_rate: float = 800.0
+    # Multiplies the disturbance-aware margin on the link rows (on top of margin_scale): the
+    # link feels a model error through the flexible mode, later than the 10-step horizon sees
+    # it; 1.0 let the link cross a sine's clipped peaks by ~1 mrad (docs/controller.md).
+    link_margin_scale: float = 1.5
     slack_linear: float = 1e6  # exact-penalty weight of the CBF slack, per rad
     slack_quadratic: float = 1e8  # per rad^2
     margin_scale: float = 1.0  # multiplies the disturbance-aware margin
@@ -62,10 +71,13 @@ class ControllerSettings:
             raise ValueError(f"horizon N must be at least 1, got {self.horizon}")
         if not self.pole < 0:
             raise ValueError(f"pole must be negative (a stable observer), got {self.pole}")
-        if not self.r > 0:
-            raise ValueError(f"r (input weight) must be positive, got {self.r}")
+        for name in ("r", "r_link"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} (input weight) must be positive, got "
+                                 f"{getattr(self, name)}")
         for name in ("q_angle", "q_velocity", "slack_linear", "slack_quadratic",
-                     "margin_scale", "margin_cap", "robust_d1_max", "robust_d2_max"):
+                     "margin_scale", "link_margin_scale", "margin_cap", "robust_d1_max",
+                     "robust_d2_max"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
         if self.input_delay_s is not None and not (

@@ -28,9 +28,13 @@ class LoadProfile:
     magnitude: float = 0.0  # N m
     duration: float = 0.0  # s, 0 = to the end
     channel: LoadChannel = LoadChannel.LINK
+    # s: the torque ramps linearly from 0 to magnitude over this time (a load motor's or a
+    # payload's torque rise); 0 = a step. A held link cannot answer a step toward its limit
+    # in time (docs/controller.md, "Link-side limits").
+    rise_time: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("time", "duration"):
+        for name in ("time", "duration", "rise_time"):
             finite_non_negative(name, getattr(self, name))
 
     def torque(self, t: float) -> float:
@@ -39,4 +43,6 @@ class LoadProfile:
             return 0.0
         if self.duration > 0.0 and t >= self.time + self.duration:
             return 0.0
+        if self.rise_time > 0.0 and t < self.time + self.rise_time:
+            return self.magnitude * (t - self.time) / self.rise_time
         return self.magnitude

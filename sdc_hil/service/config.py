@@ -13,7 +13,7 @@ from pathlib import Path
 
 from sdc_hil.runtime.realtime import RealtimeSettings
 from sdc_hil.schema import values
-from sdc_hil.schema.limits import AngleLimits
+from sdc_hil.schema.limits import AngleLimits, LimitOutput
 from sdc_hil.schema.loader import build, load_yaml
 from sdc_hil.schema.loop import LoopSettings
 from sdc_hil.schema.values import DEFAULT_SOCKET
@@ -51,6 +51,9 @@ class SocketSettings:
 class LimitSettings:
     hard: AngleLimits | None = None  # the rig's (None: the scenario's limits)
     soft_file: str | None = None  # persisted soft limits (`sdc-hil limits set`)
+    # The angle the soft and hard limits bound: the link by default (what hits an end stop),
+    # whatever the scenario says; motor is the paper's theta / N_m.
+    output: LimitOutput = LimitOutput.LINK
 
 
 @dataclass(frozen=True)

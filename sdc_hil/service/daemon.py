@@ -175,7 +175,9 @@ def plan(cfg: ServiceConfig, emulate: bool) -> Plan:
     if cfg.loop.period_s is not None:
         s = at_period(s, cfg.loop.period_s)
     settings = loop_settings(cfg.loop, s.ts, emulate)
-    hard = cfg.limits.hard or s.limits.angle
+    out = cfg.limits.output  # the daemon's, over the scenario's: the link by default
+    s = replace(s, limits=replace(s.limits, output=out))
+    hard = replace(cfg.limits.hard or s.limits.angle, output=out)
     soft_file = Path(cfg.limits.soft_file) if cfg.limits.soft_file else None
     if soft_file is not None and soft_file.exists():
         soft = load_soft_limits(soft_file, hard)

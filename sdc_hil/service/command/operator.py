@@ -19,6 +19,7 @@ from typing import Any
 import yaml
 
 from sdc_hil.bus.frames import FaultCode, StatusBits
+from sdc_hil.core.prediction import gear_ratio
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.fileio import write_text_atomic
 from sdc_hil.runtime.loop import ControlLoop, joint_angle
@@ -39,14 +40,30 @@ class CommandRefused(SdcError, ValueError):
 
 
 def load_soft_limits(path: Path, hard: AngleLimits) -> AngleLimits:
-    """Soft limits persisted by `sdc-hil limits set`; refused outside the hard limits."""
+    """Soft limits persisted by `sdc-hil limits set`, on the angle the hard limits bound;
+    refused where the link cannot reach them (outside the hard limits)."""
     data, source = load_yaml(path)
-    soft = build(AngleLimits, data, source)
+    soft = build(AngleLimits, data, source, base=AngleLimits(output=hard.output))
+    if soft.output is not hard.output:
+        raise ConfigError(source, "output", f"soft limits on the {angle_name(soft)}, the "
+                          f"daemon bounds the {angle_name(hard)}")
     if not hard.contains(soft.lower, soft.upper):
         raise ConfigError(source, "lower" if soft.lower < hard.lower else "upper",
-                          f"soft limits [{soft.lower:g}, {soft.upper:g}] outside the rig's hard "
-                          f"limits [{hard.lower:g}, {hard.upper:g}]")
+                          unreachable(soft.lower, soft.upper, hard))
     return soft
+
+
+def angle_name(lim: AngleLimits) -> str:
+    """What the band bounds, for messages and status."""
+    return {"link": "link angle", "motor": "motor angle / N",
+            "both": "link angle and motor angle / N"}[lim.output.value]
+
+
+def unreachable(lower: float, upper: float, hard: AngleLimits) -> str:
+    """Why a soft band outside the hard limits is refused: the hard limits are the rig's, the
+    end stops a little beyond them, so the link cannot reach past them."""
+    return (f"soft limits [{lower:g}, {upper:g}] rad on the {angle_name(hard)} outside the rig's "
+            f"hard limits [{hard.lower:g}, {hard.upper:g}]: the link cannot reach them")
 
 
 def save_soft_limits(path: Path, limits: AngleLimits) -> None:
@@ -89,7 +106,7 @@ class Operator:
 
     def _gear(self) -> float:
         m = self.loop.controller.model
-        return 1.0 / float(m.C[0]) if m is not None else 1.0  # C = [1/N_m, 0, 0, 0]
+        return gear_ratio(m) if m is not None else 1.0
 
     def _angle(self) -> float | None:
         x = self.loop.x_last
@@ -117,7 +134,8 @@ class Operator:
             "faults": loop.faults,
             "drive": drive,
             "joint": None if x is None else {
-                "link": float(x[2]), "motor": self._angle(), "velocity": float(x[3])},
+                "link": float(x[2]), "motor": float(x[0]) / self._gear(),
+                "velocity": float(x[3])},
             "reference": {"text": sup.reference.describe(), "value": sup.reference(self._now())},
             "limits": self.limits(),
             "torque": loop.u_last,
@@ -291,18 +309,18 @@ class Operator:
         raise CommandRefused(f"{verb}: not understood")  # the protocol lets nothing else by
 
     # -- limits -----------------------------------------------------------------------------
-    def limits(self) -> dict[str, list[float]]:
+    def limits(self) -> dict[str, list[float] | str]:
         lim = self._sup.limits
-        return {"soft": [lim.lower, lim.upper], "hard": [self.hard.lower, self.hard.upper]}
+        return {"soft": [lim.lower, lim.upper], "hard": [self.hard.lower, self.hard.upper],
+                "angle": angle_name(self.hard)}
 
     async def set_limits(self, lower: float, upper: float) -> str:
         try:
-            new = AngleLimits(lower, upper)
+            new = AngleLimits(lower, upper, output=self.hard.output)
         except ValueError as exc:
             raise CommandRefused(str(exc)) from None
         if not self.hard.contains(lower, upper):
-            raise CommandRefused(f"[{lower:g}, {upper:g}] is outside the rig's hard limits "
-                                 f"[{self.hard.lower:g}, {self.hard.upper:g}]")
+            raise CommandRefused(unreachable(lower, upper, self.hard))
         async with self._limits_lock:
             y, sup = self._angle(), self._sup
             moving = sup.mode is not Mode.DISABLED or sup.enable_requested

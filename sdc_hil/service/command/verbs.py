@@ -53,7 +53,9 @@ def describe_reference(ref: Any) -> str:
 
 
 def _limits_line(reply: Reply) -> str:
-    return f"soft {_pair(reply.get('soft'))} rad  hard {_pair(reply.get('hard'))} rad"
+    angle = reply.get("angle")
+    on = f" on the {angle}" if isinstance(angle, str) else ""
+    return f"soft {_pair(reply.get('soft'))} rad  hard {_pair(reply.get('hard'))} rad{on}"
 
 
 def _limits_reply(reply: Reply) -> str:
@@ -73,8 +75,8 @@ def format_status(r: Reply) -> str:
     rows = [
         ("State", f"{r.get('state') or '-'}   Drive: {drive.get('state') or '-'} "
                   f"({f'fault {fault}' if fault else 'no fault'})"),
-        ("Joint", f"link {_f(joint.get('link'), '.4f')} rad  motor "
-                  f"{_f(joint.get('motor'), '.4f')} rad  velocity "
+        ("Joint", f"link angle {_f(joint.get('link'), '.4f')} rad  motor angle / N "
+                  f"{_f(joint.get('motor'), '.4f')} rad  link velocity "
                   f"{_f(joint.get('velocity'), '.2f')} rad/s"),
         ("Reference", describe_reference(r.get("reference"))),
         ("Limits", _limits_line(limits)),

@@ -34,7 +34,8 @@ not known, e.g. before the first feedback):
     joint       {"link": rad, "motor": rad (motor angle / gear ratio), "velocity": rad/s (link)}
     reference   {"text": str, "value": rad}   what the joint follows, as one line (e.g. "jog to
                 0.2000 rad at 0.50 rad/s"), and its value at the next cycle
-    limits      {"soft": [rad, rad], "hard": [rad, rad]}
+    limits      {"soft": [rad, rad], "hard": [rad, rad], "angle": str}   "angle": what they
+                bound: "link angle", "motor angle / N" or both (limits.output)
     torque      N m    the last commanded motor torque
     disturbance {"motor": rad/s^2, "link": rad/s^2}   the DOB's estimate d_hat = [d1, d2]
     slack       float  the CBF slack of the last step
