@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 from sdc_hil.cli_args import capture_path, controller, controllers
 from sdc_hil.errors import SdcError
 from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
+from sdc_hil.schema.scenario import scenario_dir
 
 if TYPE_CHECKING:
     from sdc_hil.schema.scenario import Scenario
@@ -65,8 +66,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return 0
     from .bench import PASSES, run_bench
 
+    scenario = None
+    if args.scenario is not None:  # a file, or a built-in scenario's name
+        path = Path(args.scenario)
+        scenario = path if path.exists() else scenario_dir() / f"{args.scenario}.yaml"
     run_bench(horizons=tuple(args.horizons), json_path=args.json, out=sys.stdout,
-              passes=args.passes or PASSES)
+              passes=args.passes or PASSES, scenario=scenario)
     return 0
 
 
@@ -153,6 +158,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    metavar="N", help="horizons to measure (default 5 10 20 40)")
     b.add_argument("--passes", type=positive_int, default=None, metavar="K",
                    help="timed passes over the same steps; each step's best is kept (default 5)")
+    b.add_argument("--scenario", metavar="FILE|NAME", default=None,
+                   help="the closed loop to time (default table1_limit_0.50; link_gear1 "
+                        "for the link-side rows)")
     b.add_argument("--loop", action="store_true",
                    help="instead: the 1 kHz loop in real time against the emulator")
     b.add_argument("--seconds", type=positive_float, default=10.0,

@@ -5,7 +5,8 @@ bound it alone, as in the paper; else the link angle q), e = y - r_c with r_c th
 clipped to the limits (or the raw reference, per scenario). MVF and MSF are peak joint speeds
 max |y_dot| (the paper: "the lowest peak velocity", "the peak speed after the disturbance").
 max_violation is the largest excursion past the limits of the bounded angle(s); link_violation
-and motor_violation are those of q and theta / N_m, whichever is bounded.
+and motor_violation are those of q and theta / N_m, whichever is bounded. torque_flips counts
+the cycles whose torque jumped from near one bound to near the other (chatter).
 """
 
 from __future__ import annotations
@@ -20,7 +21,10 @@ from .runner import Trace
 
 METRICS = ("rmse", "mae", "iae", "mvf", "mad", "msf", "settling_time", "max_violation",
            "link_violation", "motor_violation", "steady_state_error", "solver_failures",
-           "slack_steps")
+           "slack_steps", "torque_flips")
+# A torque jump between two cycles of more than this share of the torque span counts as a
+# flip from bound to bound (chatter: a defect wherever it happens).
+FLIP_SHARE = 0.9
 # Worst trial, not the mean: the acceptance of a safety function is per trial.
 WORST = ("max_violation", "link_violation", "motor_violation")
 
@@ -60,6 +64,8 @@ def compute(s: Scenario, tr: Trace) -> dict[str, float | None]:
         "steady_state_error": abs(e_ss),
         "solver_failures": float(tr.solver_failures),
         "slack_steps": float(tr.slack_steps),
+        "torque_flips": float(np.sum(np.abs(np.diff(tr.u)) > FLIP_SHARE * (
+            s.limits.torque_max - s.limits.torque_min))),
     }
     d = s.disturbance
     if d.kind is not LoadKind.NONE and d.time < tr.t[-1]:
@@ -107,7 +113,7 @@ def summarize(s: Scenario, traces: list[Trace]) -> dict[str, object]:
             out[key] = None
         else:
             out[key] = float(np.mean([float(v) for v in vals]))  # type: ignore[arg-type]
-    for key in ("solver_failures", "slack_steps"):
+    for key in ("solver_failures", "slack_steps", "torque_flips"):
         if out[key] is not None:
             out[key] = int(round(sum(m[key] for m in per_trial)))  # type: ignore[misc]
     for key in WORST:

@@ -1,6 +1,6 @@
 """`sdc-hil reproduce`: Tables 1-3 in the paper's layout, our figures beside the paper's,
 the ablations (margin on/off, Euler vs ZOH, the Table 4 rows), the infeasible-for-hard
-scenario, and the plots of Figures 3-8.
+scenario, the plots of Figures 3-8, and beyond the paper: link-side limits, input delay.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from typing import Any, TextIO
 
 from sdc_hil.core.model import Discretization
 from sdc_hil.core.registry import SHORT
+from sdc_hil.schema.limits import LimitOutput
 from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_dir
 from sdc_hil.tables import Column, Table
 
@@ -22,6 +23,10 @@ from .plots import plot_scenario
 TABLE1 = ("table1_limit_0.50", "table1_limit_0.45")
 TABLE2 = ("table2_group1", "table2_group2")
 INFEASIBLE = "infeasible_load"
+# Link-side limits (limits.output link), beyond the paper: riding a limit under load, and the
+# link-equivalent rig at three gear ratios with the same default weights.
+LINK = ("link_hold_upper", "link_hold_lower", "link_sine_load_at_peak", "link_gear1",
+        "link_gear2", "link_gear50")
 BASELINES = ("mpc", "lqr_cbf", "sdc_mpc")  # the paper's column order
 
 # The paper's published figures (Tables 1-3), for the side-by-side columns.
@@ -73,6 +78,8 @@ def reproduce(out: TextIO, plots: Path | None = None, trials: int | None = None)
     report["ablations"] = _ablations(trials, out)
     out.write("\n== Soft vs hard CBF where a hard CBF is infeasible ==\n")
     report[INFEASIBLE] = _infeasible(trials, out, plots)
+    out.write("\n== Beyond the paper: link-side limits (limits.output: link) ==\n")
+    report["link_limits"] = link_table(trials, out)
     out.write("\n== Beyond the paper: input delay (the torque acts d after its sample) ==\n")
     report["input_delay"] = {name: delay_table(load_named(name, trials), out)
                              for name in DELAY_SCENARIOS}
@@ -98,6 +105,35 @@ def _baselines(trials: int | None,
             plot_scenario(s, res[1], plots / f"{vel}_{name}_velocity.png",
                           title=f"{s.name}: velocity")
     return runs
+
+
+def link_table(trials: int | None, out: TextIO) -> dict[str, object]:
+    """The paper's three methods on the link scenarios, and table2_group1 with its link
+    bounded (a step at the link no torque can answer in time); violations are the worst trial's."""
+    table = Table((Column("method", 12, "<"), Column("RMSE rad", 10), Column("MAD rad", 10),
+                   Column("viol mrad", 11), Column("link mrad", 11), Column("motor/N mrad", 14),
+                   Column("slack", 7), Column("flips", 7), Column("step p99 us", 13)))
+    report: dict[str, object] = {}
+    scenarios = [load_named(name, trials) for name in LINK]
+    t2 = load_named(TABLE2[0], trials)
+    scenarios.append(replace(t2, name=f"{t2.name}@link",
+                             limits=replace(t2.limits, output=LimitOutput.LINK)))
+    for s in scenarios:
+        out.write(f"-- {s.name}: {s.description} ({s.trials} trials) --\n")
+        results = run_experiment(s, BASELINES)
+        rows = []
+        for r in results:
+            m, st = r.summary, r.summary["step_time_us"]
+            assert isinstance(st, dict)
+            rows.append([SHORT[r.name], fmt(m["rmse"]), fmt(m["mad"]),
+                         fmt(m["worst_max_violation"], 1e3), fmt(m["worst_link_violation"], 1e3),
+                         fmt(m["worst_motor_violation"], 1e3), fmt(m["slack_steps"]),
+                         fmt(m["torque_flips"]), f"{st['p99']:.0f}"])
+        table.write(out, rows)
+        report[s.name] = as_json(s, results)
+    out.write("viol: the bounded angle's worst trial; link: q; motor/N: theta / N_m; flips: "
+              "cycles whose torque jumped from bound to bound\n")
+    return report
 
 
 def _table1(runs: dict[str, list[ControllerResult]], out: TextIO) -> None:

@@ -5,7 +5,7 @@
 # held: with full reverse torque from the next sample q still travels >= 100 mrad
 # (docs/controller.md, "Link-side limits").
 name: link_hold_lower
-description: "hold the link at its lower limit 0.5 rad, 6.66 N m link load toward it rising over 0.1 s at 1.6 s"
+description: "hold the link at its lower limit -0.5 rad, 6.66 N m link load toward it rising over 0.1 s at 1.6 s"
 duration: 3.0
 trials: 3
 seed: 11
