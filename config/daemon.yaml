@@ -38,6 +38,7 @@ limits:
   hard: {lower: -0.6, upper: 0.6}   # rad: the rig's end stops less a margin; soft limits
                                     # stay inside
   soft_file: /var/lib/sdc-hil/limits.yaml   # `sdc-hil limits set` writes it atomically
+  output: link   # the angle the soft and hard limits bound (the default): link | motor | both
 
 jog:
   speed: 0.2              # rad/s when `sdc-hil jog` gives none

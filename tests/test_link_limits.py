@@ -144,3 +144,35 @@ def test_riding_a_link_limit_under_load_holds_it_without_chatter(name: str) -> N
     assert m["link_violation"] <= 1e-3
     span = s.limits.torque_max - s.limits.torque_min
     assert int(np.sum(np.abs(np.diff(tr.u)) > 0.9 * span)) == 0
+
+
+@pytest.mark.parametrize("target", [0.5, -0.5])
+def test_a_fast_jog_to_a_link_limit_with_missed_feedback_does_not_chatter(target: float) -> None:
+    """The operator's case: a jog at the maximum jog speed (1 rad/s) that ends at the soft
+    limit, the link bounded, with three feedbacks in a row missed as it arrives (and every
+    50th cycle besides), each replaced by the loop's stand-in (runtime.loop.predict). The link
+    stays within 1 mrad and the torque never flips from bound to bound."""
+    from sdc_hil.experiments.runner import drive_plant, encoders_of, plant_of
+    from sdc_hil.runtime.loop import predict
+    from sdc_hil.schema.scenario import find_scenario
+
+    s = find_scenario("link_hold_upper")
+    plant, enc = plant_of(s), encoders_of(s, s.seed)
+    ctrl = make_controller("sdc_mpc", discretize(s.nominal, s.ts, s.discretization),
+                           s.controller, s.limits)
+    arrive = int(round(abs(target) / 1.0 / s.ts))  # the jog reaches the limit here
+    missed = {arrive - 1, arrive, arrive + 1} | set(range(25, 1500, 50))
+    x_last, u_last, held, q_peak, flips = None, 0.0, 0.0, 0.0, 0
+    for k in range(1500):
+        ref = math.copysign(min(abs(target), k * s.ts * 1.0), target)
+        if k in missed:
+            x = predict(ctrl, x_last, u_last)
+        else:
+            x = np.asarray(enc.measure(plant.state))
+        u = ctrl.step(x, ref)
+        flips += abs(u - u_last) > 0.9 * (s.limits.torque_max - s.limits.torque_min)
+        x_last, u_last = x, u
+        held = drive_plant(plant, s, u, k * s.ts, held)
+        q_peak = max(q_peak, abs(plant.state[2]))
+    assert q_peak <= 0.5 + 1e-3
+    assert flips == 0

@@ -33,13 +33,13 @@ log = logging.getLogger(__name__)
 # Entity path and legend of each series, in the order `append` writes them after the cycle
 # number and t (block columns 2, 3, ...).
 SERIES: tuple[tuple[str, str], ...] = (
-    ("joint/angle/motor", "motor angle theta (rad)"),
+    ("joint/angle/motor", "motor angle theta, before the gear (rad)"),
     ("joint/velocity/motor", "motor velocity (rad/s)"),
     ("joint/angle/link", "link angle q (rad)"),
     ("joint/velocity/link", "link velocity (rad/s)"),
-    ("joint/reference", "reference (rad)"),
-    ("joint/limit/lower", "lower limit (rad)"),
-    ("joint/limit/upper", "upper limit (rad)"),
+    ("joint/reference", "reference of the tracked angle (rad)"),
+    ("joint/limit/lower", "lower limit of the bounded angle, limits.output (rad)"),
+    ("joint/limit/upper", "upper limit of the bounded angle, limits.output (rad)"),
     ("torque/command", "torque command (N m)"),
     ("disturbance/motor", "disturbance estimate, motor"),
     ("disturbance/link", "disturbance estimate, link"),
