@@ -827,7 +827,7 @@ def cli(*argv: str) -> int:
 STATUS_TEXT = """\
 ● sdc-hil — running: sdc_mpc at 1000 Hz on socketcan:can0
      State: enabled   Drive: enabled (no fault)
-     Joint: link 0.1234 rad  motor 0.1234 rad  velocity 0.01 rad/s
+     Joint: link angle 0.1234 rad  motor angle / N 0.1234 rad  link velocity 0.01 rad/s
  Reference: jog to 0.2000 rad at 0.50 rad/s
     Limits: soft [-0.450, 0.450] rad  hard [-0.600, 0.600] rad
     Torque: 0.123 N m   Disturbance est.: motor 0.001, link -0.020 rad/s^2
@@ -855,7 +855,8 @@ def test_cli_status_with_unknowns() -> None:
     text = verbs.format_status({"ok": True, "service": "starting", "joint": {"link": None},
                                 "drive": {"state": "fault", "fault": "OVERCURRENT"}})
     assert text.splitlines()[1] == "     State: -   Drive: fault (fault OVERCURRENT)"
-    assert text.splitlines()[2] == "     Joint: link - rad  motor - rad  velocity - rad/s"
+    assert text.splitlines()[2] == ("     Joint: link angle - rad  motor angle / N - rad  "
+                                    "link velocity - rad/s")
     assert verbs.describe_reference({"kind": "x", "text": "file a.csv (2 s)"}) == \
         "file a.csv (2 s)"
 
