@@ -13,11 +13,12 @@ second-order condition is imposed along the horizon on predicted outputs:
 
 The link angle q has relative degree 4 (torque -> motor -> spring -> link), so its barrier is
 the fourth-order chain psi_4(k) = prod_i (z - (1 - g)) h(k) >= -s, k = 0..N-4, with one rate
-g = 1 - exp(-link_rate ts) for the four factors (chain_psi): a rate per second, slower than the
-motor's, because the torque reaches q only through the flexible mode. No lower-order psi row is
-imposed on q: u_0 moves q(1) by ~ts^4 K / (J I), so such rows would be fixed by the state.
-Each link row is scaled so that its coefficients sum to g1 g2 like a motor row: a slack s then
-means the same steady violation on either angle, and the shared slack's exact penalty holds.
+g = 1 - exp(-link_rate ts) for the four factors (chain_psi): a rate per second, above the
+~330 rad/s flexible mode, whose ripple would otherwise dominate the fourth difference of q and
+make the rows infeasible. No lower-order psi row is imposed on q: u_0 moves q(1) by
+~ts^4 K / (J I), so such rows would be fixed by the state. Each link row is scaled so that its
+coefficients sum to g1 g2 like a motor row: a slack s then means the same steady violation on
+either angle, and the one shared slack weighs both alike.
 
 With Y = Ox x0 + Ou U + Od d_hat each row is affine in the stacked inputs U, so the CBF stays a
 QP whatever the discretization: with ZOH, CB != 0 and u_1 enters h(1); the

@@ -75,7 +75,8 @@ class LqrCbfController(Controller):
             model = replace(model, C=link_row(model))
             g = 1.0 - math.exp(-settings.link_rate * model.ts)
             self._link_a: np.ndarray | None = (chain_coefficients([g] * LINK_ORDER)
-                                               * (settings.gamma1 * settings.gamma2 / g**4))
+                                               * (settings.gamma1 * settings.gamma2
+                                                  / g**LINK_ORDER))
         else:
             self._link_a = None
         self.model, self.settings, self.limits = model, settings, limits
