@@ -14,6 +14,12 @@ the order the loop saw and did them, which is the order a replay needs.
 :meth:`CaptureWriter.stop` drains the queue and lets the writer finish its file (BLF writes its
 last container and the header with the frame count only then), so every exit path of the link
 must reach it: ControllerLink.close() does, and the daemon's SIGTERM path ends in close().
+
+A process killed before that (SIGKILL, a crash, power) leaves what reached the OS: the writer
+thread hands the file to the OS every FLUSH_INTERVAL_S (BLF: it ends the open container, which
+python-can otherwise keeps in memory up to 128 KiB, some 500 cycles), so a kill loses at most
+that interval of frames plus the queue (measured in docs/operations.md#recordings).
+`sdc-hil replay` reads such a file up to its last complete cycle.
 """
 
 from __future__ import annotations
@@ -22,7 +28,9 @@ import copy
 import logging
 import queue
 import threading
+import time
 from pathlib import Path
+from typing import Any
 
 import can
 
@@ -33,6 +41,9 @@ log = logging.getLogger(__name__)
 
 #: Suffixes of the python-can writers we accept: both record each frame's direction.
 CAPTURE_SUFFIXES = (".asc", ".blf")
+#: How often the writer thread hands the file to the OS (what a SIGKILL can lose at most).
+FLUSH_INTERVAL_S = 0.1
+_IDLE = object()  # the queue stayed empty for a flush interval
 
 
 class CaptureError(SdcError, ValueError):
@@ -78,9 +89,21 @@ class CaptureWriter(can.Listener):
     # -- the writer thread ---------------------------------------------------------------------
     def _drain(self) -> None:
         background_thread()
-        while (msg := self._queue.get()) is not None:
-            if self.error is not None:
+        flushed = time.monotonic()
+        while True:
+            msg: object
+            try:
+                msg = self._queue.get(timeout=FLUSH_INTERVAL_S)
+            except queue.Empty:
+                msg = _IDLE
+            if msg is None:
+                break
+            if time.monotonic() - flushed >= FLUSH_INTERVAL_S:
+                self._to_the_os()
+                flushed = time.monotonic()
+            if msg is _IDLE or self.error is not None:
                 continue  # keep draining so the loop's puts never pile up
+            assert isinstance(msg, can.Message)
             try:
                 # One bus, one channel (the writer's 1). The bus's channel is a name, and the
                 # writers take its trailing digits for a number: "sdc-hil-<uuid hex>" can end
@@ -94,6 +117,20 @@ class CaptureWriter(can.Listener):
                 self.error = exc
                 log.error("CAN capture %s stopped after %d frames: %s", self.path,
                           self.frames, exc)
+
+    def _to_the_os(self) -> None:
+        """What is written so far into the file, past python-can's and io's buffers."""
+        if self.error is not None:
+            return
+        writer: Any = self._writer  # ASC's and BLF's writers both keep their file in .file
+        try:
+            if isinstance(writer, can.BLFWriter):
+                # No public call ends a container early; _flush is what stop() uses.
+                writer._flush()
+            writer.file.flush()
+        except Exception as exc:  # noqa: BLE001 - as a failed write: stop writing
+            self.error = exc
+            log.error("CAN capture %s stopped after %d frames: %s", self.path, self.frames, exc)
 
     def stop(self) -> None:
         """Write what is queued and close the file; idempotent (the Notifier calls it too)."""

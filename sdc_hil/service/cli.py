@@ -63,6 +63,12 @@ def _service_config(args: argparse.Namespace) -> ServiceConfig:
                             seconds=find_scenario(args.scenario).duration)
     else:
         raise SdcError("run: give --config FILE (see config/daemon.yaml) or --scenario NAME")
+    try:  # a flag against a key of the file (--capture with recording.dir)
+        recording = replace(cfg.recording, **given(
+            rrd=args.record, live=args.live, summary_png=args.summary,
+            capture=str(args.capture) if args.capture else None, dir=args.recording_dir))
+    except ValueError as exc:
+        raise SdcError(f"run: recording: {exc}") from None
     return replace(
         cfg, **given(controller=args.controller, seconds=args.seconds, json=args.json,
                      calibration=args.calibration,
@@ -78,9 +84,7 @@ def _service_config(args: argparse.Namespace) -> ServiceConfig:
             freeze_gc=args.freeze_gc)),
         socket=replace(cfg.socket or SocketSettings(), path=args.socket) if args.socket
         else cfg.socket,
-        recording=replace(cfg.recording, **given(
-            rrd=args.record, live=args.live, summary_png=args.summary,
-            capture=str(args.capture) if args.capture else None)),
+        recording=recording,
     )
 
 
@@ -165,7 +169,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                     "rerun+http://127.0.0.1:9876/proxy, or 'spawn')")
     tm.add_argument("--summary", metavar="OUT.png", help="summary plot at the end of the run")
     tm.add_argument("--capture", type=capture_path, default=None, metavar="OUT.blf|OUT.asc",
-                    help="every CAN frame of the bus (python-can's BLF or ASC writer)")
+                    help="every CAN frame of the bus (python-can's BLF or ASC writer), with "
+                    "a sidecar OUT.json and cycle log OUT.cycles for `sdc-hil replay`")
+    tm.add_argument("--recording-dir", metavar="DIR", default=None,
+                    help="one directory per run, DIR/<UTC time>-<pid>/, with the capture, "
+                    "sidecar, cycle log, Rerun recording and summary; DIR/latest links the "
+                    "newest (in place of --record, --summary, --capture)")
     rt = u.add_argument_group("real time (each applied when permitted, else a warning)")
     rt.add_argument("--sched-fifo", type=_fifo_priority, default=None, metavar="PRIO",
                     help="SCHED_FIFO at this priority (1..99)")

@@ -62,7 +62,19 @@ class RecordingSettings:
     rrd: str | None = None  # Rerun recording of every cycle
     live: str | None = None  # or stream to this viewer (e.g. rerun+http://127.0.0.1:9876/proxy)
     summary_png: str | None = None  # plot at the end of the run
-    capture: str | None = None  # every CAN frame, .blf or .asc
+    capture: str | None = None  # every CAN frame, .blf or .asc (a sidecar .json beside it)
+    # Or one directory per run under this one, with all of the above (telemetry/runs.py).
+    dir: str | None = None
+    keep_runs: int | None = None  # with dir: the runs kept (the oldest removed at a start)
+
+    def __post_init__(self) -> None:
+        if self.dir is not None and (self.rrd or self.summary_png or self.capture):
+            raise ValueError("dir names each run's files (capture.blf, run.rrd, summary.png "
+                             "in DIR/<run id>/): leave out rrd, summary_png and capture")
+        if self.keep_runs is not None and not (isinstance(self.keep_runs, int)
+                                               and 1 <= self.keep_runs <= 100_000):
+            raise ValueError(f"keep_runs must be a whole number of runs from 1, got "
+                             f"{self.keep_runs!r}")
 
 
 def loop_settings(loop: LoopSettings, ts: float, emulate: bool) -> LoopSettings:
@@ -120,4 +132,4 @@ def load_service_config(path: str | Path) -> ServiceConfig:
             map(rel, cfg.socket.trajectory_dirs))) if cfg.socket else None,
         limits=replace(cfg.limits, soft_file=opt(cfg.limits.soft_file)),
         recording=replace(r, rrd=opt(r.rrd), summary_png=opt(r.summary_png),
-                          capture=opt(r.capture)))
+                          capture=opt(r.capture), dir=opt(r.dir)))

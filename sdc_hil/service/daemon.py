@@ -18,6 +18,12 @@ hardware and for testing the service end to end: as its own process where the ho
 on its own thread and a python-can virtual bus. By default its drive is synchronous and its
 plant follows the wall clock, as a rig; `--emulate-clock lockstep` steps it once per SYNC. It
 is the one path from the daemon into firmware_sim, imported only then.
+
+Recordings are per run (telemetry/runs.py): a start never truncates the last run's files, and
+a run killed before its end is labelled so at the next start. Beside the capture go a sidecar
+(what a replay needs: scenario, controller, period, drive timing) and the cycle log (the
+loop's reference, limits and mode per cycle). Everything is written 0600 (umask 077, as the
+unit's UMask=), as the soft-limits file is.
 """
 
 from __future__ import annotations
@@ -25,8 +31,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import signal
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -40,6 +48,7 @@ from sdc_hil.bus.session import BusChannel, DriveSession, InProcess, Transport
 from sdc_hil.core.registry import scenario_controller
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.fileio import write_json_atomic
+from sdc_hil.runtime.cycle_row import CycleRecorder, CycleRow
 from sdc_hil.runtime.jitter import format_summary
 from sdc_hil.runtime.loop import ControlLoop, LoopEvents, LoopResult
 from sdc_hil.runtime.realtime import RealtimeReport, apply, gc_frozen
@@ -50,9 +59,10 @@ from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.loop import LoopSettings
 from sdc_hil.schema.scenario import Scenario, find_scenario
 from sdc_hil.service.command.operator import Operator, ServiceInfo, load_soft_limits
+from sdc_hil.telemetry.runs import RunFiles, run_files, write_sidecar
 from sdc_hil.threads import background_thread
 
-from .config import BusSpec, RecordingSettings, ServiceConfig, Start, loop_settings
+from .config import BusSpec, ServiceConfig, Start, loop_settings
 from .logs import logging_off_the_loop
 from .notify import SystemdNotify, WatchdogPinger, watchdog_interval
 
@@ -64,6 +74,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 EXIT_SAFE_STOP = 3
+RECORDING_UMASK = 0o077  # recordings 0600, as the soft limits (mkstemp) and the unit's UMask=
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 END_STOP_MARGIN = 0.1  # rad: where the emulated rig's end stops sit beyond the hard limits
 
@@ -212,12 +223,43 @@ def plan(cfg: ServiceConfig, emulate: bool,
     return Plan(s, settings, cycles, hard, soft, zero)
 
 
-def open_recorder(r: RecordingSettings, s: Scenario, period_s: float) -> Recorder | None:
-    if r.rrd is None and r.live is None:
+def open_recorder(rrd: Path | None, live: str | None, s: Scenario,
+                  period_s: float) -> Recorder | None:
+    if rrd is None and live is None:
         return None  # rerun is imported only for a recording
     from sdc_hil.telemetry.recorder import recorder_from_options
 
-    return recorder_from_options(r.rrd, r.live, recording_name=s.name, period_s=period_s)
+    return recorder_from_options(rrd, live, recording_name=s.name, period_s=period_s)
+
+
+class _Both:
+    """Each cycle to the Rerun recorder and the cycle log (the loop takes one recorder)."""
+
+    def __init__(self, *recorders: CycleRecorder) -> None:
+        self.recorders = recorders
+
+    def append(self, row: CycleRow) -> None:
+        for r in self.recorders:
+            r.append(row)
+
+
+def sidecar(cfg: ServiceConfig, p: Plan, bus: BusSpec, files: RunFiles,
+            emulate: bool) -> dict[str, object]:
+    """What a replay of this run's capture needs that the capture does not hold."""
+    s = p.scenario
+    return {
+        "run": files.run_id, "state": "running", "pid": os.getpid(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "scenario": cfg.scenario, "scenario_name": s.name, "controller": cfg.controller,
+        "period_s": s.ts, "lockstep": p.settings.lockstep, "start": cfg.start.value,
+        "drive": {"application": s.drive.application.value, "latency_s": s.drive.latency_s},
+        "stop_ramp_s": p.settings.stop_ramp_s, "node_id": bus.node_id,
+        "calibration": cfg.calibration, "emulated": emulate,
+        "bus": f"{bus.interface}:{bus.channel}",
+        "files": {k: v.name for k, v in (("capture", files.capture), ("cycles", files.cycles),
+                                          ("rrd", files.rrd), ("summary_png", files.summary_png))
+                  if v is not None},
+    }
 
 
 async def start_command_server(cfg: ServiceConfig, p: Plan, control: ControlLoop,
@@ -270,7 +312,8 @@ def _close_recorder(recorder: Recorder) -> None:
 
 
 def _control_loop(cfg: ServiceConfig, p: Plan, link: ControllerLink, events: ServiceEvents,
-                  stack: contextlib.AsyncExitStack, lockstep_plant: bool) -> ControlLoop:
+                  stack: contextlib.AsyncExitStack, lockstep_plant: bool,
+                  files: RunFiles) -> ControlLoop:
     """The scenario's controller within the soft limits, the supervisor (with the scenario's
     reference when it starts enabled) and the recorder, closed with `stack`."""
     s = p.scenario
@@ -279,11 +322,19 @@ def _control_loop(cfg: ServiceConfig, p: Plan, link: ControllerLink, events: Ser
     supervisor = Supervisor(p.soft,
                             Scripted(lambda t: float(s.reference(t)), s.name)
                             if cfg.start is Start.SCENARIO else None)
-    recorder = open_recorder(cfg.recording, s, s.ts)
+    recorder = open_recorder(files.rrd, cfg.recording.live, s, s.ts)
     if recorder is not None:
         stack.callback(_close_recorder, recorder)
+    recorders: list[CycleRecorder] = [recorder] if recorder is not None else []
+    if files.cycles is not None:
+        from sdc_hil.telemetry.cycle_log import CycleLog
+
+        cycle_log = CycleLog(files.cycles)
+        stack.callback(cycle_log.close)
+        recorders.append(cycle_log)
+    both = recorders[0] if len(recorders) == 1 else _Both(*recorders) if recorders else None
     return ControlLoop(link, ctrl, supervisor.reference, p.settings, p.cycles, events,
-                       supervisor, recorder, p.zero, plant_waits=lockstep_plant)
+                       supervisor, both, p.zero, plant_waits=lockstep_plant)
 
 
 def _emulator_at_exit(drive: DriveSession, process: EmulatorProcess | None,
@@ -303,7 +354,8 @@ def _emulator_at_exit(drive: DriveSession, process: EmulatorProcess | None,
 
 
 async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, transport: Transport,
-                 options: ServiceOptions, events: ServiceEvents) -> ServeResult:
+                 options: ServiceOptions, events: ServiceEvents,
+                 files: RunFiles) -> ServeResult:
     # asyncio.to_thread's workers (saving the soft limits, the trajectory loader's waits) are
     # started by the loop thread and would inherit its SCHED_FIFO: made ordinary instead.
     asyncio.get_running_loop().set_default_executor(ThreadPoolExecutor(
@@ -313,9 +365,8 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, transport: Transport
                               cfg.start is Start.SCENARIO, p.hard, options.emulate_clock)
                if options.emulate else None)
     own_process = emulate is not None and not isinstance(transport, InProcess)
-    capture = Path(cfg.recording.capture) if cfg.recording.capture else None
     drive = DriveSession(transport, FrameIds(bus.node_id),
-                         emulate=None if own_process else emulate, capture=capture)
+                         emulate=None if own_process else emulate, capture=files.capture)
     process: EmulatorProcess | None = None
     # Closed in reverse: the command server, the recorder, the link, the bus, the emulator,
     # then the signal handlers. The drive is disabled by then (the loop's own finally).
@@ -335,7 +386,7 @@ async def _serve(cfg: ServiceConfig, p: Plan, bus: BusSpec, transport: Transport
                      p.scenario.drive.application.value, options.emulate_clock, transport)
         rt = apply(cfg.realtime)  # before the link: its receive thread inherits them
         control = _control_loop(cfg, p, drive.connect(), events, stack,
-                                options.lockstep_plant)
+                                options.lockstep_plant, files)
         events.running = (f"running: {cfg.controller} at {1 / p.scenario.ts:g} Hz on "
                           f"{bus.interface}:{bus.channel}; real time: {rt.summary()}")
         if cfg.socket is not None:
@@ -393,14 +444,23 @@ def run_daemon(cfg: ServiceConfig, out: TextIO, options: ServiceOptions | None =
                  if watchdog_s else "")
     events = ServiceEvents(notify, watchdog_s)
     previous = {sig: signal.getsignal(sig) for sig in STOP_SIGNALS}
+    umask = os.umask(RECORDING_UMASK)
+    os.umask(umask | RECORDING_UMASK)  # at least as strict as it was
     try:
+        r = cfg.recording
+        files = run_files(r.dir, r.capture, r.rrd, r.summary_png, r.keep_runs)
+        if files.directory is not None:
+            log.info("recording run %s in %s", files.run_id, files.directory)
+        if files.sidecar is not None:
+            write_sidecar(files.sidecar, sidecar(cfg, p, bus, files, options.emulate))
         with logging_off_the_loop():
-            served = asyncio.run(_serve(cfg, p, bus, transport, options, events))
-        return _report(cfg, p, bus, served, events, out)
+            served = asyncio.run(_serve(cfg, p, bus, transport, options, events, files))
+        return _report(cfg, p, bus, served, events, out, files)
     except SdcError as exc:
         notify.status(f"failed: {exc}")
         raise
     finally:
+        os.umask(umask)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         notify.close()
@@ -419,7 +479,7 @@ def write_summary(path: str, s: Scenario, result: LoopResult) -> Path:
 
 
 def _report(cfg: ServiceConfig, p: Plan, bus: BusSpec, served: ServeResult,
-            events: ServiceEvents, out: TextIO) -> int:
+            events: ServiceEvents, out: TextIO, files: RunFiles) -> int:
     """The run summary on `out`, the JSON and PNG, the final STATUS; the exit code."""
     s, settings, controller, result = p.scenario, p.settings, cfg.controller, served.loop
     json_path = Path(cfg.json) if cfg.json else None
@@ -444,8 +504,8 @@ def _report(cfg: ServiceConfig, p: Plan, bus: BusSpec, served: ServeResult,
         out.write(f"SAFE STOP at cycle {result.fault_cycle}: {result.fault}\n")
     else:
         out.write(f"stopped: {ended}\n")
-    if cfg.recording.summary_png is not None:
-        out.write(f"wrote {write_summary(cfg.recording.summary_png, s, result)}\n")
+    if files.summary_png is not None:
+        out.write(f"wrote {write_summary(str(files.summary_png), s, result)}\n")
     if json_path is not None:
         write_json_atomic(json_path, {
             "controller": controller, "scenario": s.name, "cycles": result.cycles,
@@ -456,8 +516,16 @@ def _report(cfg: ServiceConfig, p: Plan, bus: BusSpec, served: ServeResult,
             "stop_ramp_s": settings.stop_ramp_s, "realtime": served.realtime.as_dict(),
             "watchdog_pings": served.watchdog_pings, "emulated_drive": served.emulated_drive,
         })
+    code = EXIT_SAFE_STOP if result.fault is not None else 0
+    if files.sidecar is not None:
+        with contextlib.suppress(OSError, SdcError):  # the run's end is reported above anyway
+            doc = sidecar(cfg, p, bus, files, served.emulated_drive is not None)
+            doc.update(state="ended", ended=ended, cycles=result.cycles, exit_code=code,
+                       fault=result.fault, fault_cycle=result.fault_cycle,
+                       measured_tracking=tracking)
+            write_sidecar(files.sidecar, doc)
     out.flush()
     for handler in logging.getLogger().handlers:
         handler.flush()
     sys.stderr.flush()
-    return EXIT_SAFE_STOP if result.fault is not None else 0
+    return code
