@@ -139,19 +139,55 @@ def add_drive_flags(p: argparse.ArgumentParser, default: str | None = None) -> N
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from sdc_hil.bus.frames import FrameIds
+    import numpy as np
+
+    from sdc_hil.bus.frames import ControlWord, FrameIds
     from sdc_hil.fileio import write_json_atomic
-    from sdc_hil.schema.scenario import find_scenario
 
-    from .replay import Timing, as_json, replay_capture, replay_metrics, report
+    from .replay import Timing, as_json, read_capture, replay, replay_metrics, report
+    from .replay_run import (
+        capture_line,
+        check_period,
+        json_logged,
+        replay_setup,
+        replay_with_log,
+        report_logged,
+    )
 
-    s = _with_drive(find_scenario(args.scenario), args, "replay")
-    r = replay_capture(args.capture, s, args.controller, ids=FrameIds(args.node),
-                       timing=Timing(args.timing), stop_ramp_s=args.stop_ramp_s)
-    metrics = replay_metrics(s, r)
-    sys.stdout.write(report(s, r, metrics))
+    setup = replay_setup(args.capture, scenario=args.scenario, controller=args.controller,
+                         period_s=args.period_s, drive=args.drive, latency_s=args.latency_s,
+                         stop_ramp_s=args.stop_ramp_s, node_id=args.node,
+                         use_sidecar=not args.no_sidecar)
+    run = read_capture(args.capture, FrameIds(setup.node_id))
+    out: dict[str, object]
+    if setup.cycle_log is not None:  # a daemon's run: its references and modes logged
+        logged = replay_with_log(args.capture, run, setup)
+        sys.stdout.write(report_logged(setup, logged))
+        out = json_logged(setup, logged)
+    else:
+        if setup.sidecar is None:
+            check_period(run, setup.scenario, args.capture)
+        s = setup.scenario
+        r = replay(run, s, setup.controller, Timing(args.timing), setup.stop_ramp_s)
+        if r.steps == 0:
+            enabled = int(np.count_nonzero(run.control == int(ControlWord.ENABLE)))
+            if enabled == 0:  # a start: disabled daemon nobody enabled
+                sys.stdout.write(capture_line(run) + "\n" + "\n".join(setup.notes) + "\n"
+                                 f"the drive was never enabled in these {run.cycles} cycles: "
+                                 "nothing to replay\n")
+                return 0
+            raise SdcError(f"{args.capture}: the drive was disabled at first and enabled "
+                           f"later (an operator's run): the references it followed are in "
+                           f"the cycle log beside the capture "
+                           f"({args.capture.with_suffix('.cycles').name}), which is missing")
+        metrics = replay_metrics(s, r)
+        sys.stdout.write("\n".join(setup.notes) + "\n" + report(s, r, metrics))
+        if not run.closed:
+            sys.stdout.write("the capture was never closed (its writer was killed): replayed "
+                             "to its last complete cycle\n")
+        out = as_json(s, r, metrics)
     if args.json:
-        write_json_atomic(args.json, as_json(s, r, metrics))
+        write_json_atomic(args.json, out)
         print(f"wrote {args.json}")
     return 0
 
@@ -219,16 +255,24 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                        "report the metrics of `experiment` on the measured angles")
     y.add_argument("capture", type=Path, metavar="CAPTURE",
                    help="an .asc or .blf capture (demo/run --capture, or any CAN logger's)")
-    y.add_argument("--scenario", default="table2_group1",
-                   help="file or built-in name: the live run's (default table2_group1)")
-    y.add_argument("--controller", type=controller, default="sdc_mpc")
-    y.add_argument("--node", type=node_id, default=1, help="CANopen node id of the drive")
+    y.add_argument("--scenario", default=None,
+                   help="file or built-in name: the live run's (default: the sidecar's, "
+                   "else table2_group1)")
+    y.add_argument("--controller", type=controller, default=None,
+                   help="default: the sidecar's, else sdc_mpc")
+    y.add_argument("--node", type=node_id, default=None,
+                   help="CANopen node id of the drive (default: the sidecar's, else 1)")
+    y.add_argument("--period-s", type=positive_float, default=None, metavar="S",
+                   help="the live run's period (default: the sidecar's, else the scenario's)")
     y.add_argument("--timing", choices=("auto", "cycles", "capture"), default="auto",
-                   help="cycle times: i*Ts (cycles), the period index from the SYNC "
-                   "timestamps (capture), or lockstep runs by cycles and paced by capture "
-                   "(auto, the default)")
-    y.add_argument("--stop-ramp-s", type=float, default=0.2, metavar="S",
-                   help="the live run's stop ramp (`run --stop-ramp-s`, default 0.2)")
+                   help="without a cycle log, cycle times: i*Ts (cycles), the period index "
+                   "from the SYNC timestamps (capture), or lockstep runs by cycles and paced "
+                   "by capture (auto, the default)")
+    y.add_argument("--stop-ramp-s", type=non_negative_float, default=None, metavar="S",
+                   help="the live run's stop ramp (default: the sidecar's, else 0.2)")
     add_drive_flags(y)  # the live run's: the controller predicts with its delay
+    y.add_argument("--no-sidecar", action="store_true",
+                   help="ignore CAPTURE.json and CAPTURE.cycles beside the capture (the "
+                   "daemon's settings and cycle log): the scenario's settings and reference")
     y.add_argument("--json", metavar="OUT", help="write the metrics and agreement as JSON")
     y.set_defaults(func=cmd_replay)

@@ -33,6 +33,7 @@ experiments.metrics, whose Trace lives in experiments/runner.py) imports it.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import struct
@@ -78,44 +79,66 @@ TORQUE_LSB = TORQUE.scale
 # --- reading ---------------------------------------------------------------------------------
 
 
+_READ_ERRORS = (BLFParseError, can.CanError, struct.error, zlib.error, UnicodeDecodeError,
+                ValueError, OSError, IndexError)
+
+
 def read_messages(path: str | Path) -> list[can.Message]:
-    """Every frame of an ASC or BLF capture, in file order; CaptureError if it is not whole."""
+    """Every frame of an ASC or BLF capture, in file order (see read_capture_file)."""
+    return read_capture_file(path)[0]
+
+
+def read_capture_file(path: str | Path) -> tuple[list[can.Message], bool]:
+    """Every frame of a capture and whether its writer closed it.
+
+    A capture never closed (its writer killed: a BLF without a frame count in its header, an
+    ASC without its end line) is read up to the last whole frame: what reached the disk. One
+    closed and then cut (a BLF with fewer frames than its header counts: copied short, a disk
+    error) is refused, as is anything python-can cannot read from its start.
+    """
     path = check_capture_path(path)
     if not path.is_file():
         raise CaptureError(f"{path}: no such capture file")
+    messages: list[can.Message] = []
+    closed = True
     try:
         reader = can.LogReader(path)
+        closed = _closed(path, reader)
         with reader:
-            messages = list(reader)
-    except (BLFParseError, can.CanError, struct.error, zlib.error, UnicodeDecodeError,
-            ValueError, OSError, IndexError) as exc:
+            for msg in reader:
+                messages.append(msg)
+    except _READ_ERRORS as exc:
         why = f"{type(exc).__name__}: {exc}"
-        if _asc_cut_short(path):  # cut mid-line: python-can fails on the partial last line
+        if not closed and messages:  # the writer was killed mid-frame: the rest is lost
+            pass
+        elif _asc_cut_short(path):  # cut mid-line: python-can fails on the partial last line
             raise CaptureError(f"{path}: truncated capture: no 'End TriggerBlock' line, and "
                                f"its last line does not parse ({why})") from exc
-        raise CaptureError(f"{path}: not a readable {path.suffix[1:].upper()} capture "
-                           f"({why})") from exc
-    _check_complete(path, reader, len(messages))
+        else:
+            raise CaptureError(f"{path}: not a readable {path.suffix[1:].upper()} capture "
+                               f"({why})") from exc
+    if closed:
+        _check_complete(path, reader, len(messages))
     if not messages:
-        raise CaptureError(f"{path}: no CAN frames in the capture")
-    return messages
+        raise CaptureError(f"{path}: no CAN frames in the capture"
+                           + ("" if closed else " (never closed: nothing reached the disk)"))
+    return messages, closed
+
+
+def _closed(path: Path, reader: Any) -> bool:
+    if path.suffix.lower() == ".blf":
+        # BLF writes its frame count into the header when the writer stops.
+        return int(getattr(reader, "object_count", 0)) > 0
+    return _asc_ended(path)
 
 
 def _check_complete(path: Path, reader: Any, frames: int) -> None:
-    """A capture cut short (copied mid-run, disk full, the writer killed) is refused."""
+    """A closed BLF cut short (copied mid-run, a disk error) is refused."""
     if path.suffix.lower() == ".blf":
-        # BLF writes its frame count into the header when the writer stops.
         declared = int(getattr(reader, "object_count", frames))
-        if declared == 0 and frames > 0:
-            raise CaptureError(f"{path}: the capture was never closed (no frame count in its "
-                               f"header; {frames} frames readable): was the run killed?")
         if frames < declared:
             raise CaptureError(f"{path}: truncated capture: its header counts {declared} "
                                f"frames, {frames} are readable")
-    elif frames and not _asc_ended(path):
-        # ASC ends with this line when the writer stops; python-can reads a cut file silently.
-        raise CaptureError(f"{path}: truncated capture: no 'End TriggerBlock' line "
-                           f"({frames} frames readable)")
 
 
 def _asc_ended(path: Path) -> bool:
@@ -158,6 +181,7 @@ class CapturedRun:
     counter_gaps: int  # commands missing from the capture (a counter skipped)
     rejects: dict[str, int]
     emergencies: int
+    closed: bool = True  # False: the writer never closed it (killed): read to its last cycle
 
     @property
     def cycles(self) -> int:
@@ -304,7 +328,9 @@ def _captured_run(cycles: list[_Cycle], reader: _CycleReader, path: Path | None)
 
 def read_capture(path: str | Path, ids: FrameIds | None = None) -> CapturedRun:
     path = Path(path)
-    return rebuild_cycles(read_messages(path), ids or FrameIds(), path)
+    messages, closed = read_capture_file(path)
+    run = rebuild_cycles(messages, ids or FrameIds(), path)
+    return run if closed else dataclasses.replace(run, closed=False)
 
 
 # --- cycle times -----------------------------------------------------------------------------

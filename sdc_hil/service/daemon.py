@@ -59,7 +59,8 @@ from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.loop import LoopSettings
 from sdc_hil.schema.scenario import Scenario, find_scenario
 from sdc_hil.service.command.operator import Operator, ServiceInfo, load_soft_limits
-from sdc_hil.telemetry.runs import RunFiles, run_files, write_sidecar
+from sdc_hil.telemetry.cycle_log import tracking
+from sdc_hil.telemetry.runs import RunFiles, read_sidecar, run_files, write_sidecar
 from sdc_hil.threads import background_thread
 
 from .config import BusSpec, ServiceConfig, Start, loop_settings
@@ -107,17 +108,8 @@ def measured_tracking(s: Scenario, result: LoopResult) -> dict[str, float | None
     against the soft limits in force at each cycle (an operator may change them)."""
     _, rec = result.record.chronological(result.cycles)
     valid = rec.valid & np.isfinite(rec.x[:, 0]) & (rec.mode == Mode.ENABLED)
-    if not valid.any():
-        return {"rmse": None, "mae": None, "max_violation": None}
-    y = rec.x[:, 0][valid] / s.nominal.N_m
-    lower, upper = rec.lower[valid], rec.upper[valid]
-    r = np.clip(rec.reference[valid], lower, upper)
-    e = y - r
-    return {
-        "rmse": float(np.sqrt(np.mean(e**2))),
-        "mae": float(np.max(np.abs(e))),
-        "max_violation": float(max(0.0, np.max(y - upper), np.max(lower - y))),
-    }
+    return tracking(rec.x[:, 0][valid] / s.nominal.N_m, rec.reference[valid],
+                    rec.lower[valid], rec.upper[valid])
 
 
 class ServiceEvents(LoopEvents):
@@ -519,7 +511,7 @@ def _report(cfg: ServiceConfig, p: Plan, bus: BusSpec, served: ServeResult,
     code = EXIT_SAFE_STOP if result.fault is not None else 0
     if files.sidecar is not None:
         with contextlib.suppress(OSError, SdcError):  # the run's end is reported above anyway
-            doc = sidecar(cfg, p, bus, files, served.emulated_drive is not None)
+            doc = read_sidecar(files.sidecar)  # as the start wrote it
             doc.update(state="ended", ended=ended, cycles=result.cycles, exit_code=code,
                        fault=result.fault, fault_cycle=result.fault_cycle,
                        measured_tracking=tracking)

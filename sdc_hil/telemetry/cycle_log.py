@@ -119,3 +119,17 @@ def read_cycle_log(path: str | Path) -> np.ndarray:
         return np.zeros(0, dtype=RECORD)
     # Mapped, not read: a day at 1 kHz is 6 GB, of which a replay touches what it uses.
     return np.memmap(path, dtype=RECORD, mode="r", offset=len(MAGIC), shape=(n,))
+
+
+def tracking(y: np.ndarray, reference: np.ndarray, lower: np.ndarray | float,
+             upper: np.ndarray | float) -> dict[str, float | None]:
+    """The daemon's measured tracking of the cycles given: angles y against the reference held
+    inside the soft limits; None for each figure without a cycle."""
+    if y.size == 0:
+        return {"rmse": None, "mae": None, "max_violation": None}
+    e = y - np.clip(reference, lower, upper)
+    return {
+        "rmse": float(np.sqrt(np.mean(e**2))),
+        "mae": float(np.max(np.abs(e))),
+        "max_violation": float(max(0.0, np.max(y - upper), np.max(lower - y))),
+    }
