@@ -12,6 +12,7 @@ as the acceptance asks.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import json
 import os
@@ -26,6 +27,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from can.io.blf import FILE_HEADER_STRUCT
 
 from firmware_sim.faults import FaultInjection
 from sdc_hil.bus.capture import CaptureError, CaptureWriter
@@ -41,6 +43,7 @@ from sdc_hil.experiments.replay import (
     Replay,
     period_index,
     read_capture,
+    read_capture_file,
     read_messages,
     replay_capture,
     replay_metrics,
@@ -252,13 +255,9 @@ def short_captures(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def _bad_files(short: dict[str, Path], d: Path) -> dict[str, tuple[Path, str]]:
-    blf, asc = short["blf"].read_bytes(), short["asc"].read_bytes()
+    blf = short["blf"].read_bytes()
     files = {
         "truncated blf": ("cut.blf", blf[: len(blf) // 2], "truncated capture"),
-        "truncated asc": ("cut.asc", asc[: len(asc) // 2], "truncated capture"),
-        # Cut inside a frame line, right after its direction: python-can cannot parse it.
-        "asc cut mid-line": ("mid.asc", asc[: asc.index(b"Rx", len(asc) // 2) + 2],
-                             "truncated capture"),
         "blf cut after its header": ("head.blf", blf[:100], "truncated capture"),
         "blf cut in its header": ("head2.blf", blf[:50], "not a readable BLF capture"),
         "garbage blf": ("junk.blf", os.urandom(4096), "not a readable BLF capture"),
@@ -275,7 +274,7 @@ def _bad_files(short: dict[str, Path], d: Path) -> dict[str, tuple[Path, str]]:
     return out
 
 
-BAD = ["truncated blf", "truncated asc", "asc cut mid-line", "blf cut after its header",
+BAD = ["truncated blf", "blf cut after its header",
        "blf cut in its header", "garbage blf", "garbage asc", "text asc", "empty blf", "missing",
        "wrong suffix"]
 
@@ -299,19 +298,72 @@ def test_the_cli_turns_a_bad_capture_into_one_line_and_exit_2(
     assert err.count("\n") == 1 and err.startswith("sdc-hil: error: ") and message in err
 
 
-def test_a_capture_never_closed_is_refused(tmp_path: Path) -> None:
-    """A BLF whose writer never stopped (the process was killed) has no frame count."""
-    path = tmp_path / "killed.blf"
-    writer = can.Logger(path)
-    for i in range(30_000):  # more than one 128 KiB container, so some data is on disk
-        writer.on_message_received(can.Message(timestamp=1.0 + i * 1e-4, arbitration_id=0x181,
-                                               data=bytes(8), is_extended_id=False))
-    writer.file.flush()
-    copy = tmp_path / "copy.blf"
-    copy.write_bytes(path.read_bytes())  # what the disk held when the process died
-    writer.stop()
-    with pytest.raises(CaptureError, match="never closed"):
-        read_capture(copy)
+def _never_closed(short: dict[str, Path], d: Path) -> dict[str, Path]:
+    """Captures whose writer was killed: what reached the disk, cut anywhere."""
+    blf, asc = short["blf"].read_bytes(), short["asc"].read_bytes()
+    # An ASC without its end line: cut at a line's end, and inside a frame line right after
+    # its direction (python-can cannot parse that last line).
+    files = {"asc cut at a line": ("cut.asc", asc[: asc.index(b"\n", len(asc) // 2) + 1]),
+             "asc cut mid-line": ("mid.asc", asc[: asc.index(b"Rx", len(asc) // 2) + 2])}
+    out = {}
+    for name, (fname, data) in files.items():
+        (d / fname).write_bytes(data)
+        out[name] = d / fname
+    # A BLF whose writer never stopped has no frame count in its header: rewrite the closed
+    # one's header as the writer left it while running (count 0), cut inside a container.
+    size = FILE_HEADER_STRUCT.size
+    header = list(FILE_HEADER_STRUCT.unpack(blf[:size]))
+    header[12] = 0  # object_count, as python-can's BLFWriter writes it at its start
+    killed = d / "killed.blf"
+    killed.write_bytes(FILE_HEADER_STRUCT.pack(*header) + blf[size: len(blf) * 2 // 3])
+    out["blf never closed"] = killed
+    return out
+
+
+@pytest.mark.parametrize("kind", ["asc cut at a line", "asc cut mid-line", "blf never closed"])
+def test_a_capture_never_closed_is_read_to_its_last_complete_cycle(
+        kind: str, short_captures: dict[str, Path], tmp_path: Path) -> None:
+    """Issue 13, class 6: a killed daemon's capture replays (post-mortem), up to the last
+    command on disk, and its cycles are the closed capture's first ones, frame for frame."""
+    path = _never_closed(short_captures, tmp_path)[kind]
+    full = read_capture(short_captures[path.suffix[1:]])
+    cut = read_capture(path)
+    assert not cut.closed and full.closed
+    assert 0 < cut.cycles < full.cycles
+    n = cut.cycles
+    np.testing.assert_array_equal(cut.counter, full.counter[:n])
+    np.testing.assert_array_equal(cut.torque, full.torque[:n])
+    np.testing.assert_array_equal(cut.valid, full.valid[:n])
+    s = load_named("table2_group1", trials=None)
+    r = replay_capture(path, s)
+    assert r.steps == n and r.agreement.over_lsb == 0
+
+
+def test_a_blf_writer_left_running_reaches_the_disk_within_its_flush_interval(
+        tmp_path: Path) -> None:
+    """What a SIGKILL leaves: the file as the OS has it while the writer still runs. Every
+    frame put more than FLUSH_INTERVAL_S ago is in it (polled, no assumption of speed)."""
+    path = tmp_path / "running.blf"
+    w = CaptureWriter(path)
+    try:
+        for i in range(2000):  # far less than python-can's 128 KiB container
+            w.on_message_received(can.Message(timestamp=1.0 + i * 1e-4, arbitration_id=0x181,
+                                              data=bytes(8), is_extended_id=False))
+        deadline = time.monotonic() + 60
+        while True:
+            copy = tmp_path / "copy.blf"
+            copy.write_bytes(path.read_bytes())
+            with contextlib.suppress(CaptureError):
+                messages, closed = read_capture_file(copy)
+                if len(messages) == 2000:
+                    break
+            assert time.monotonic() < deadline, "the frames never reached the disk"
+            time.sleep(0.05)
+        assert not closed
+    finally:
+        w.stop()
+    messages, closed = read_capture_file(path)
+    assert closed and len(messages) == 2000  # stopped: closed, its header counts them
 
 
 def test_a_demo_capture_path_with_another_suffix_is_refused_before_anything_runs(

@@ -165,7 +165,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         sys.stdout.write(report_logged(setup, logged))
         out = json_logged(setup, logged)
     else:
-        if setup.sidecar is None:
+        if setup.sidecar is None and args.period_s is None:
             check_period(run, setup.scenario, args.capture)
         s = setup.scenario
         r = replay(run, s, setup.controller, Timing(args.timing), setup.stop_ramp_s)

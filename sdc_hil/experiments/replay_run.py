@@ -37,7 +37,7 @@ from sdc_hil.telemetry.runs import cycle_log_of, read_sidecar, sidecar_of
 from .replay import TORQUE_LSB, CapturedRun, TorqueAgreement
 
 FADING = (int(Mode.DISABLING), int(Mode.STOPPING))
-PERIOD_TOLERANCE = 0.2  # a paced capture's SYNC spacing this far off the period: refused
+MIN_ONE_PERIOD_GAPS = 0.4  # fewer SYNC gaps than this within 1.5 periods: the wrong period
 
 
 @dataclass(frozen=True)
@@ -136,17 +136,27 @@ def replay_setup(capture: Path, *, scenario: str | None = None, controller: str 
 
 
 def check_period(run: CapturedRun, s: Scenario, capture: Path) -> None:
-    """Without a sidecar: a paced capture's SYNC spacing must be the period replayed at."""
-    if not run.paced or run.cycles < 10:
+    """Without a sidecar or --period-s: a paced capture's SYNC spacing must fit the period.
+
+    A paced loop sends a SYNC a period after the last one unless it skipped periods, so at
+    the right period most gaps are about one period even on a loaded machine (61-88 % of them
+    under 1.5 periods in 2 ms runs of the test suite on a 2-core VM at load 7), while at half
+    the true period (a 2 ms run read at 1 ms) few are (5-17 % in the same runs); at twice it,
+    the median gap is half a period. A run that skipped most of its periods is refused too:
+    --period-s then says what it was.
+    """
+    if not run.paced or run.cycles < 20:
         return
     gaps = np.diff(run.sync_time[np.isfinite(run.sync_time)])
-    if gaps.size < 5:
+    if gaps.size < 10:
         return
     spacing = float(np.median(gaps))
-    if abs(spacing / s.ts - 1.0) > PERIOD_TOLERANCE:
-        raise SdcError(f"{capture}: its SYNCs come every {spacing * 1e3:.3g} ms, the replay's "
-                       f"period is {s.ts * 1e3:g} ms (no sidecar says which): pass "
-                       f"--period-s {spacing:.3g}")
+    one_period = float(np.mean(gaps < 1.5 * s.ts))
+    if one_period < MIN_ONE_PERIOD_GAPS or spacing < 0.6 * s.ts:
+        raise SdcError(f"{capture}: its SYNCs come every {spacing * 1e3:.3g} ms (median), "
+                       f"{100 * one_period:.0f} % of them within 1.5 periods of "
+                       f"{s.ts * 1e3:g} ms: not the period of this run (no sidecar says "
+                       f"which): pass --period-s {spacing:.3g} or the run's period")
 
 
 # --- a daemon's run, replayed with its cycle log --------------------------------------------

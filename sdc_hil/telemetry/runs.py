@@ -1,8 +1,9 @@
 """Per-run recording names, so that a restart never truncates the last run's evidence.
 
 With `recording.dir: DIR` every start of the daemon writes into its own directory
-``DIR/<UTC start time>-<pid>/`` (capture.blf, capture.json, capture.cycles, run.rrd,
-summary.png) and points the symlink ``DIR/latest`` at it (replaced atomically). With fixed
+``DIR/<UTC start time>-<pid>/`` (``20261218T133000.123456Z-4242/``: capture.blf, capture.json,
+capture.cycles, run.rrd, summary.png) and points the symlink ``DIR/latest`` at it (replaced
+atomically). With fixed
 paths instead (`recording.capture: run.blf` ...), a file already there is renamed aside with
 its modification time in its name (``run.20261218T133000Z.blf``) before the run opens its own.
 
@@ -36,7 +37,7 @@ SIDECAR_SUFFIX = ".json"
 CYCLES_SUFFIX = ".cycles"
 SIDECAR_VERSION = 1
 SIDECAR_MAX_BYTES = 1 << 20  # a sidecar is a few hundred bytes: more is not one
-RUN_ID = re.compile(r"^\d{8}T\d{6}Z-\d+(-\d+)?$")
+RUN_ID = re.compile(r"^\d{8}T\d{6}\.\d{6}Z-\d+(-\d+)?$")
 
 
 class RunFilesError(SdcError):
@@ -77,7 +78,8 @@ def _stamp(t: float) -> str:
 def run_files(directory: str | None, capture: str | None, rrd: str | None,
               summary_png: str | None, keep_runs: int | None = None) -> RunFiles:
     """This run's files: a fresh run directory, or the fixed paths with old files set aside."""
-    run_id = f"{_stamp(time.time())}-{os.getpid()}"
+    now = time.time()  # to the microsecond: names sort as the runs started
+    run_id = f"{_stamp(now)[:-1]}.{int(now * 1e6) % 1_000_000:06d}Z-{os.getpid()}"
     try:
         if directory is not None:
             return _new_run_dir(Path(directory), run_id, keep_runs)
@@ -121,10 +123,10 @@ def set_aside(path: Path) -> Path | None:
         return None
     if path.suffix == SIDECAR_SUFFIX:
         label_if_killed(path)
-    base = path.with_name(f"{path.stem}.{_stamp(st.st_mtime)}")
-    new, n = base.with_suffix(path.suffix), 1
+    base = f"{path.stem}.{_stamp(st.st_mtime)}"
+    new, n = path.with_name(base + path.suffix), 1
     while new.exists():
-        new, n = base.with_name(f"{base.name}-{n}").with_suffix(path.suffix), n + 1
+        new, n = path.with_name(f"{base}-{n}{path.suffix}"), n + 1
     os.rename(path, new)
     log.info("recording: kept the last run's %s as %s", path.name, new.name)
     return new
