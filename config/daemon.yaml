@@ -51,7 +51,7 @@ recording:
   # and modes), run.rrd (Rerun) and summary.png; runs/latest links the newest. A restart never
   # truncates a run; one killed is labelled so in its capture.json at the next start.
   dir: /var/lib/sdc-hil/runs
-  keep_runs: 50            # the oldest removed at a start (about 35 MB a minute of run at 1 kHz)
+  keep_runs: 50            # the oldest removed at a start (about 36 MB a minute of run at 1 kHz)
   # Or fixed paths (an old file is renamed aside with its time, not truncated):
   # rrd: /var/lib/sdc-hil/last-run.rrd
   # summary_png: /var/lib/sdc-hil/last-run.png
