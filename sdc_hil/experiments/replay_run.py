@@ -89,8 +89,6 @@ def replay_setup(capture: Path, *, scenario: str | None = None, controller: str 
                      f"{doc.get('state', '?')}); flags override them")
     elif use_sidecar:
         notes.append(f"no sidecar {side.name}: the settings are the scenario's and the flags'")
-    else:
-        side = None  # type: ignore[assignment]
     s = find_scenario(scenario or (_sidecar_scenario(doc, side) if doc else "table2_group1"))
     zero = None
     cal = doc.get("calibration")
