@@ -6,7 +6,8 @@ terminal weight and K its fallback law.
 The LQR tracks the target (42) computed without a disturbance estimate (no DOB), and a CBF
 filter clips its torque to the interval of `cbf.one_step_bounds`. When that interval and the
 torque bounds do not intersect the filter keeps the torque bound on the side of the violated
-limit ("filter-dependent" feasibility, Table 4) and counts the step as relaxed.
+limit ("filter-dependent" feasibility, Table 4) and counts the step as relaxed. Given a Kalman
+filter it acts on the filtered state (its disturbance estimate unused, as without a DOB).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from sdc_hil.schema.limits import Limits
 
 from .cbf import one_step_bounds
 from .controller import Controller, StepInfo
+from .kalman import KalmanNoise, KalmanObserver
 from .model import DiscreteModel, steady_state_map
 
 
@@ -51,7 +53,8 @@ class LqrCbfController(Controller):
     limits: Limits
 
     def __init__(
-        self, name: str, model: DiscreteModel, settings: ControllerSettings, limits: Limits
+        self, name: str, model: DiscreteModel, settings: ControllerSettings, limits: Limits,
+        kalman: KalmanNoise | None = None,
     ) -> None:
         super().__init__(name, model.n)
         self.model, self.settings, self.limits = model, settings, limits
@@ -59,14 +62,35 @@ class LqrCbfController(Controller):
         T = steady_state_map(model)
         self._x_bar_r = T[: model.n, model.n]
         self._u_bar_r = float(T[model.n, model.n])
+        self.observer = KalmanObserver(model, kalman) if kalman is not None else None
+        self._d_unused = np.zeros(model.Bd.shape[1])
+        self._u_advanced = 0.0  # the torque the filter last advanced with
+
+    def reset(self) -> None:
+        super().reset()
+        self._u_advanced = 0.0
+        if self.observer is not None:
+            self.observer.reset()
+
+    def applied(self, u: float) -> None:
+        super().applied(u)
+        if self.observer is not None:
+            self.observer.correct_input(u - self._u_advanced)
+            self._u_advanced = u
 
     def _compute(self, x: np.ndarray, reference: float, info: StepInfo) -> float:
         m, lim, s = self.model, self.limits, self.settings
+        if self.observer is not None:
+            self.observer.estimate(x, out=self._d_unused)  # x becomes the filtered state
         reference = min(max(reference, lim.lower), lim.upper)  # as MpcController with a CBF
         u_nom = self._u_bar_r * reference - float(self.K @ (x - self._x_bar_r * reference))
         info.status = "filtered"
-        return cbf_filter(m, x, u_nom, lim.lower, lim.upper, lim.torque_min, lim.torque_max,
-                          s.gamma1, s.gamma2, info)
+        u = cbf_filter(m, x, u_nom, lim.lower, lim.upper, lim.torque_min, lim.torque_max,
+                       s.gamma1, s.gamma2, info)
+        if self.observer is not None:
+            self._u_advanced = min(max(u, lim.torque_min), lim.torque_max)  # the torque applied
+            self.observer.advance(x, self._d_unused, self._u_advanced)
+        return u
 
 
 def cbf_filter(m: DiscreteModel, x: np.ndarray, u_nom: float, y_min: float, y_max: float,

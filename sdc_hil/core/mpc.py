@@ -35,6 +35,7 @@ from sdc_hil.schema.limits import Limits
 
 from .cbf import AdaptiveMargin, CbfRows, fixed_margin, horizon_rows
 from .controller import Controller, StepInfo
+from .kalman import KalmanNoise, KalmanObserver
 from .lqr import feedback_gain, state_weight, terminal_weight
 from .model import DiscreteModel, steady_state_map
 from .observer import DisturbanceObserver
@@ -170,6 +171,7 @@ class MpcController(Controller):
         settings: ControllerSettings,
         limits: Limits,
         features: MpcFeatures,
+        kalman: KalmanNoise | None = None,
     ) -> None:
         super().__init__(name)
         self.model, self.settings, self.limits, self.features = model, settings, limits, features
@@ -178,11 +180,18 @@ class MpcController(Controller):
         self._n_u = N
         self._soft = self.qp.cbf is not None and features.soft
         self._nv = N + (1 if self._soft else 0)
-        self.observer = DisturbanceObserver(model, settings.pole) if features.dob else None
+        # The estimator: the DOB (with features.dob) or, given `kalman`, the Kalman filter, which
+        # also filters the state; a variant without disturbance compensation then ignores its
+        # d_hat (estimated into a scratch buffer, the d_hat of w stays 0).
+        self.observer: DisturbanceObserver | KalmanObserver | None = (
+            KalmanObserver(model, kalman) if kalman is not None
+            else DisturbanceObserver(model, settings.pole) if features.dob else None)
+        self._d_unused = None if features.dob else np.zeros(model.Bd.shape[1])
         self._margin_fn: AdaptiveMargin | None = None
         margin_fixed = np.zeros(N + 1)
         if self.qp.cbf is not None:
-            if features.margin is Margin.ADAPTIVE and self.observer is not None:
+            if (features.margin is Margin.ADAPTIVE and features.dob
+                    and self.observer is not None):
                 # With a torque in flight, the increment over two samples (cbf module doc).
                 self._margin_fn = AdaptiveMargin(
                     self.qp.cbf, self.observer.eigenvalue, settings.margin_scale,
@@ -331,8 +340,8 @@ class MpcController(Controller):
             y_min, y_max = lim.lower, lim.upper
             reference = y_min if reference < y_min else y_max if reference > y_max else reference
         w[self._i_ref] = reference
-        if self.observer is not None:
-            self.observer.estimate(x, out=d_hat)  # d_hat stays 0 without the observer
+        if self.observer is not None:  # d_hat stays 0 without disturbance compensation
+            self.observer.estimate(x, out=d_hat if self._d_unused is None else self._d_unused)
         if self._margin_fn is not None:
             self._margin_fn(d_hat, out=self._m)
         out = self._out

@@ -4,20 +4,22 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from sdc_hil.schema.controller import ControllerSettings, Margin
+from sdc_hil.schema.controller import ControllerSettings, Estimator, Margin
 from sdc_hil.schema.limits import Limits
-from sdc_hil.schema.scenario import Scenario, input_delay
+from sdc_hil.schema.scenario import Scenario, estimator, input_delay
 
 from .controller import Controller
+from .kalman import KalmanNoise
 from .lqr import LqrCbfController
 from .model import DiscreteModel, discretize
 from .mpc import MpcController, MpcFeatures
 
-Factory = Callable[[DiscreteModel, ControllerSettings, Limits], Controller]
+# The last argument: the Kalman filter's noise, or None for the paper's DOB.
+Factory = Callable[[DiscreteModel, ControllerSettings, Limits, KalmanNoise | None], Controller]
 
 
 def _mpc(features: MpcFeatures) -> Callable[[str], Factory]:
-    return lambda name: lambda m, s, lim: MpcController(name, m, s, lim, features)
+    return lambda name: lambda m, s, lim, kf: MpcController(name, m, s, lim, features, kf)
 
 
 _MPC_VARIANTS: dict[str, tuple[str, MpcFeatures]] = {
@@ -44,23 +46,29 @@ SHORT: dict[str, str] = {
 FACTORIES: dict[str, Factory] = {
     name: _mpc(features)(name) for name, (_, features) in _MPC_VARIANTS.items()
 }
-FACTORIES["lqr_cbf"] = lambda m, s, lim: LqrCbfController("lqr_cbf", m, s, lim)
+FACTORIES["lqr_cbf"] = lambda m, s, lim, kf: LqrCbfController("lqr_cbf", m, s, lim, kf)
 
 
 def make_controller(
-    name: str, model: DiscreteModel, settings: ControllerSettings, limits: Limits
+    name: str, model: DiscreteModel, settings: ControllerSettings, limits: Limits,
+    kalman: KalmanNoise | None = None,
 ) -> Controller:
+    """The named controller; with `kalman`, estimating its state and disturbances with the
+    Kalman filter of that noise instead of taking the measured velocities (and the DOB)."""
     try:
         factory = FACTORIES[name]
     except KeyError:
         raise ValueError(
             f"unknown controller {name!r}; choose from {', '.join(FACTORIES)}"
         ) from None
-    return factory(model, settings, limits)
+    return factory(model, settings, limits, kalman)
 
 
 def scenario_controller(s: Scenario, name: str) -> Controller:
     """The named controller on the scenario's nominal model, limits and settings, predicting
-    with the input delay the scenario's drive implies (or its controller says)."""
+    with the input delay the scenario's drive implies (or its controller says), with the
+    estimator `scenario.estimator` resolves (the Kalman filter's noise from its encoders)."""
     model = discretize(s.nominal, s.ts, s.discretization, input_delay(s))
-    return make_controller(name, model, s.controller, s.limits)
+    kalman = (KalmanNoise.of(s.controller, s.encoders) if estimator(s) is Estimator.KALMAN
+              else None)
+    return make_controller(name, model, s.controller, s.limits, kalman)

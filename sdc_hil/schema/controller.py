@@ -18,6 +18,14 @@ class Margin(str, Enum):
     FIXED = "fixed"  # worst-case tightening of a robust MPC
 
 
+class Estimator(str, Enum):
+    """Where the velocities and the disturbance estimate come from (core/observer.py,
+    core/kalman.py)."""
+
+    DOB = "dob"  # the paper's DOB (20) on the measured state, velocities from the drive
+    KALMAN = "kalman"  # Kalman filter on the disturbance-augmented model, positions only
+
+
 @dataclass(frozen=True)
 class ControllerSettings:
     """Controller tuning: the paper's N = 10, Q = 1e4, p = -100, but R = 1e-2 (see r)."""
@@ -44,8 +52,25 @@ class ControllerSettings:
     # s from the sample to when its torque acts; None: what the drive's timing implies (one
     # period for a synchronous drive, its latency for one that applies torque on receipt)
     input_delay_s: float | None = None
+    # None: kalman where the velocities are the encoders' difference quotients or the encoders
+    # are noisier than a count, else dob (scenario.estimator; docs/controller.md, "Estimator")
+    estimator: Estimator | None = None
+    # The Kalman filter's measurement noise: quantization (a count^2 / 12) plus this std in
+    # counts on each encoder; None: the encoders' noise_counts.
+    kalman_noise_counts: float | None = None
+    # Its process noise, std per sample: on both velocities (rad/s, model error) and on the
+    # disturbances' random walks (rad/s^2).
+    kalman_velocity_noise: float = 1.0e-3
+    kalman_d1_noise: float = 20.0
+    kalman_d2_noise: float = 20.0
 
     def __post_init__(self) -> None:
+        if self.estimator is not None:
+            try:  # a plain string from code is taken as its member
+                object.__setattr__(self, "estimator", Estimator(self.estimator))
+            except ValueError:
+                raise ValueError(f"estimator must be 'dob' or 'kalman', got "
+                                 f"{self.estimator!r}") from None
         if self.horizon < 1:
             raise ValueError(f"horizon N must be at least 1, got {self.horizon}")
         if not self.pole < 0:
@@ -56,6 +81,11 @@ class ControllerSettings:
                      "margin_scale", "margin_cap", "robust_d1_max", "robust_d2_max"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
+        for name in ("kalman_noise_counts", "kalman_velocity_noise", "kalman_d1_noise",
+                     "kalman_d2_noise"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and non-negative, got {value}")
         if self.input_delay_s is not None and not (
                 math.isfinite(self.input_delay_s) and self.input_delay_s >= 0):
             raise ValueError(f"input_delay_s must be finite and >= 0, got {self.input_delay_s}")

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .controller import CONTROLLERS, ControllerSettings
+from .controller import CONTROLLERS, ControllerSettings, Estimator
 from .drive import DriveTiming
-from .encoders import EncoderParams
+from .encoders import EncoderParams, VelocitySource
 from .limits import Limits
 from .load import LoadProfile
 from .loader import build, load_yaml
@@ -123,6 +123,24 @@ def input_delay(s: Scenario) -> float:
     """The delay the controller models: its own setting, else what the drive implies."""
     delay = s.controller.input_delay_s
     return s.drive.input_delay(s.ts) if delay is None else delay
+
+
+# Counts of encoder noise (std) above which the Kalman filter is the default estimator: up to
+# a count is the high-precision encoders the paper's DOB is used with (the built-in 0.5).
+KALMAN_NOISE_COUNTS = 1.0
+
+
+def estimator(s: Scenario) -> Estimator:
+    """The estimator the controller uses: its own setting, else the Kalman filter where the
+    velocities are difference quotients of the counts or the encoders are noisier than
+    KALMAN_NOISE_COUNTS, else the paper's DOB."""
+    if s.controller.estimator is not None:
+        return s.controller.estimator
+    enc = s.encoders
+    if (enc.velocity_source is VelocitySource.DIFFERENCE
+            or enc.noise_counts > KALMAN_NOISE_COUNTS):
+        return Estimator.KALMAN
+    return Estimator.DOB
 
 
 def load_scenario(path: str | Path) -> Scenario:
