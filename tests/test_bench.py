@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from sdc_hil.experiments import bench
+from sdc_hil.schema.controller import Estimator
 from sdc_hil.schema.scenario import load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
@@ -76,3 +77,23 @@ def test_cli_rejects_a_bad_pass_count() -> None:
     run = subprocess.run([sys.executable, "-m", "sdc_hil.cli", "bench", "--passes", "0"],
                          cwd=REPO, capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and "--passes" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_the_kalman_variant_is_benched_on_the_same_loop() -> None:
+    out = io.StringIO()
+    report = bench.run_bench(horizons=(10,), steps=20, warmup=10, passes=1, out=out,
+                             pin_cpu=False, estimator_=Estimator.KALMAN)
+    assert report["context"]["estimator"] == "kalman"
+    assert "sdc_mpc (kalman) on table1_limit_0.50.yaml" in out.getvalue()
+    assert report["horizons"]["10"]["fallbacks"] == 0
+    default = bench.run_bench(horizons=(5,), steps=5, warmup=2, passes=1, out=io.StringIO(),
+                              pin_cpu=False)
+    assert default["context"]["estimator"] == "dob"  # the Table 1 scenario's
+
+
+@pytest.mark.parametrize("args", [["--estimator", "luenberger"],
+                                  ["--loop", "--estimator", "kalman"]])
+def test_cli_rejects_a_bad_estimator(args: list[str]) -> None:
+    run = subprocess.run([sys.executable, "-m", "sdc_hil.cli", "bench", *args],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "--estimator" in run.stderr and "Traceback" not in run.stderr

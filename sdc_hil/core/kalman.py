@@ -13,7 +13,7 @@ noise (controller.kalman_*) is a tuning.
 The gain is the steady-state one, from the DARE: the model and both covariances are constant,
 so the time-varying gain converges to it within tens of samples, and a constant gain keeps the
 step to two small products (no covariance update on the 1 kHz path). The filter starts from the
-first measurement (velocities and disturbances 0).
+first measured positions, at rest, with the disturbances at 0.
 
 Same interface as observer.DisturbanceObserver (`estimate`, `advance`, `advance_stacked`,
 `correct_input`, `reset`, `eigenvalue`), so every controller takes either. `estimate` also
@@ -147,12 +147,13 @@ class KalmanObserver:
 
     def estimate(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Correct with the measured positions x[0], x[2]; writes the filtered joint state over
-        x[:4] and returns d_hat (into `out` when given). The first call starts from x with the
-        disturbances at 0."""
+        x[:4] and returns d_hat (into `out` when given). The first call starts from the measured
+        positions, at rest, the disturbances at 0."""
         zy, nz = self._zy, self._prior.shape[0]
         if not self._primed:
-            self._prior[:N_JOINT] = x[:N_JOINT]
-            self._prior[N_JOINT:] = 0.0
+            self._prior[:] = 0.0
+            self._prior[0] = x[0]
+            self._prior[2] = x[2]
             self._primed = True
         zy[nz] = x[0]
         zy[nz + 1] = x[2]

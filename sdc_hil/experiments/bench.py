@@ -43,8 +43,8 @@ import piqp
 from sdc_hil.core.mpc import MpcController, new_solver
 from sdc_hil.core.registry import scenario_controller
 from sdc_hil.fileio import finite_or_null, write_json_atomic
-from sdc_hil.schema.controller import ControllerSettings
-from sdc_hil.schema.scenario import Scenario, load_scenario, scenario_dir
+from sdc_hil.schema.controller import ControllerSettings, Estimator
+from sdc_hil.schema.scenario import Scenario, estimator, load_scenario, scenario_dir
 from sdc_hil.tables import Column, Table
 
 from .runner import drive_plant, encoders_of, plant_of
@@ -560,8 +560,12 @@ def run_bench(
     scenario: str | Path | None = None,
     pin_cpu: bool = True,
     passes: int = PASSES,
+    estimator_: Estimator | None = None,
 ) -> dict[str, Any]:
     """Run the bench, print the table to `out` (default stdout), optionally write JSON.
+
+    `estimator_` overrides the scenario's estimator (the Table 1 scenario's is the DOB): the
+    Kalman filter runs on the same closed loop, from the positions alone.
 
     Returns the figures that go into the JSON file: context, per-horizon timings (us) and
     agreement, skipped solvers, the targets with pass flags, the paper's and peers' figures.
@@ -572,6 +576,8 @@ def run_bench(
                          f"{passes}, {warmup}")
     path = Path(scenario) if scenario is not None else default_scenario()
     sc = load_scenario(path)
+    if estimator_ is not None:
+        sc = replace(sc, controller=replace(sc.controller, estimator=estimator_))
     available = [s for s in SOLVERS if _importable(s.module)]
     skipped = sorted({s.module for s in SOLVERS if s not in available})
     load_before = _loadavg()
@@ -588,7 +594,8 @@ def run_bench(
         "quadprog": _version("quadprog"),
         "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"),
         "loadavg_1min": {"before": load_before, "after": _loadavg()},
-        "scenario": str(path), "controller": CONTROLLER, "runtime_s": elapsed,
+        "scenario": str(path), "controller": CONTROLLER, "estimator": estimator(sc).value,
+        "runtime_s": elapsed,
         "solver_budget_s": SOLVER_BUDGET_S, "passes": passes,
     }
     report = {
@@ -628,8 +635,8 @@ def _print(report: dict[str, Any], per_n: dict[int, dict[str, Any]], out: IO[str
 def _print_context(report: dict[str, Any], out: IO[str]) -> None:
     ctx = report["context"]
     w = out.write
-    w(f"sdc-hil bench: {ctx['controller']} on {Path(ctx['scenario']).name}, "
-      f"lockstep closed loop\n")
+    w(f"sdc-hil bench: {ctx['controller']} ({ctx['estimator']}) on "
+      f"{Path(ctx['scenario']).name}, lockstep closed loop\n")
     w(f"CPU {ctx['cpu']} ({ctx['cpus']} cpus, {ctx['affinity']}); Python {ctx['python']}, "
       f"numpy {ctx['numpy']}, piqp {ctx['piqp']}")
     for name in ("daqp", "osqp", "quadprog"):

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 from sdc_hil.cli_args import capture_path, controller, controllers
 from sdc_hil.errors import SdcError
 from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
+from sdc_hil.schema.controller import Estimator
 
 if TYPE_CHECKING:
     from sdc_hil.bus.site import EmulatorSite
@@ -59,6 +60,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.loop and args.passes is not None:
         raise SdcError("bench: --passes is for the solver bench, not --loop (one real-time run)")
+    if args.loop and args.estimator is not None:
+        raise SdcError("bench: --estimator is for the solver bench, not --loop")
     if args.loop:
         from .loop_bench import run_loop_bench
 
@@ -70,7 +73,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import PASSES, run_bench
 
     run_bench(horizons=tuple(args.horizons), json_path=args.json, out=sys.stdout,
-              passes=args.passes or PASSES)
+              passes=args.passes or PASSES,
+              estimator_=Estimator(args.estimator) if args.estimator else None)
     return 0
 
 
@@ -180,6 +184,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    metavar="N", help="horizons to measure (default 5 10 20 40)")
     b.add_argument("--passes", type=positive_int, default=None, metavar="K",
                    help="timed passes over the same steps; each step's best is kept (default 5)")
+    b.add_argument("--estimator", choices=[e.value for e in Estimator], default=None,
+                   help="the benched SDC-MPC's estimator: dob (the Table 1 scenario's) or "
+                        "kalman (positions only)")
     b.add_argument("--loop", action="store_true",
                    help="instead: the loop in real time against the emulator (1 and 2 kHz)")
     b.add_argument("--seconds", type=positive_float, default=10.0,
