@@ -104,7 +104,8 @@ def test_error_dynamics_are_stable_and_the_margin_eigenvalue_in_range() -> None:
     lam = KalmanObserver(m, NOISE).eigenvalue
     assert 0.0 < lam < 1.0
     # Noisier encoders: a slower filter, so a larger equivalent eigenvalue.
-    quiet = KalmanNoise.of(ControllerSettings(), EncoderParams(noise_counts=0.0))
+    quiet = KalmanNoise.of(ControllerSettings(kalman_min_noise_counts=0.0),
+                           EncoderParams(noise_counts=0.0))
     assert KalmanObserver(m, quiet).eigenvalue < lam
 
 
@@ -113,9 +114,15 @@ def test_measurement_noise_from_the_encoders_and_the_setting() -> None:
     n = KalmanNoise.of(ControllerSettings(), enc)
     assert_allclose(n.motor_var, (1 / 12 + 25.0) * RES**2, rtol=1e-12)
     assert_allclose(n.link_var, (1 / 12 + 25.0) * (2 * RES) ** 2, rtol=1e-12)
-    n2 = KalmanNoise.of(ControllerSettings(kalman_noise_counts=0.0), enc)
-    assert_allclose(n2.motor_var, RES**2 / 12, rtol=1e-12)  # quantization alone
     assert_allclose(n.d2_var, ControllerSettings().kalman_d2_noise ** 2)
+    # Finer encoders are taken as kalman_min_noise_counts (5) noisy; noisier ones as they are.
+    fine = KalmanNoise.of(ControllerSettings(), EncoderParams(noise_counts=0.0))
+    assert_allclose(fine.motor_var, (1 / 12 + 25.0) * RES**2, rtol=1e-12)
+    coarse = KalmanNoise.of(ControllerSettings(), EncoderParams(noise_counts=8.0))
+    assert_allclose(coarse.motor_var, (1 / 12 + 64.0) * RES**2, rtol=1e-12)
+    bare = KalmanNoise.of(ControllerSettings(kalman_min_noise_counts=0.0),
+                          EncoderParams(noise_counts=0.0))
+    assert_allclose(bare.motor_var, RES**2 / 12, rtol=1e-12)  # quantization alone
 
 
 def test_correct_input_equals_advancing_with_the_applied_torque() -> None:
@@ -172,16 +179,18 @@ def test_default_estimator_rule() -> None:
 
 def test_estimator_key_in_a_scenario_file(tmp_path: Path) -> None:
     good = tmp_path / "good.yaml"
-    good.write_text("name: g\ncontroller: {estimator: kalman, kalman_noise_counts: 2.0}\n")
+    good.write_text("name: g\ncontroller: {estimator: kalman, kalman_min_noise_counts: 2.0}\n")
     s = load_scenario(good)
     assert s.controller.estimator is Estimator.KALMAN and estimator(s) is Estimator.KALMAN
+    assert s.controller.kalman_min_noise_counts == 2.0
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: b\ncontroller: {estimator: luenberger}\n")
     with pytest.raises(ConfigError, match="controller.estimator"):
         load_scenario(bad)
-    bad.write_text("name: b\ncontroller: {kalman_d1_noise: -1.0}\n")
-    with pytest.raises(ConfigError, match="kalman_d1_noise"):
-        load_scenario(bad)
+    for key in ("kalman_d1_noise", "kalman_min_noise_counts"):
+        bad.write_text(f"name: b\ncontroller: {{{key}: -1.0}}\n")
+        with pytest.raises(ConfigError, match=key):
+            load_scenario(bad)
     with pytest.raises(ValueError, match="estimator"):
         ControllerSettings(estimator="luenberger")  # type: ignore[arg-type]
 

@@ -7,8 +7,11 @@ The model (15) augmented with the disturbances as random walks (the paper's futu
 
 With an input delay the torque in flight u(t-1) is a known input (the controller sent it), not a
 state to estimate. The measurement noise is each encoder's quantization, one count q gives
-q^2 / 12, plus the configured Gaussian noise (encoders.noise_counts) in counts; the process
-noise (controller.kalman_*) is a tuning.
+q^2 / 12, plus its Gaussian noise in counts (encoders.noise_counts), taken as at least
+controller.kalman_min_noise_counts: quantization is white only while the joint moves many
+counts a sample, and at rest it is a slowly varying bias a filter trusting q^2 / 12 follows (a
+filter that fast made the closed loop cross the limit under the load step: docs/controller.md,
+"Estimator"). The process noise (controller.kalman_*) is a tuning.
 
 The gain is the steady-state one, from the DARE: the model and both covariances are constant,
 so the time-varying gain converges to it within tens of samples, and a constant gain keeps the
@@ -60,8 +63,7 @@ class KalmanNoise:
     @classmethod
     def of(cls, settings: ControllerSettings, encoders: EncoderParams) -> KalmanNoise:
         """From the encoders' resolution and noise and the controller's process noise."""
-        noise = (encoders.noise_counts if settings.kalman_noise_counts is None
-                 else settings.kalman_noise_counts)
+        noise = max(encoders.noise_counts, settings.kalman_min_noise_counts)
         counts_var = 1.0 / 12.0 + noise**2  # quantization + Gaussian, counts^2
         motor_res = 2.0 * math.pi / encoders.motor_counts_per_rev
         link_res = 2.0 * math.pi / encoders.link_counts_per_rev

@@ -55,9 +55,10 @@ class ControllerSettings:
     # None: kalman where the velocities are the encoders' difference quotients or the encoders
     # are noisier than a count, else dob (scenario.estimator; docs/controller.md, "Estimator")
     estimator: Estimator | None = None
-    # The Kalman filter's measurement noise: quantization (a count^2 / 12) plus this std in
-    # counts on each encoder; None: the encoders' noise_counts.
-    kalman_noise_counts: float | None = None
+    # The Kalman filter's measurement noise: quantization (a count^2 / 12) plus Gaussian noise of
+    # the encoders' noise_counts, but at least this std in counts (docs/controller.md,
+    # "Estimator": a filter trusting finer counts than this made the loop cross the limit).
+    kalman_min_noise_counts: float = 5.0
     # Its process noise, std per sample: on both velocities (rad/s, model error) and on the
     # disturbances' random walks (rad/s^2).
     kalman_velocity_noise: float = 1.0e-3
@@ -81,10 +82,10 @@ class ControllerSettings:
                      "margin_scale", "margin_cap", "robust_d1_max", "robust_d2_max"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
-        for name in ("kalman_noise_counts", "kalman_velocity_noise", "kalman_d1_noise",
+        for name in ("kalman_min_noise_counts", "kalman_velocity_noise", "kalman_d1_noise",
                      "kalman_d2_noise"):
             value = getattr(self, name)
-            if value is not None and not (math.isfinite(value) and value >= 0):
+            if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and non-negative, got {value}")
         if self.input_delay_s is not None and not (
                 math.isfinite(self.input_delay_s) and self.input_delay_s >= 0):
