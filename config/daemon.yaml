@@ -4,6 +4,7 @@
 # override the keys (`sdc-hil run --help`).
 
 scenario: table2_group1   # built-in name or file: controller settings, nominal model, limits
+                          # (its controller.estimator: dob | kalman, docs/controller.md)
 controller: sdc_mpc
 start: disabled           # disabled: nothing moves until `sdc-hil enable`; scenario: follow it
 # seconds: 600            # run time; left out: until `systemctl stop` (SIGTERM)

@@ -187,8 +187,9 @@ def test_estimator_key_in_a_scenario_file(tmp_path: Path) -> None:
     bad.write_text("name: b\ncontroller: {estimator: luenberger}\n")
     with pytest.raises(ConfigError, match="controller.estimator"):
         load_scenario(bad)
-    for key in ("kalman_d1_noise", "kalman_min_noise_counts"):
-        bad.write_text(f"name: b\ncontroller: {{{key}: -1.0}}\n")
+    for key, value in (("kalman_d1_noise", "0.0"), ("kalman_d2_noise", ".inf"),
+                       ("kalman_min_noise_counts", "-1.0"), ("kalman_velocity_noise", ".nan")):
+        bad.write_text(f"name: b\ncontroller: {{{key}: {value}}}\n")
         with pytest.raises(ConfigError, match=key):
             load_scenario(bad)
     with pytest.raises(ValueError, match="estimator"):

@@ -82,11 +82,14 @@ class ControllerSettings:
                      "margin_scale", "margin_cap", "robust_d1_max", "robust_d2_max"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
-        for name in ("kalman_min_noise_counts", "kalman_velocity_noise", "kalman_d1_noise",
-                     "kalman_d2_noise"):
+        for name in ("kalman_min_noise_counts", "kalman_velocity_noise"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and non-negative, got {value}")
+        for name in ("kalman_d1_noise", "kalman_d2_noise"):  # 0: that disturbance never learnt
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be finite and positive, got {value}")
         if self.input_delay_s is not None and not (
                 math.isfinite(self.input_delay_s) and self.input_delay_s >= 0):
             raise ValueError(f"input_delay_s must be finite and >= 0, got {self.input_delay_s}")
