@@ -51,14 +51,14 @@ class KalmanNoise:
     d2_var: float
 
     def __post_init__(self) -> None:
-        for name in ("motor_var", "link_var"):
+        # A disturbance without process noise would never be estimated (its gain tends to 0).
+        for name in ("motor_var", "link_var", "d1_var", "d2_var"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and positive, got {value}")
-        for name in ("velocity_var", "d1_var", "d2_var"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be finite and non-negative, got {value}")
+        if not (math.isfinite(self.velocity_var) and self.velocity_var >= 0):
+            raise ValueError(f"velocity_var must be finite and non-negative, got "
+                             f"{self.velocity_var}")
 
     @classmethod
     def of(cls, settings: ControllerSettings, encoders: EncoderParams) -> KalmanNoise:
