@@ -8,7 +8,8 @@ filter clips its torque to the interval of `cbf.one_step_bounds`. When that inte
 torque bounds do not intersect the filter keeps the torque bound on the side of the violated
 limit ("filter-dependent" feasibility, Table 4) and counts the step as relaxed. A bounded link
 angle (limits.output link or both) adds the interval of its fourth-order condition with the
-torque held over four samples (cbf.held_chain_bounds), and the LQR then tracks the link.
+torque held over four samples (cbf.held_chain_bounds), and the LQR then tracks the link. Given a
+Kalman filter it acts on the filtered state (its disturbance estimate unused, as without a DOB).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from sdc_hil.schema.limits import Limits
 
 from .cbf import LINK_ORDER, chain_coefficients, held_chain_bounds, one_step_bounds
 from .controller import Controller, StepInfo
+from .kalman import KalmanNoise, KalmanObserver
 from .model import DiscreteModel, steady_state_map
 from .prediction import gear_ratio, link_row
 
@@ -66,7 +68,8 @@ class LqrCbfController(Controller):
     limits: Limits
 
     def __init__(
-        self, name: str, model: DiscreteModel, settings: ControllerSettings, limits: Limits
+        self, name: str, model: DiscreteModel, settings: ControllerSettings, limits: Limits,
+        kalman: KalmanNoise | None = None,
     ) -> None:
         super().__init__(name, model.n)
         out = limits.output
@@ -84,12 +87,38 @@ class LqrCbfController(Controller):
         T = steady_state_map(model)
         self._x_bar_r = T[: model.n, model.n]
         self._u_bar_r = float(T[model.n, model.n])
+        self.observer = KalmanObserver(model, kalman) if kalman is not None else None
+        self._d_unused = np.zeros(model.Bd.shape[1])
+        self._u_advanced = 0.0  # the torque the filter last advanced with
+
+    def reset(self) -> None:
+        super().reset()
+        self._u_advanced = 0.0
+        if self.observer is not None:
+            self.observer.reset()
+
+    def applied(self, u: float) -> None:
+        super().applied(u)
+        if self.observer is not None:
+            self.observer.correct_input(u - self._u_advanced)
+            self._u_advanced = u
 
     def _compute(self, x: np.ndarray, reference: float, info: StepInfo) -> float:
-        m, lim, s = self.model, self.limits, self.settings
+        m, lim = self.model, self.limits
+        if self.observer is not None:
+            self.observer.estimate(x, out=self._d_unused)  # x becomes the filtered state
         reference = min(max(reference, lim.lower), lim.upper)  # as MpcController with a CBF
         u_nom = self._u_bar_r * reference - float(self.K @ (x - self._x_bar_r * reference))
         info.status = "filtered"
+        u = self._filtered(m, x, u_nom, info)
+        if self.observer is not None:
+            self._u_advanced = min(max(u, lim.torque_min), lim.torque_max)  # the torque applied
+            self.observer.advance(x, self._d_unused, self._u_advanced)
+        return u
+
+    def _filtered(self, m: DiscreteModel, x: np.ndarray, u_nom: float, info: StepInfo) -> float:
+        """u_nom through the CBF filters of the bounded angles."""
+        lim, s = self.limits, self.settings
         u_min, u_max = lim.torque_min, lim.torque_max
         y = float(m.C @ x)
         if self._link_a is not None:

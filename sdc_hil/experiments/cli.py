@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 from sdc_hil.cli_args import capture_path, controller, controllers
 from sdc_hil.errors import SdcError
 from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
+from sdc_hil.schema.controller import Estimator
 from sdc_hil.schema.scenario import scenario_dir
 
 if TYPE_CHECKING:
@@ -60,6 +61,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.loop and args.passes is not None:
         raise SdcError("bench: --passes is for the solver bench, not --loop (one real-time run)")
+    if args.loop and args.estimator is not None:
+        raise SdcError("bench: --estimator is for the solver bench, not --loop")
     if args.loop:
         from .loop_bench import run_loop_bench
 
@@ -75,7 +78,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         path = Path(args.scenario)
         scenario = path if path.exists() else scenario_dir() / f"{args.scenario}.yaml"
     run_bench(horizons=tuple(args.horizons), json_path=args.json, out=sys.stdout,
-              passes=args.passes or PASSES, scenario=scenario)
+              passes=args.passes or PASSES, scenario=scenario,
+              estimator_=Estimator(args.estimator) if args.estimator else None)
     return 0
 
 
@@ -224,6 +228,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     b.add_argument("--scenario", metavar="FILE|NAME", default=None,
                    help="the closed loop to time (default table1_limit_0.50; link_gear1 "
                         "for the link-side rows)")
+    b.add_argument("--estimator", choices=[e.value for e in Estimator], default=None,
+                   help="the benched SDC-MPC's estimator: dob (the Table 1 scenario's) or "
+                        "kalman (positions only)")
     b.add_argument("--loop", action="store_true",
                    help="instead: the loop in real time against the emulator (1 and 2 kHz)")
     b.add_argument("--seconds", type=positive_float, default=10.0,
