@@ -17,8 +17,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import ctypes
+import ctypes.util
 import json
 import logging
+import os
 import signal
 import sys
 from pathlib import Path
@@ -64,8 +67,21 @@ def parser() -> argparse.ArgumentParser:
                    help="stop after S seconds (default: until SIGTERM/SIGINT)")  # fmt: skip
     p.add_argument("--trace", type=Path, default=None, metavar="OUT.npz",
                    help="write the true-plant trace here on exit")  # fmt: skip
+    p.add_argument("--parent-pid", type=int_in(1, what="process id"), default=None,
+                   metavar="PID", help="stop (as on SIGTERM) when process PID, our parent, "
+                   "ends: a controller killed by SIGKILL leaves no emulator behind")
     p.add_argument("--verbose", "-v", action="store_true", help="debug logging")
     return p
+
+
+PR_SET_PDEATHSIG = 1  # <sys/prctl.h>
+
+
+def _follow_parent(pid: int) -> bool:
+    """SIGTERM to us when our parent ends (Linux prctl); False if it has ended already."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    return os.getppid() == pid  # checked after: a parent gone before the prctl is missed by it
 
 
 def _fail(message: str, code: int) -> int:
@@ -75,6 +91,8 @@ def _fail(message: str, code: int) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    if args.parent_pid is not None and not _follow_parent(args.parent_pid):
+        return _fail(f"the parent process {args.parent_pid} has ended", 1)
     try:
         rig = RigConfig.from_file(args.rig)
     except ConfigError as exc:
@@ -113,15 +131,18 @@ async def _serve(emulator: Emulator, duration: float | None, trace: Path | None)
     except (can.CanError, OSError) as exc:
         log.error("bus failed: %s", exc)
         code = 1
-    d = emulator.drive
-    print("STOPPED " + json.dumps({"state": d.state.value, "applied_torque": d.applied_torque,
-                                   "fault": d.fault_code.name}), flush=True)
     if trace is not None:
         try:
             emulator.save_trace(trace)
         except OSError as exc:
             return _fail(f"cannot write trace {trace}: {exc.strerror or exc}", 1)
         log.info("trace: %d SYNCs -> %s", len(emulator.trace()), trace)
+    d = emulator.drive
+    try:
+        print("STOPPED " + json.dumps({"state": d.state.value, "applied_torque": d.applied_torque,
+                                       "fault": d.fault_code.name}), flush=True)
+    except BrokenPipeError:  # our parent has gone: no one to tell
+        sys.stdout = None  # type: ignore[assignment]  # nor at exit, when Python flushes it
     return code
 
 

@@ -749,3 +749,43 @@ def test_cli_stops_cleanly_on_a_signal(tmp_path: Path, sig: signal.Signals) -> N
             proc.wait()
     assert proc.returncode == 0, err
     assert trace.exists() and "Traceback" not in err
+
+
+PARENT = """
+import sys, time
+from pathlib import Path
+from firmware_sim.emulator import Clock
+from sdc_hil.bus.emulated import EmulatorProcess
+from sdc_hil.bus.session import BusChannel
+emu = EmulatorProcess(Path(sys.argv[1]), BusChannel("virtual", "orphan-test"), Clock.LOCKSTEP,
+                      Path(sys.argv[2]))
+emu.wait_ready(120)
+print(emu.pid, flush=True)
+time.sleep(600)
+"""
+
+
+@pytest.mark.timeout(300)
+def test_an_emulator_process_ends_with_the_controller_that_started_it(tmp_path: Path) -> None:
+    """A controller killed by SIGKILL (no chance to stop its emulator) leaves none behind:
+    the emulator process takes its parent's end as SIGTERM (--parent-pid)."""
+    parent = subprocess.Popen([sys.executable, "-c", PARENT, str(RIG_FILE),
+                               str(tmp_path / "trace.npz")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert parent.stdout is not None
+        child = int(parent.stdout.readline())
+    finally:
+        parent.kill()
+        parent.wait()
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        try:  # gone, or a zombie its new parent has not reaped yet
+            if Path(f"/proc/{child}/stat").read_text().split(") ")[1][0] == "Z":
+                break
+        except (FileNotFoundError, ProcessLookupError):
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(child, signal.SIGKILL)
+        pytest.fail("the emulator outlived the controller that started it")
+    assert (tmp_path / "trace.npz").exists(), "it stopped as on SIGTERM: trace written"

@@ -197,7 +197,8 @@ class EmulatorProcess:
                  extra: list[str] | None = None) -> None:
         cmd = [sys.executable, "-u", "-m", "firmware_sim", "--rig", str(rig_file),
                "--interface", transport.interface, "--channel", transport.channel,
-               "--clock", clock.value, "--trace", str(trace), *(extra or [])]
+               "--clock", clock.value, "--trace", str(trace),
+               "--parent-pid", str(os.getpid()), *(extra or [])]
         self.trace_path = trace
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=None, text=True)

@@ -29,6 +29,7 @@ from sdc_hil.errors import SdcError
 from sdc_hil.runtime.loop import predict, ramp_torque
 from sdc_hil.runtime.supervisor import Mode
 from sdc_hil.schema.drive import Application, DriveTiming
+from sdc_hil.schema.limits import LimitOutput
 from sdc_hil.schema.loop import ramp_cycles
 from sdc_hil.schema.scenario import Scenario, find_scenario
 from sdc_hil.telemetry.cycle_log import read_cycle_log, tracking
@@ -116,6 +117,13 @@ def replay_setup(capture: Path, *, scenario: str | None = None, controller: str 
         s = replace(s, drive=DriveTiming(application, latency))
     except ValueError as exc:
         raise SdcError(f"replay: {exc}") from None
+    bounded = doc.get("limits_output") if doc else None
+    if bounded is not None:  # the daemon's limits.output (the link by default), not the scenario's
+        try:
+            s = replace(s, limits=replace(s.limits, output=LimitOutput(bounded)))
+        except ValueError:
+            raise SdcError(f"{side}: limits_output: {bounded!r} is not one of "
+                           f"{', '.join(o.value for o in LimitOutput)}") from None
     ramp = stop_ramp_s if stop_ramp_s is not None else doc.get("stop_ramp_s", 0.2)
     if not isinstance(ramp, (int, float)) or not math.isfinite(ramp) or not 0 <= ramp <= 60:
         raise SdcError(f"replay: stop ramp must be 0 .. 60 s, got {ramp!r}")

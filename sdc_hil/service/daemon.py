@@ -247,6 +247,7 @@ def sidecar(cfg: ServiceConfig, p: Plan, bus: BusSpec, files: RunFiles,
         "scenario": cfg.scenario, "scenario_name": s.name, "controller": cfg.controller,
         "period_s": s.ts, "lockstep": p.settings.lockstep, "start": cfg.start.value,
         "drive": {"application": s.drive.application.value, "latency_s": s.drive.latency_s},
+        "limits_output": s.limits.output.value,  # the angle the controller bounded
         "stop_ramp_s": p.settings.stop_ramp_s, "node_id": bus.node_id,
         "calibration": cfg.calibration, "emulated": emulate,
         "bus": f"{bus.interface}:{bus.channel}",
