@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from .errors import SdcError
+from .errors import Interrupted, SdcError
 
 EXIT_USAGE = 2
 
@@ -37,8 +37,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from sdc_hil.runtime.foreground import Interrupted
-
     try:
         return int(args.func(args))
     except Interrupted as exc:

@@ -22,3 +22,9 @@ class FrameError(SdcError, ValueError):
 
 class BusError(SdcError, ConnectionError):
     """The CAN bus could not be opened or used."""
+
+
+class Interrupted(Exception):
+    """A foreground run was stopped by Ctrl-C; raised after its loop ended and the drive was
+    disabled. Here, not in runtime.foreground, so the entry point catches it without importing
+    the controller stack."""

@@ -19,12 +19,12 @@ import signal
 import threading
 from collections.abc import Iterator
 
+from sdc_hil.errors import Interrupted
+
 from .loop import ControlLoop, LoopResult
 from .realtime import gc_frozen
 
-
-class Interrupted(Exception):
-    """The run was stopped by Ctrl-C; raised after the loop ended and the drive was disabled."""
+__all__ = ["Interrupted", "ctrl_c_sets", "run_in_foreground"]
 
 
 @contextlib.contextmanager

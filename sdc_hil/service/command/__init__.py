@@ -1,6 +1,4 @@
-"""The running daemon's command socket: wire format, server, client and the CLI verbs."""
+"""The running daemon's command socket: wire format, server, client and the CLI verbs.
 
-from .server import CommandServer, CommandSocketError, Handler
-from .wire import Peer, Request, RequestError
-
-__all__ = ["CommandServer", "CommandSocketError", "Handler", "Peer", "Request", "RequestError"]
+Nothing is imported here: the CLI verbs import the client alone, and must not pay for the
+server's imports (the event loop, the bus, the controller) at every start."""
