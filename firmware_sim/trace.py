@@ -15,12 +15,17 @@ command that answered SYNC k-1 (0 for the first row).
 
 from __future__ import annotations
 
+import io
 import os
 import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
+
+from sdc_hil.fileio import check_output_path, read_bytes_bounded
+
+MAX_TRACE_BYTES = 1 << 30  # an hour at 1 kHz is about 320 MB
 
 
 @dataclass(frozen=True)
@@ -42,7 +47,7 @@ class RigTrace:
 
         A reader never sees half a file, and a crash leaves the previous trace in place.
         """
-        target = Path(path)
+        target = check_output_path(path)  # a FIFO or a device there is refused, not replaced
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
         try:
             with os.fdopen(fd, "wb") as f:
@@ -56,7 +61,7 @@ class RigTrace:
 
     @classmethod
     def from_file(cls, path: str | Path) -> RigTrace:
-        with np.load(path) as data:
+        with np.load(io.BytesIO(read_bytes_bounded(path, MAX_TRACE_BYTES))) as data:
             return cls(**{name: data[name] for name in data.files})
 
 

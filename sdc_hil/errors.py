@@ -16,6 +16,11 @@ class ConfigError(SdcError, ValueError):
         super().__init__(f"{where}: {reason}")
 
 
+class FileError(SdcError, OSError):
+    """A file could not be written as asked (not a regular file, no permission): names the
+    file and the reason. An OSError too, for the callers that handle those."""
+
+
 class FrameError(SdcError, ValueError):
     """A CAN frame failed validation (wrong DLC, unknown id, out-of-range value, bad counter)."""
 

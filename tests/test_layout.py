@@ -10,8 +10,9 @@
    layer) unless RANK says otherwise; a new package needs its rank in RANK. The four top
    packages are peers and may import each other, except `experiments`: only the entry point
    `sdc_hil/cli.py` imports it. Nothing imports `sdc_hil/cli.py`. `firmware_sim` (the drive and
-   plant side) may use only what the two sides share: the error root, the YAML schema, the
-   frame codec `sdc_hil/bus/frames.py` and the multicast bus `sdc_hil/bus/multicast.py`.
+   plant side) may use only what the two sides share: the error root, the bounded file reads
+   and atomic writes of `fileio`, the YAML schema, the frame codec `sdc_hil/bus/frames.py` and
+   the multicast bus `sdc_hil/bus/multicast.py`.
 2. `firmware_sim` is reached only through `sdc_hil/bus/emulated.py` and `sdc_hil/experiments/`
    (and the tests).
 3. The README's layout table names every package and module of `sdc_hil/` and `firmware_sim/`,
@@ -51,7 +52,7 @@ RANK = {
 ONLY_FROM_CLI = "sdc_hil.experiments"  # a peer of the top layer that only the entry point uses
 ENTRY_POINT = "sdc_hil.cli"
 # What firmware_sim may take from sdc_hil: the shared error root, schema and frame codec.
-FIRMWARE_MAY_USE = ("sdc_hil.errors", "sdc_hil.schema", "sdc_hil.bus.frames",
+FIRMWARE_MAY_USE = ("sdc_hil.errors", "sdc_hil.fileio", "sdc_hil.schema", "sdc_hil.bus.frames",
                     "sdc_hil.bus.multicast")
 # The only importers of firmware_sim inside sdc_hil (module names or package prefixes).
 FIRMWARE_GATES = ("sdc_hil.bus.emulated", "sdc_hil.experiments")

@@ -21,21 +21,20 @@ from typing import Any, TypeVar
 import yaml
 
 from sdc_hil.errors import ConfigError
+from sdc_hil.fileio import read_text_bounded
 
 T = TypeVar("T")
 
 
 def load_yaml(path: str | Path) -> tuple[dict[str, Any], str]:
-    """Parsed top-level mapping of a YAML file, and the name to put in error messages."""
+    """Parsed top-level mapping of a YAML file, and the name to put in error messages. The file
+    is read bounded (fileio.read_text_bounded: a regular file, at most 1 MiB)."""
     source = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(source, "", "file not found") from None
-    except OSError as exc:
-        raise ConfigError(source, "", f"cannot read: {exc.strerror or exc}") from None
+    text = read_text_bounded(path)
     try:
         data = yaml.safe_load(text)
+    except RecursionError:  # PyYAML's composer recurses once per nesting level
+        raise ConfigError(source, "", "malformed YAML: nested too deeply") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

@@ -1,19 +1,12 @@
-"""Trajectory files for `sdc-hil reference file PATH`: a CSV of `t,angle` lines.
+"""Trajectory files for `sdc-hil reference file PATH` as the daemon follows them: the points
+of trajectory_csv.py (the format, read bounded and checked) as arrays, loaded in a process of
+its own.
 
-    # a comment; blank lines are skipped; an optional first line `t,angle` is a header
-    0.0, 0.0
-    0.5, 0.2
-    2.0, 0.2
-
-Errors name the line but never echo it (nor a byte of it): the daemon reads a path a client
-names, and a reply must not show what some other file holds. For the same reason the daemon
-reads only files inside its trajectory directories (`socket.trajectory_dirs`), checked on the
-path with every symlink resolved, before it is opened and again on what was opened. A UTF-8
-byte-order mark at the start is skipped.
-
-t in s from the moment the reference is taken (first t >= 0, strictly increasing), angle in
-rad (link angle). Between points the reference is interpolated linearly; before the first
-point it is the first angle, after the last it holds the last one.
+The daemon reads only files inside its trajectory directories (`socket.trajectory_dirs`),
+checked on the path with every symlink resolved, before it is opened and again on what was
+opened: errors never echo a file's contents, and a client must not make the daemon read some
+other file. Between points the reference is interpolated linearly; before the first point it is
+the first angle, after the last it holds the last one.
 """
 
 from __future__ import annotations
@@ -21,9 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import os
-import stat
 import subprocess
 import sys
 import tempfile
@@ -33,48 +24,24 @@ from pathlib import Path
 import numpy as np
 
 from sdc_hil.errors import ConfigError
+from sdc_hil.fileio import read_text_bounded
 from sdc_hil.runtime.references import Trajectory
 from sdc_hil.threads import background_thread
 
+from .trajectory_csv import MAX_BYTES, MAX_POINTS, parse_rows
+
+__all__ = ["MAX_BYTES", "MAX_POINTS", "load_elsewhere", "load_trajectory", "parse_trajectory",
+           "steepest"]
 log = logging.getLogger(__name__)
 
-MAX_POINTS = 1_000_000  # far more than any test profile; bounds the daemon's memory and time
-MAX_BYTES = 32 * 1024 * 1024  # read at most this much: a path like /dev/zero never ends
 
-
-def _row(source: str, number: int, line: str) -> tuple[float, float]:
-    fields = [f.strip() for f in line.split(",")]
-    if len(fields) != 2:
-        raise ConfigError(source, f"line {number}", f"expected 't,angle', got {len(fields)} "
-                          "fields")
-    try:
-        t, angle = float(fields[0]), float(fields[1])
-    except ValueError:
-        raise ConfigError(source, f"line {number}", "expected two numbers") from None
-    if not (math.isfinite(t) and math.isfinite(angle)):
-        raise ConfigError(source, f"line {number}", "values must be finite")
-    return t, angle
+def _arrays(rows: list[tuple[float, float]], source: str) -> Trajectory:
+    data = np.array(rows)
+    return Trajectory(data[:, 0].copy(), data[:, 1].copy(), source=source)
 
 
 def parse_trajectory(text: str, source: str = "<trajectory>") -> Trajectory:
-    rows: list[tuple[float, float]] = []
-    for number, raw in enumerate(text.splitlines(), start=1):
-        line = raw.split("#", 1)[0].strip()
-        if not line or (not rows and line.replace(" ", "").lower() == "t,angle"):
-            continue
-        t, angle = _row(source, number, line)
-        if not rows and t < 0:
-            raise ConfigError(source, f"line {number}", f"the first t must be >= 0, got {t:g}")
-        if rows and not t > rows[-1][0]:
-            raise ConfigError(source, f"line {number}",
-                              f"t must increase strictly, got {t:g} after {rows[-1][0]:g}")
-        rows.append((t, angle))
-        if len(rows) > MAX_POINTS:
-            raise ConfigError(source, f"line {number}", f"more than {MAX_POINTS} points")
-    if not rows:
-        raise ConfigError(source, "", "no points: expected lines of 't,angle'")
-    data = np.array(rows)
-    return Trajectory(data[:, 0].copy(), data[:, 1].copy(), source=source)
+    return _arrays(parse_rows(text, source), source)
 
 
 def _inside(real: str, dirs: Sequence[str | Path]) -> bool:
@@ -98,31 +65,12 @@ def load_trajectory(path: str | Path, dirs: Sequence[str | Path] | None = None) 
     in a process of its own (load_elsewhere). `dirs`: only a file inside one of them."""
     name = str(path)
     _confine(name, os.path.realpath(path), dirs)
-    try:
-        # O_NONBLOCK: a FIFO at the path must not hang the open (it is refused just below).
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
-    except FileNotFoundError:
-        raise ConfigError(name, "", "file not found") from None
-    except OSError as exc:  # its strerror only: str(exc) may name a descriptor
-        raise ConfigError(name, "", f"cannot open: {exc.strerror}") from None
-    try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise ConfigError(name, "", "not a regular file")
-        with contextlib.suppress(OSError):  # what was opened, if a symlink was swapped in
+
+    def opened(fd: int) -> None:  # what was opened, if a symlink was swapped in meanwhile
+        with contextlib.suppress(OSError):
             _confine(name, os.readlink(f"/proc/self/fd/{fd}"), dirs)
-        with os.fdopen(fd, "rb", closefd=False) as f:
-            data = f.read(MAX_BYTES + 1)
-    except OSError as exc:
-        raise ConfigError(name, "", f"cannot read: {exc.strerror}") from None
-    finally:
-        os.close(fd)
-    if len(data) > MAX_BYTES:
-        raise ConfigError(name, "", f"larger than {MAX_BYTES} bytes")
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:  # its message shows the byte: not the file's business
-        raise ConfigError(name, "", f"not UTF-8 text (at byte {exc.start})") from None
-    return parse_trajectory(text, name)
+
+    return _arrays(parse_rows(read_text_bounded(path, MAX_BYTES, opened), name), name)
 
 
 def steepest(traj: Trajectory) -> float:

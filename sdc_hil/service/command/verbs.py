@@ -148,12 +148,12 @@ def cmd_limits(args: argparse.Namespace) -> int:
 
 def cmd_reference(args: argparse.Namespace) -> int:
     if args.kind == "file":
-        from .trajectory import load_trajectory
+        from .trajectory_csv import read_rows  # without numpy: the CLI starts fast
 
         # The daemon has its own working directory; check the file here to fail early.
         path = Path(args.path).resolve()
         try:
-            load_trajectory(path)
+            read_rows(path)
         except ConfigError as exc:
             print(f"sdc-hil: reference: {exc}", file=sys.stderr)
             return EXIT_USAGE
