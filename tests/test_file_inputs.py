@@ -186,3 +186,31 @@ def test_the_command_lines_refuse_the_class_in_one_line(kind: str, tmp_path: Pat
         assert len(lines) == 1 and lines[0].endswith(f"{path}: {reason}"), (name, r.stderr)
     if kind == "fifo":
         assert stat.S_ISFIFO(os.stat(path).st_mode)  # calibrate did not replace it
+
+
+# --- issue 13, class 10: a CSV that starts with a UTF-8 byte-order mark -------------------------
+
+@pytest.mark.parametrize("text", ["\ufefft,angle\n0,0\n1,0.1\n", "\ufeff0,0\n1,0.1\n",
+                                  "\ufeff# made in a spreadsheet\n0,0\n1,0.1\n"])
+def test_a_trajectory_csv_with_a_byte_order_mark_is_accepted(text: str, tmp_path: Path) -> None:
+    path = tmp_path / "bom.csv"
+    path.write_bytes(text.encode("utf-8"))
+    assert read_rows(path) == [(0.0, 0.0), (1.0, 0.1)]
+    traj = load_trajectory(path)
+    assert list(traj.t) == [0.0, 1.0] and list(traj.angle) == [0.0, 0.1]
+    # The CLI's own check passes it on to the daemon (exit 3: none is running), not exit 2.
+    r = _cli("reference", "file", str(path), "--socket", str(tmp_path / "none.sock"))
+    assert r.returncode == 3 and "no sdc-hil daemon" in r.stderr, r.stderr
+
+
+def test_a_byte_order_mark_elsewhere_is_still_refused(tmp_path: Path) -> None:
+    path = tmp_path / "mid.csv"
+    path.write_bytes("0,0\n\ufeff1,0.1\n".encode())
+    with pytest.raises(ConfigError, match="line 2: expected two numbers"):
+        read_rows(path)
+
+
+def test_yaml_files_with_a_byte_order_mark_load(tmp_path: Path) -> None:
+    path = tmp_path / "limits.yaml"
+    path.write_bytes("\ufefflower: -0.3\nupper: 0.3\n".encode())
+    assert load_soft_limits(path, AngleLimits(-0.6, 0.6)) == AngleLimits(-0.3, 0.3)

@@ -30,7 +30,7 @@ from importlib.resources import files
 from typing import TYPE_CHECKING, ClassVar, Final, TypeAlias, TypeVar
 
 from sdc_hil.errors import FrameError
-from sdc_hil.schema.values import NODE_IDS
+from sdc_hil.schema.values import ENCODER_COUNT_RAD, NODE_IDS
 
 if TYPE_CHECKING:  # python-can is only the carrier type of decode_message
     import can
@@ -188,7 +188,7 @@ class Scaling:
 
 #: One bit is one count of the rig's 2^17 counts/rev encoders, so the frame loses nothing and
 #: int32 covers +-16384 rev (+-102943.7 rad), far beyond the few hundred rad of the rig.
-POSITION: Final = Scaling(2 * math.pi / 2**17, 2**31 - 1, "rad")
+POSITION: Final = Scaling(ENCODER_COUNT_RAD, 2**31 - 1, "rad")
 VELOCITY: Final = Scaling(0.01, 2**15 - 1, "rad/s")  # +-327.67 rad/s
 TORQUE: Final = Scaling(0.001, 2**15 - 1, "N.m")  # +-32.767 N m
 

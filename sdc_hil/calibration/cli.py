@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
-from sdc_hil.schema.argtypes import node_id, positive_float
+from sdc_hil.schema.argtypes import angle, duration, node_id
 from sdc_hil.tables import Column, Table
 
 if TYPE_CHECKING:
@@ -105,13 +105,13 @@ def print_identify(s: Scenario, base: Calibration, run: IdentifyRun, out: TextIO
               f"{found.condition_number:.3g}, {found.samples} rows\n")
 
 
-def _common(p: argparse.ArgumentParser, seconds: float, what: str) -> None:
+def _common(p: argparse.ArgumentParser, seconds: float, what: str, most: float) -> None:
     p.add_argument("--scenario", default="table1_limit_0.50",
                    help="file or built-in name: nominal model, limits, sample time")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="FILE",
                    help=f"calibration file to update (default {DEFAULT_OUT})")
-    p.add_argument("--seconds", type=positive_float, default=seconds,
-                   help=f"{what} (default {seconds:g} s)")
+    p.add_argument("--seconds", type=duration(most), default=seconds,
+                   help=f"{what} (default {seconds:g} s, at most {most:g} s)")
     p.add_argument("--interface", default="socketcan", help="python-can interface")
     p.add_argument("--channel", default="vcan0")
     p.add_argument("--node", type=node_id, default=1, help="CANopen node id of the drive")
@@ -135,11 +135,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     csub = c.add_subparsers(dest="calibrate_command", required=True, metavar="STEP")
     z = csub.add_parser("zero", help="encoder zero offsets, read at rest with the drive "
                         "disabled")
-    _common(z, 0.5, "how long to read at rest")
-    z.add_argument("--at", type=float, default=0.0, metavar="ANGLE",
-                   help="the link angle of the present pose, rad (default 0)")
+    _common(z, 0.5, "how long to read at rest", 60.0)
+    z.add_argument("--at", type=angle, default=0.0, metavar="ANGLE",
+                   help="the link angle of the present pose, rad (default 0), within the "
+                   "scenario's limits")
     z.set_defaults(func=cmd_zero)
     i = csub.add_parser("identify", help="excitation run within the limits, then least "
                         "squares for J_m, I_m, K_m and friction")
-    _common(i, 10.0, "excitation time")
+    _common(i, 10.0, "excitation time", 3600.0)
     i.set_defaults(func=cmd_identify)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from sdc_hil.bus.frames import POSITION
 from sdc_hil.errors import ConfigError
 from sdc_hil.fileio import write_text_atomic
 from sdc_hil.schema.loader import build, load_yaml
@@ -78,8 +79,7 @@ class Calibration:
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
         for name in ("motor_zero_rad", "link_zero_rad"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"{name} must be finite, got {getattr(self, name)!r}")
+            check_zero(name, getattr(self, name))
         try:
             datetime.fromisoformat(self.created)
         except ValueError:
@@ -103,8 +103,17 @@ class Calibration:
         return replace(self, method=method, created=created, **changes)  # type: ignore[arg-type]
 
 
+def check_zero(name: str, value: float) -> None:
+    """A zero offset is an encoder reading (at the zero pose): finite and one the position
+    frames can carry (+-102943 rad), not -1e308 rad ("-inf counts")."""
+    if not (math.isfinite(value) and abs(value) <= POSITION.maximum):
+        raise ValueError(f"{name} must be a finite encoder reading within "
+                         f"+-{POSITION.maximum:.1f} rad, got {value!r}")
+
+
 def load_calibration(path: str | Path) -> Calibration:
-    """A calibration file; raises ConfigError naming the file, the key and the reason."""
+    """A calibration file; raises ConfigError naming the file, the key and the reason. Every
+    value is checked on load (Calibration's own checks: finite, in range)."""
     data, source = load_yaml(path)
     return build(Calibration, data, source)
 
@@ -117,10 +126,19 @@ def write_calibration(cal: Calibration, path: str | Path) -> Path:
 
 
 def apply_calibration(s: Scenario, cal: Calibration) -> Scenario:
-    """The scenario with its nominal model replaced by the calibrated one."""
+    """The scenario with its nominal model replaced by the calibrated one. Refused when the
+    gear ratio differs, or when an angle within the scenario's limits would be a reading the
+    encoders cannot give with these zero offsets."""
     if not math.isclose(cal.N_m, s.nominal.N_m, rel_tol=1e-9):
         raise ConfigError(s.name, "nominal.N_m", f"gear ratio {s.nominal.N_m:g} differs from "
                           f"the calibration's {cal.N_m:g}: calibrated on another rig?")
+    reach = max(abs(s.limits.lower), abs(s.limits.upper))
+    for name, zero, gear in (("motor_zero_rad", cal.motor_zero_rad, cal.N_m),
+                             ("link_zero_rad", cal.link_zero_rad, 1.0)):
+        if abs(zero) + gear * reach > POSITION.maximum:
+            raise ConfigError(s.name, f"calibration {name}", f"{zero:g} rad puts the limits "
+                              f"[{s.limits.lower:g}, {s.limits.upper:g}] beyond the encoder's "
+                              f"range (+-{POSITION.maximum:.1f} rad)")
     return replace(s, nominal=JointParams(J_0=cal.J_m, I_m=cal.I_m, K_m=cal.K_m, N_m=cal.N_m))
 
 

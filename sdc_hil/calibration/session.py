@@ -32,7 +32,7 @@ from sdc_hil.runtime.loop import ControlLoop, LoopResult, LoopSettings
 from sdc_hil.schema.scenario import Scenario, input_delay
 
 from .excitation import ExcitationController, ExcitationSettings, Multisine
-from .file import Calibration, Fit, apply_calibration
+from .file import Calibration, Fit, apply_calibration, check_zero
 from .identify import CalibrationError, Identified, IdentifyOptions, identify
 
 if TYPE_CHECKING:
@@ -141,13 +141,23 @@ def zero_from_readings(x: np.ndarray, valid: np.ndarray, N_m: float, at: float =
                                f"{lim.max_scatter_counts:g}): vibration, or a bad encoder?")
     mean = good.mean(axis=0)
     # At rest the spring is relaxed: theta = N_m q, so both encoders read the angle `at`.
-    return ZeroReading(float(mean[0] - N_m * at), float(mean[2] - at), len(good),
-                       (scatter[0], scatter[1]))
+    motor, link = float(mean[0] - N_m * at), float(mean[2] - at)
+    for name, value in (("motor zero", motor), ("link zero", link)):
+        try:  # the file's own check, on the value derived, before anything is written
+            check_zero(name, value)
+        except ValueError as exc:
+            raise CalibrationError(f"{exc} (pose at {at:g} rad)") from None
+    return ZeroReading(motor, link, len(good), (scatter[0], scatter[1]))
 
 
 def measure_zero(target: Target, s: Scenario, seconds: float = 0.5, at: float = 0.0,
                  limits: ZeroLimits | None = None) -> ZeroReading:
-    """Read the encoders at rest for `seconds`, the drive disabled; see zero_from_readings."""
+    """Read the encoders at rest for `seconds`, the drive disabled; see zero_from_readings.
+    The pose `at` must lie within the scenario's limits (checked before the bus is opened)."""
+    if not (math.isfinite(at) and s.limits.lower <= at <= s.limits.upper):
+        raise CalibrationError(f"the pose at {at:g} rad is outside {s.name}'s limits "
+                               f"[{s.limits.lower:g}, {s.limits.upper:g}] rad (the angle is in "
+                               "rad, not degrees)")
     cycles = max(int(round(seconds / s.ts)), 8)
 
     async def read() -> tuple[np.ndarray, np.ndarray]:

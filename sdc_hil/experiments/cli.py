@@ -13,7 +13,17 @@ from typing import TYPE_CHECKING
 
 from sdc_hil.cli_args import capture_path, controller, controllers
 from sdc_hil.errors import SdcError
-from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
+from sdc_hil.schema.argtypes import (
+    duration,
+    float_in,
+    node_id,
+    non_negative_float,
+    period,
+    positive_int,
+    stop_ramp,
+)
+
+MAX_RECORDED_S = 3600.0  # demo and bench --loop keep every cycle: an hour at 1 kHz is 3.6e6
 
 if TYPE_CHECKING:
     from sdc_hil.bus.site import EmulatorSite
@@ -182,9 +192,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="timed passes over the same steps; each step's best is kept (default 5)")
     b.add_argument("--loop", action="store_true",
                    help="instead: the loop in real time against the emulator (1 and 2 kHz)")
-    b.add_argument("--seconds", type=positive_float, default=10.0,
+    b.add_argument("--seconds", type=duration(MAX_RECORDED_S), default=10.0,
                    help="with --loop: how long at each rate (default 10 s)")
-    b.add_argument("--rates", type=positive_float, nargs="+", default=[1000.0, 2000.0],
+    b.add_argument("--rates", type=float_in(1.0, 1e4, "Hz"), nargs="+", default=[1000.0, 2000.0],
                    metavar="HZ", help="with --loop: loop rates (default 1000 2000)")
     b.add_argument("--virtual", action="store_true",
                    help="with --loop: the emulator in this process, even where it could run "
@@ -194,9 +204,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     d = sub.add_parser("demo", help="emulator + controller loop, Table 2 scenario at 1 kHz")
     d.add_argument("--scenario", default="table2_group1", help="file or built-in name")
     d.add_argument("--controller", type=controller, default="sdc_mpc")
-    d.add_argument("--seconds", type=positive_float, default=None,
+    d.add_argument("--seconds", type=duration(MAX_RECORDED_S), default=None,
                    help="run time (default: the scenario's duration)")
-    d.add_argument("--period-s", type=positive_float, default=None, metavar="S",
+    d.add_argument("--period-s", type=period, default=None, metavar="S",
                    help="sampling period (default: the scenario's ts, 0.001)")
     d.add_argument("--plot", metavar="OUT.png", default="out/demo.png")
     d.add_argument("--json", metavar="OUT", default="out/demo.json")
@@ -227,7 +237,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="cycle times: i*Ts (cycles), the period index from the SYNC "
                    "timestamps (capture), or lockstep runs by cycles and paced by capture "
                    "(auto, the default)")
-    y.add_argument("--stop-ramp-s", type=float, default=0.2, metavar="S",
+    y.add_argument("--stop-ramp-s", type=stop_ramp, default=0.2, metavar="S",
                    help="the live run's stop ramp (`run --stop-ramp-s`, default 0.2)")
     add_drive_flags(y)  # the live run's: the controller predicts with its delay
     y.add_argument("--json", metavar="OUT", help="write the metrics and agreement as JSON")

@@ -41,6 +41,58 @@ def fraction(text: str) -> float:
     return value
 
 
+def float_in(lo: float, hi: float, unit: str = "") -> Callable[[str], float]:
+    """A finite number in [lo, hi] (a duration, a delay: where a huge value is a typo, and
+    would size arrays or timers by it)."""
+
+    def convert(text: str) -> float:
+        return _checked(values.in_range, finite_float(text), lo, hi, unit)
+
+    return convert
+
+
+def _checked(check: Callable[..., None], value: float, *args: object) -> float:
+    try:
+        check("value", value, *args)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("value ")) from None
+    return value
+
+
+def duration(hi: float) -> Callable[[str], float]:
+    """Seconds, positive and at most `hi`: a run that records every cycle sizes its arrays by
+    this, so 1e308 must not reach it."""
+
+    def convert(text: str) -> float:
+        value = positive_float(text)
+        if value > hi:
+            raise argparse.ArgumentTypeError(f"must be at most {hi:g} s, got {text}")
+        return value
+
+    return convert
+
+
+def angle(text: str) -> float:
+    """A link angle or a move, rad: within one revolution (values.angle)."""
+    return _checked(values.angle, finite_float(text))
+
+
+def non_negative_angle(text: str) -> float:
+    value = angle(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative angle, got {text}")
+    return value
+
+
+def jog_speed(text: str) -> float:
+    """rad/s, from one encoder count a second to the velocity frame's range."""
+    return _checked(values.jog_speed, finite_float(text))
+
+
+period = float_in(*values.PERIOD_RANGE_S, "s")  # the control loop's
+stop_ramp = float_in(0.0, values.MAX_STOP_RAMP_S, "s")
+
+
 def int_in(lo: int, hi: int | None = None, what: str = "value") -> Callable[[str], int]:
     """A whole number in lo..hi (hi None: no upper bound)."""
 

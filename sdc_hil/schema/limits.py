@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .values import band
+
 
 @dataclass(frozen=True)
 class AngleLimits:
@@ -20,8 +22,7 @@ class AngleLimits:
     upper: float = 0.5
 
     def __post_init__(self) -> None:
-        if not self.lower < self.upper:  # NaN fails too
-            raise ValueError(f"lower limit {self.lower} must be below upper limit {self.upper}")
+        band(self.lower, self.upper)  # NaN fails too
 
     @property
     def angle(self) -> AngleLimits:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from . import values
+
 FEEDBACK_BUDGET = 0.6  # of the period, where the settings leave it open
 
 
@@ -27,16 +29,15 @@ class LoopSettings:
     record_s: float | None = None
 
     def __post_init__(self) -> None:
-        if self.period_s is not None and not 0 < self.period_s < math.inf:
-            raise ValueError(f"period_s must be positive, got {self.period_s}")
+        if self.period_s is not None:
+            values.in_range("period_s", self.period_s, *values.PERIOD_RANGE_S, "s")
         if self.feedback_budget is not None and not 0 < self.feedback_budget < 1:
             raise ValueError(f"feedback_budget must lie in (0, 1), got {self.feedback_budget}")
         if self.watchdog_cycles < 1:
             raise ValueError(f"watchdog_cycles must be at least 1, got {self.watchdog_cycles}")
-        if not self.lockstep_timeout_s > 0:
-            raise ValueError(f"lockstep_timeout_s must be positive, got {self.lockstep_timeout_s}")
-        if not 0 <= self.stop_ramp_s < math.inf:
-            raise ValueError(f"stop_ramp_s must be finite and >= 0, got {self.stop_ramp_s}")
+        values.in_range("stop_ramp_s", self.stop_ramp_s, 0.0, values.MAX_STOP_RAMP_S, "s")
+        for name in ("lockstep_timeout_s", "startup_timeout_s"):
+            values.finite_positive(name, getattr(self, name))
         if self.record_s is not None and not 0 < self.record_s < math.inf:
             raise ValueError(f"record_s must be finite and positive, got {self.record_s}")
 

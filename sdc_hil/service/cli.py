@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from sdc_hil.cli_args import capture_path, controller
 from sdc_hil.errors import SdcError
-from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
+from sdc_hil.schema.argtypes import node_id, period, positive_float, positive_int, stop_ramp
 
 if TYPE_CHECKING:
     from .config import ServiceConfig
@@ -141,7 +141,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     u.add_argument("--seconds", type=positive_float, default=None,
                    help="run time (--config default: until stopped; with --scenario: its "
                    "duration)")
-    u.add_argument("--period-s", type=positive_float, default=None, metavar="S",
+    u.add_argument("--period-s", type=period, default=None, metavar="S",
                    help="loop period (default: the scenario's ts)")
     u.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
                    help="unpaced, for an emulator in lockstep: next cycle when the last is done")
@@ -151,7 +151,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="cycles without valid feedback before the safe stop (K, 10)")
     u.add_argument("--startup-timeout-s", type=positive_float, default=None, metavar="S",
                    help="the drive must answer within S s of starting (5)")
-    u.add_argument("--stop-ramp-s", type=non_negative_float, default=None, metavar="S",
+    u.add_argument("--stop-ramp-s", type=stop_ramp, default=None, metavar="S",
                    help="on SIGTERM/SIGINT or disable: torque to zero over S s (0.2; a second "
                    "signal disables at once)")
     u.add_argument("--calibration", metavar="FILE",

@@ -25,6 +25,7 @@ from sdc_hil.fileio import write_text_atomic
 from sdc_hil.runtime.loop import ControlLoop, fault_name, joint_angle
 from sdc_hil.runtime.references import Hold, Jog, Reference, Sine
 from sdc_hil.runtime.supervisor import Mode, Supervisor
+from sdc_hil.schema import values
 from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.loader import build, load_yaml
 
@@ -60,6 +61,10 @@ def save_soft_limits(path: Path, limits: AngleLimits) -> None:
 class JogSettings:
     speed: float = 0.2  # rad/s when the request names none
     max_speed: float = 1.0  # rad/s: faster jogs are refused
+
+    def __post_init__(self) -> None:
+        values.jog_speed("max_speed", self.max_speed)
+        values.in_range("speed", self.speed, values.MIN_SPEED_RAD_S, self.max_speed, "rad/s")
 
 
 @dataclass(frozen=True)
@@ -272,9 +277,10 @@ class Operator:
             speed: float | None = None) -> str:
         self._require_enabled("jog")
         speed = self.jog_settings.speed if speed is None else speed
-        if not 0 < speed <= self.jog_settings.max_speed:
-            raise CommandRefused(f"jog speed {speed:g} rad/s outside (0, "
-                                 f"{self.jog_settings.max_speed:g}]")
+        if not values.MIN_SPEED_RAD_S <= speed <= self.jog_settings.max_speed:
+            raise CommandRefused(f"jog speed {speed:g} rad/s outside [{values.MIN_SPEED_RAD_S:.3g}"
+                                 f", {self.jog_settings.max_speed:g}] (one encoder count a "
+                                 "second to jog.max_speed)")
         t0 = self._now()
         start = self._present()
         target = to if to is not None else start + (by or 0.0)

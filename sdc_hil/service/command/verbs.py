@@ -8,9 +8,9 @@
 Each takes --socket PATH (default $SDC_HIL_SOCKET, else /run/sdc-hil/sdc-hil.sock) and --json
 (print the daemon's reply as one JSON line on stdout, a refusal too). Exit codes, systemctl-
 like: 0 done; 1 the daemon refused (`sdc-hil: VERB: reason` on stderr); 2 a usage mistake
-(argparse's, also lower >= upper or a bad trajectory file, caught before asking); 3 the daemon
-could not be asked (no daemon, permission denied, timeout, unreadable reply), as LSB's
-"program is not running".
+(argparse's, also lower >= upper, a band narrower than one encoder count or a bad trajectory
+file, caught before asking); 3 the daemon could not be asked (no daemon, permission denied,
+timeout, unreadable reply), as LSB's "program is not running".
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from sdc_hil.errors import ConfigError
-from sdc_hil.schema.argtypes import finite_float, non_negative_float, positive_float
+from sdc_hil.schema.argtypes import angle, jog_speed, non_negative_angle, positive_float
+from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.values import DEFAULT_SOCKET
 from sdc_hil.tables import Column, Table
 
@@ -143,6 +144,12 @@ def cmd_jog(args: argparse.Namespace) -> int:
 def cmd_limits(args: argparse.Namespace) -> int:
     if args.action == "show":
         return _call(args, "limits", _limits_reply, action="show")
+    try:  # a band the daemon would refuse by its width alone (the order: the wire's check)
+        if args.lower < args.upper:
+            AngleLimits(args.lower, args.upper)
+    except ValueError as exc:
+        print(f"sdc-hil: limits: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     return _call(args, "limits", _limits_reply, action="set", lower=args.lower, upper=args.upper)
 
 
@@ -197,9 +204,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     j = verb("jog", "move the joint to an angle, or by an angle, within the soft limits", cmd_jog)
     to = j.add_mutually_exclusive_group(required=True)
-    to.add_argument("--to", type=finite_float, metavar="ANGLE", help="target link angle, rad")
-    to.add_argument("--by", type=finite_float, metavar="DELTA", help="relative move, rad")
-    j.add_argument("--speed", type=positive_float, metavar="RAD_S",
+    to.add_argument("--to", type=angle, metavar="ANGLE", help="target link angle, rad")
+    to.add_argument("--by", type=angle, metavar="DELTA", help="relative move, rad")
+    j.add_argument("--speed", type=jog_speed, metavar="RAD_S",
                    help="rad/s (default: the daemon's jog speed)")
 
     lim = verb("limits", "show or set the soft limits (the CBF bounds)", None)
@@ -207,19 +214,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     verb("show", "the soft and the hard limits", cmd_limits, lsub, "limits")
     ls = verb("set", "new soft limits, within the hard limits; persisted", cmd_limits, lsub,
               "limits")
-    ls.add_argument("--lower", type=finite_float, required=True, metavar="L", help="rad")
-    ls.add_argument("--upper", type=finite_float, required=True, metavar="U", help="rad")
+    ls.add_argument("--lower", type=angle, required=True, metavar="L", help="rad")
+    ls.add_argument("--upper", type=angle, required=True, metavar="U", help="rad")
 
     ref = verb("reference", "what the joint follows", None)
     rsub = ref.add_subparsers(dest="kind", required=True, metavar="KIND")
     verb("hold", "hold the present angle", cmd_reference, rsub, "reference")
     st = verb("step", "step to an angle", cmd_reference, rsub, "reference")
-    st.add_argument("value", type=finite_float, metavar="VALUE", help="rad")
+    st.add_argument("value", type=angle, metavar="VALUE", help="rad")
     sn = verb("sine", "offset + amplitude sin(2 pi frequency t)", cmd_reference, rsub,
               "reference")
-    sn.add_argument("--amplitude", type=non_negative_float, required=True, metavar="A", help="rad")
+    sn.add_argument("--amplitude", type=non_negative_angle, required=True, metavar="A",
+                    help="rad")
     sn.add_argument("--frequency", type=positive_float, required=True, metavar="F", help="Hz")
-    sn.add_argument("--offset", type=finite_float, default=0.0, metavar="O", help="rad (default 0)")
+    sn.add_argument("--offset", type=angle, default=0.0, metavar="O", help="rad (default 0)")
     fl = verb("file", "a trajectory CSV of t,angle lines (see sdc_hil/command/trajectory.py)",
               cmd_reference, rsub, "reference")
     fl.add_argument("path", metavar="PATH")
