@@ -11,7 +11,6 @@ import json
 import math
 import os
 import stat
-import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -102,6 +101,8 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
 
 
 def _write(path: Path, data: bytes) -> Path:
+    import tempfile  # here: with shutil, bz2, lzma and random, a fifth of a CLI verb's imports
+
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
     try:

@@ -16,6 +16,7 @@ from sdc_hil.errors import SdcError
 from sdc_hil.schema.argtypes import (
     duration,
     float_in,
+    int_in,
     node_id,
     non_negative_float,
     period,
@@ -69,6 +70,14 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.loop and args.passes is not None:
         raise SdcError("bench: --passes is for the solver bench, not --loop (one real-time run)")
+    if args.cli:
+        if args.loop or args.passes is not None:
+            raise SdcError("bench: --cli times the command line alone, without --loop or "
+                           "--passes")
+        from .cli_bench import RUNS, run_cli_bench
+
+        run_cli_bench(runs=args.runs or RUNS, json_path=args.json, out=sys.stdout)
+        return 0
     if args.loop:
         from .loop_bench import run_loop_bench
 
@@ -199,6 +208,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     b.add_argument("--virtual", action="store_true",
                    help="with --loop: the emulator in this process, even where it could run "
                    "in its own")
+    b.add_argument("--cli", action="store_true",
+                   help="instead: each operator verb's start-to-exit time, no daemon running")
+    b.add_argument("--runs", type=int_in(1, 1000, "runs"), default=None, metavar="N",
+                   help="with --cli: runs of each verb (default 10)")
     b.set_defaults(func=cmd_bench)
 
     d = sub.add_parser("demo", help="emulator + controller loop, Table 2 scenario at 1 kHz")

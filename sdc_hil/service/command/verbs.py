@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from sdc_hil.errors import ConfigError
+from sdc_hil.schema import values
 from sdc_hil.schema.argtypes import angle, jog_speed, non_negative_angle, positive_float
-from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.values import DEFAULT_SOCKET
 from sdc_hil.tables import Column, Table
 
@@ -146,7 +146,7 @@ def cmd_limits(args: argparse.Namespace) -> int:
         return _call(args, "limits", _limits_reply, action="show")
     try:  # a band the daemon would refuse by its width alone (the order: the wire's check)
         if args.lower < args.upper:
-            AngleLimits(args.lower, args.upper)
+            values.band(args.lower, args.upper)  # AngleLimits' rule
     except ValueError as exc:
         print(f"sdc-hil: limits: {exc}", file=sys.stderr)
         return EXIT_USAGE
