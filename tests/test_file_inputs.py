@@ -214,3 +214,33 @@ def test_yaml_files_with_a_byte_order_mark_load(tmp_path: Path) -> None:
     path = tmp_path / "limits.yaml"
     path.write_bytes("\ufefflower: -0.3\nupper: 0.3\n".encode())
     assert load_soft_limits(path, AngleLimits(-0.6, 0.6)) == AngleLimits(-0.3, 0.3)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dir", "zero"])
+@pytest.mark.parametrize("flag", [("run", "--scenario", "table2_group1", "--record"),
+                                  ("run", "--scenario", "table2_group1", "--summary"),
+                                  ("run", "--scenario", "table2_group1", "--json"),
+                                  ("run", "--scenario", "table2_group1", "--emulate-trace"),
+                                  ("experiment", "table2_group1", "--json"),
+                                  ("demo", "--plot")], ids=" ".join)
+def test_output_flags_refuse_what_is_not_a_regular_file_before_running(
+        flag: tuple[str, ...], kind: str, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from sdc_hil.cli import main
+
+    path = member(kind, tmp_path, 0)
+    with pytest.raises(SystemExit) as exc:
+        main([*flag, str(path)])
+    assert exc.value.code == 2
+    assert "not a regular file: refusing to write it" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dir"])
+def test_a_capture_path_that_is_not_a_regular_file_is_refused(kind: str, tmp_path: Path) -> None:
+    from sdc_hil.bus.capture import CaptureError, check_capture_path
+
+    path = tmp_path / f"cap.{kind}.blf"
+    os.mkfifo(path) if kind == "fifo" else path.mkdir()
+    with pytest.raises(CaptureError, match="not a regular file"):
+        check_capture_path(path)
+    assert check_capture_path(tmp_path / "new.blf") == tmp_path / "new.blf"

@@ -26,7 +26,8 @@ from pathlib import Path
 
 import can
 
-from sdc_hil.errors import SdcError
+from sdc_hil.errors import FileError, SdcError
+from sdc_hil.fileio import check_output_path
 from sdc_hil.threads import background_thread
 
 log = logging.getLogger(__name__)
@@ -40,12 +41,16 @@ class CaptureError(SdcError, ValueError):
 
 
 def check_capture_path(path: str | Path) -> Path:
-    """The path, if python-can writes ASC or BLF for its suffix; CaptureError if not."""
+    """The path, if python-can writes ASC or BLF for its suffix and nothing but a regular file
+    is there (python-can opens it in place: a FIFO would hang the start); CaptureError if not."""
     path = Path(path)
     if path.suffix.lower() not in CAPTURE_SUFFIXES:
         raise CaptureError(f"{path}: a capture must be .asc or .blf (python-can picks the "
                            f"format from the suffix), got {path.suffix or 'no suffix'!r}")
-    return path
+    try:
+        return check_output_path(path)
+    except FileError as exc:
+        raise CaptureError(str(exc)) from None
 
 
 class CaptureWriter(can.Listener):

@@ -19,6 +19,7 @@ from sdc_hil.schema.argtypes import (
     int_in,
     node_id,
     non_negative_float,
+    output_path,
     period,
     positive_int,
     stop_ramp,
@@ -182,19 +183,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     e.add_argument("--controllers", type=controllers, default=None,
                    help="comma-separated names (default: the scenario's list)")
     e.add_argument("--trials", type=positive_int, default=None, help="override the trial count")
-    e.add_argument("--json", metavar="OUT", help="write the metrics as JSON")
-    e.add_argument("--plot", metavar="OUT.png", help="write angle/zoom/velocity plot")
+    e.add_argument("--json", type=output_path, metavar="OUT", help="write the metrics as JSON")
+    e.add_argument("--plot", type=output_path, metavar="OUT.png",
+                   help="write angle/zoom/velocity plot")
     e.set_defaults(func=cmd_experiment)
 
     r = sub.add_parser("reproduce", help="Tables 1-3 of the paper, ablations and Figures 3-8")
-    r.add_argument("--json", metavar="OUT", help="write every figure as JSON")
+    r.add_argument("--json", type=output_path, metavar="OUT", help="write every figure as JSON")
     r.add_argument("--plots", metavar="DIR", help="write the PNG figures into DIR")
     r.add_argument("--trials", type=positive_int, default=None,
                    help="override the trial count (the paper averages 3)")
     r.set_defaults(func=cmd_reproduce)
 
     b = sub.add_parser("bench", help="controller step time against bare solvers")
-    b.add_argument("--json", metavar="OUT", help="write the figures as JSON")
+    b.add_argument("--json", type=output_path, metavar="OUT", help="write the figures as JSON")
     b.add_argument("--horizons", type=positive_int, nargs="+", default=[5, 10, 20, 40],
                    metavar="N", help="horizons to measure (default 5 10 20 40)")
     b.add_argument("--passes", type=positive_int, default=None, metavar="K",
@@ -221,8 +223,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="run time (default: the scenario's duration)")
     d.add_argument("--period-s", type=period, default=None, metavar="S",
                    help="sampling period (default: the scenario's ts, 0.001)")
-    d.add_argument("--plot", metavar="OUT.png", default="out/demo.png")
-    d.add_argument("--json", metavar="OUT", default="out/demo.json")
+    d.add_argument("--plot", type=output_path, metavar="OUT.png", default="out/demo.png")
+    d.add_argument("--json", type=output_path, metavar="OUT", default="out/demo.json")
     d.add_argument("--virtual", action="store_true",
                    help="the emulator in this process on python-can's virtual bus, even where "
                    "vcan0 or a private network namespace is available")
@@ -253,5 +255,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     y.add_argument("--stop-ramp-s", type=stop_ramp, default=0.2, metavar="S",
                    help="the live run's stop ramp (`run --stop-ramp-s`, default 0.2)")
     add_drive_flags(y)  # the live run's: the controller predicts with its delay
-    y.add_argument("--json", metavar="OUT", help="write the metrics and agreement as JSON")
+    y.add_argument("--json", type=output_path, metavar="OUT",
+                   help="write the metrics and agreement as JSON")
     y.set_defaults(func=cmd_replay)

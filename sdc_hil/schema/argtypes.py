@@ -122,3 +122,16 @@ def node_id(text: str) -> int:
 
 
 positive_int = int_in(1)
+
+
+def output_path(text: str) -> str:
+    """A file to write: nothing there yet, or a regular file (fileio.check_output_path); a
+    FIFO or a device is refused here rather than when the run ends."""
+    from sdc_hil.errors import FileError
+    from sdc_hil.fileio import check_output_path
+
+    try:
+        check_output_path(text)
+    except FileError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text

@@ -14,7 +14,14 @@ from typing import TYPE_CHECKING, Any
 
 from sdc_hil.cli_args import capture_path, controller
 from sdc_hil.errors import SdcError
-from sdc_hil.schema.argtypes import node_id, period, positive_float, positive_int, stop_ramp
+from sdc_hil.schema.argtypes import (
+    node_id,
+    output_path,
+    period,
+    positive_float,
+    positive_int,
+    stop_ramp,
+)
 
 if TYPE_CHECKING:
     from .config import ServiceConfig
@@ -157,13 +164,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     u.add_argument("--calibration", metavar="FILE",
                    help="nominal model and encoder zeros from `sdc-hil calibrate`")
     u.add_argument("--socket", metavar="PATH", help="command socket (status, enable, jog, ...)")
-    u.add_argument("--json", metavar="OUT", help="write the run's figures as JSON")
+    u.add_argument("--json", type=output_path, metavar="OUT",
+                   help="write the run's figures as JSON")
     u.add_argument("--verbose", "-v", action="store_true", help="debug logging")
     tm = u.add_argument_group("telemetry")
-    tm.add_argument("--record", metavar="OUT.rrd", help="Rerun recording of every cycle")
+    tm.add_argument("--record", type=output_path, metavar="OUT.rrd",
+                    help="Rerun recording of every cycle")
     tm.add_argument("--live", metavar="URL", help="stream to a Rerun viewer instead (e.g. "
                     "rerun+http://127.0.0.1:9876/proxy, or 'spawn')")
-    tm.add_argument("--summary", metavar="OUT.png", help="summary plot at the end of the run")
+    tm.add_argument("--summary", type=output_path, metavar="OUT.png",
+                    help="summary plot at the end of the run")
     tm.add_argument("--capture", type=capture_path, default=None, metavar="OUT.blf|OUT.asc",
                     help="every CAN frame of the bus (python-can's BLF or ASC writer)")
     rt = u.add_argument_group("real time (each applied when permitted, else a warning)")
@@ -192,7 +202,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     em.add_argument("--emulate-clock", choices=("realtime", "lockstep"), default="realtime",
                     help="with --emulate: the plant follows the wall clock (default, as a "
                     "rig) or steps exactly one period per SYNC")
-    em.add_argument("--emulate-trace", metavar="OUT.npz",
+    em.add_argument("--emulate-trace", type=output_path, metavar="OUT.npz",
                     help="with --emulate: write the emulated rig's true trace at exit")
     em.add_argument("--emulate-watchdog-ms", type=positive_float, default=None, metavar="MS",
                     help="with --emulate: the emulated drive's command watchdog (default: the "
