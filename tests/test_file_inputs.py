@@ -235,6 +235,12 @@ def test_output_flags_refuse_what_is_not_a_regular_file_before_running(
     assert "not a regular file: refusing to write it" in capsys.readouterr().err
 
 
+def test_an_empty_output_flag_still_means_none() -> None:
+    from sdc_hil.schema.argtypes import output_path
+
+    assert output_path("") == ""  # `demo --plot "" --json ""`
+
+
 @pytest.mark.parametrize("kind", ["fifo", "dir"])
 def test_a_capture_path_that_is_not_a_regular_file_is_refused(kind: str, tmp_path: Path) -> None:
     from sdc_hil.bus.capture import CaptureError, check_capture_path

@@ -126,10 +126,12 @@ positive_int = int_in(1)
 
 def output_path(text: str) -> str:
     """A file to write: nothing there yet, or a regular file (fileio.check_output_path); a
-    FIFO or a device is refused here rather than when the run ends."""
+    FIFO or a device is refused here rather than when the run ends. "" (none) passes."""
     from sdc_hil.errors import FileError
     from sdc_hil.fileio import check_output_path
 
+    if text == "":  # `demo --plot ""`: no plot
+        return text
     try:
         check_output_path(text)
     except FileError as exc:
