@@ -171,9 +171,10 @@ def test_the_command_lines_refuse_the_class_in_one_line(kind: str, tmp_path: Pat
     reason = REASONS[kind]
     runs = {
         "experiment": _cli("experiment", path),
-        "run --config": _cli("run", "--config", path, "--emulate"),
+        "run --config": _cli("run", "--config", path, "--emulate", "--emulate-in-process"),
         "run --calibration": _cli("run", "--scenario", "table2_group1", "--emulate",
-                                  "--calibration", path, "--seconds", "0.01"),
+                                  "--emulate-in-process", "--calibration", path,
+                                  "--seconds", "0.01"),
         "calibrate zero --out": _cli("calibrate", "zero", "--emulate", "--out", path),
         "calibrate --emulate-rig": _cli("calibrate", "zero", "--emulate", "--emulate-rig", path,
                                         "--out", str(tmp_path / "cal.yaml")),
@@ -183,7 +184,9 @@ def test_the_command_lines_refuse_the_class_in_one_line(kind: str, tmp_path: Pat
     for name, r in runs.items():
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2, (name, r.stderr)
-        assert len(lines) == 1 and lines[0].endswith(f"{path}: {reason}"), (name, r.stderr)
+        assert lines[-1].endswith(f"{path}: {reason}"), (name, r.stderr)
+        # One line of error; the daemon may have logged its start (INFO lines) before it.
+        assert all(" INFO " in line for line in lines[:-1]), (name, r.stderr)
     if kind == "fifo":
         assert stat.S_ISFIFO(os.stat(path).st_mode)  # calibrate did not replace it
 
