@@ -858,7 +858,7 @@ def test_trajectory_files_are_confined_to_their_directories(tmp_path: Path) -> N
     assert "0xff" not in str(binary.value) and "secret" not in str(binary.value)
     with pytest.raises(ConfigError) as a_dir:
         load_trajectory(allowed / "adir", dirs)
-    assert str(a_dir.value) == f"{allowed / 'adir'}: not a regular file"
+    assert str(a_dir.value) == f"{allowed / 'adir'}: not a regular file (a directory)"
     # The daemon's loader process is confined the same way.
     with pytest.raises(ConfigError, match="not inside the trajectory directories"):
         asyncio.run(trajectory.load_elsewhere(allowed / "link.csv", dirs))
