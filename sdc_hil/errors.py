@@ -16,9 +16,20 @@ class ConfigError(SdcError, ValueError):
         super().__init__(f"{where}: {reason}")
 
 
+class FileError(SdcError, OSError):
+    """A file could not be written as asked (not a regular file, no permission): names the
+    file and the reason. An OSError too, for the callers that handle those."""
+
+
 class FrameError(SdcError, ValueError):
     """A CAN frame failed validation (wrong DLC, unknown id, out-of-range value, bad counter)."""
 
 
 class BusError(SdcError, ConnectionError):
     """The CAN bus could not be opened or used."""
+
+
+class Interrupted(Exception):
+    """A foreground run was stopped by Ctrl-C; raised after its loop ended and the drive was
+    disabled. Here, not in runtime.foreground, so the entry point catches it without importing
+    the controller stack."""

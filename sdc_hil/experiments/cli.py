@@ -13,9 +13,20 @@ from typing import TYPE_CHECKING
 
 from sdc_hil.cli_args import capture_path, controller, controllers
 from sdc_hil.errors import SdcError
-from sdc_hil.schema.argtypes import node_id, non_negative_float, positive_float, positive_int
+from sdc_hil.schema.argtypes import (
+    duration,
+    float_in,
+    int_in,
+    node_id,
+    non_negative_float,
+    output_path,
+    period,
+    positive_int,
+    stop_ramp,
+)
 from sdc_hil.schema.controller import Estimator
-from sdc_hil.schema.scenario import scenario_dir
+
+MAX_RECORDED_S = 3600.0  # demo and bench --loop keep every cycle: an hour at 1 kHz is 3.6e6
 
 if TYPE_CHECKING:
     from sdc_hil.bus.site import EmulatorSite
@@ -63,6 +74,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise SdcError("bench: --passes is for the solver bench, not --loop (one real-time run)")
     if args.loop and args.estimator is not None:
         raise SdcError("bench: --estimator is for the solver bench, not --loop")
+    if args.cli:
+        if args.loop or args.passes is not None:
+            raise SdcError("bench: --cli times the command line alone, without --loop or "
+                           "--passes")
+        from .cli_bench import RUNS, run_cli_bench
+
+        run_cli_bench(runs=args.runs or RUNS, json_path=args.json, out=sys.stdout)
+        return 0
     if args.loop:
         from .loop_bench import run_loop_bench
 
@@ -76,6 +95,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     scenario = None
     if args.scenario is not None:  # a file, or a built-in scenario's name
         path = Path(args.scenario)
+        from sdc_hil.schema.scenario import scenario_dir
+
         scenario = path if path.exists() else scenario_dir() / f"{args.scenario}.yaml"
     run_bench(horizons=tuple(args.horizons), json_path=args.json, out=sys.stdout,
               passes=args.passes or PASSES, scenario=scenario,
@@ -208,19 +229,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     e.add_argument("--controllers", type=controllers, default=None,
                    help="comma-separated names (default: the scenario's list)")
     e.add_argument("--trials", type=positive_int, default=None, help="override the trial count")
-    e.add_argument("--json", metavar="OUT", help="write the metrics as JSON")
-    e.add_argument("--plot", metavar="OUT.png", help="write angle/zoom/velocity plot")
+    e.add_argument("--json", type=output_path, metavar="OUT", help="write the metrics as JSON")
+    e.add_argument("--plot", type=output_path, metavar="OUT.png",
+                   help="write angle/zoom/velocity plot")
     e.set_defaults(func=cmd_experiment)
 
     r = sub.add_parser("reproduce", help="Tables 1-3 of the paper, ablations and Figures 3-8")
-    r.add_argument("--json", metavar="OUT", help="write every figure as JSON")
+    r.add_argument("--json", type=output_path, metavar="OUT", help="write every figure as JSON")
     r.add_argument("--plots", metavar="DIR", help="write the PNG figures into DIR")
     r.add_argument("--trials", type=positive_int, default=None,
                    help="override the trial count (the paper averages 3)")
     r.set_defaults(func=cmd_reproduce)
 
     b = sub.add_parser("bench", help="controller step time against bare solvers")
-    b.add_argument("--json", metavar="OUT", help="write the figures as JSON")
+    b.add_argument("--json", type=output_path, metavar="OUT", help="write the figures as JSON")
     b.add_argument("--horizons", type=positive_int, nargs="+", default=[5, 10, 20, 40],
                    metavar="N", help="horizons to measure (default 5 10 20 40)")
     b.add_argument("--passes", type=positive_int, default=None, metavar="K",
@@ -233,24 +255,28 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "kalman (positions only)")
     b.add_argument("--loop", action="store_true",
                    help="instead: the loop in real time against the emulator (1 and 2 kHz)")
-    b.add_argument("--seconds", type=positive_float, default=10.0,
+    b.add_argument("--seconds", type=duration(MAX_RECORDED_S), default=10.0,
                    help="with --loop: how long at each rate (default 10 s)")
-    b.add_argument("--rates", type=positive_float, nargs="+", default=[1000.0, 2000.0],
+    b.add_argument("--rates", type=float_in(1.0, 1e4, "Hz"), nargs="+", default=[1000.0, 2000.0],
                    metavar="HZ", help="with --loop: loop rates (default 1000 2000)")
     b.add_argument("--virtual", action="store_true",
                    help="with --loop: the emulator in this process, even where it could run "
                    "in its own")
+    b.add_argument("--cli", action="store_true",
+                   help="instead: each operator verb's start-to-exit time, no daemon running")
+    b.add_argument("--runs", type=int_in(1, 1000, "runs"), default=None, metavar="N",
+                   help="with --cli: runs of each verb (default 10)")
     b.set_defaults(func=cmd_bench)
 
     d = sub.add_parser("demo", help="emulator + controller loop, Table 2 scenario at 1 kHz")
     d.add_argument("--scenario", default="table2_group1", help="file or built-in name")
     d.add_argument("--controller", type=controller, default="sdc_mpc")
-    d.add_argument("--seconds", type=positive_float, default=None,
+    d.add_argument("--seconds", type=duration(MAX_RECORDED_S), default=None,
                    help="run time (default: the scenario's duration)")
-    d.add_argument("--period-s", type=positive_float, default=None, metavar="S",
+    d.add_argument("--period-s", type=period, default=None, metavar="S",
                    help="sampling period (default: the scenario's ts, 0.001)")
-    d.add_argument("--plot", metavar="OUT.png", default="out/demo.png")
-    d.add_argument("--json", metavar="OUT", default="out/demo.json")
+    d.add_argument("--plot", type=output_path, metavar="OUT.png", default="out/demo.png")
+    d.add_argument("--json", type=output_path, metavar="OUT", default="out/demo.json")
     d.add_argument("--virtual", action="store_true",
                    help="the emulator in this process on python-can's virtual bus, even where "
                    "vcan0 or a private network namespace is available")
@@ -277,17 +303,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="default: the sidecar's, else sdc_mpc")
     y.add_argument("--node", type=node_id, default=None,
                    help="CANopen node id of the drive (default: the sidecar's, else 1)")
-    y.add_argument("--period-s", type=positive_float, default=None, metavar="S",
+    y.add_argument("--period-s", type=period, default=None, metavar="S",
                    help="the live run's period (default: the sidecar's, else the scenario's)")
     y.add_argument("--timing", choices=("auto", "cycles", "capture"), default="auto",
                    help="without a cycle log, cycle times: i*Ts (cycles), the period index "
                    "from the SYNC timestamps (capture), or lockstep runs by cycles and paced "
                    "by capture (auto, the default)")
-    y.add_argument("--stop-ramp-s", type=non_negative_float, default=None, metavar="S",
+    y.add_argument("--stop-ramp-s", type=stop_ramp, default=None, metavar="S",
                    help="the live run's stop ramp (default: the sidecar's, else 0.2)")
     add_drive_flags(y)  # the live run's: the controller predicts with its delay
     y.add_argument("--no-sidecar", action="store_true",
                    help="ignore CAPTURE.json and CAPTURE.cycles beside the capture (the "
                    "daemon's settings and cycle log): the scenario's settings and reference")
-    y.add_argument("--json", metavar="OUT", help="write the metrics and agreement as JSON")
+    y.add_argument("--json", type=output_path, metavar="OUT",
+                   help="write the metrics and agreement as JSON")
     y.set_defaults(func=cmd_replay)

@@ -11,6 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import Enum
 
+from .values import band
+
 
 class LimitOutput(str, Enum):
     """Which angle the band bounds (and the controller tracks). Both are joint angles, rad."""
@@ -46,8 +48,7 @@ class AngleLimits:
     output: LimitOutput = field(default=LimitOutput.MOTOR, kw_only=True)
 
     def __post_init__(self) -> None:
-        if not self.lower < self.upper:  # NaN fails too
-            raise ValueError(f"lower limit {self.lower} must be below upper limit {self.upper}")
+        band(self.lower, self.upper)  # NaN fails too
 
     @property
     def angle(self) -> AngleLimits:
