@@ -140,11 +140,14 @@ class _Probe(Constant):
 
 
 def test_the_paced_loop_opens_its_idle_time_between_cycles_only() -> None:
-    async def main() -> tuple[list[bool], list[bool], int, bool]:
+    async def main() -> tuple[list[bool], list[bool], int, bool, str | None]:
         async with responding(Responder) as (link, _):
             watched = _Watched(link)
             probe = _Probe()
-            control = ControlLoop(link, probe, lambda t: 0.0, LoopSettings(period_s=0.002), 300)
+            # Feedback a loaded host delivers late is a miss, and K misses in a row a safe stop,
+            # which steps no controller: the watchdog is not under test, so it never trips here.
+            settings = LoopSettings(period_s=0.002, watchdog_cycles=1_000)
+            control = ControlLoop(link, probe, lambda t: 0.0, settings, 300)
             probe.loop = control
             turns: list[bool] = []  # per turn of the worker: was a cycle under way?
             done = asyncio.Event()
@@ -163,10 +166,11 @@ def test_the_paced_loop_opens_its_idle_time_between_cycles_only() -> None:
             finally:
                 done.set()
                 await work
-        return probe.open_in_step, turns, control.idle.starved, control.idle.is_open()
+        return (probe.open_in_step, turns, control.idle.starved, control.idle.is_open(),
+                control.fault)
 
-    open_in_step, turns, starved, open_after = asyncio.run(main())
-    assert len(open_in_step) >= 250 and not any(open_in_step)
+    open_in_step, turns, starved, open_after, fault = asyncio.run(main())
+    assert fault is None and len(open_in_step) == 300 and not any(open_in_step)
     # The worker had its turns, and none of them while a cycle was under way (the starved
     # ones excepted: none on an idle machine, but a loaded host takes whole milliseconds).
     assert len(turns) > 100 and sum(turns) <= starved, (sum(turns), starved)
