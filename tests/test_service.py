@@ -806,6 +806,36 @@ def test_writer_threads_drop_to_background_priority() -> None:
     assert seen["policy"] == os.SCHED_OTHER and seen["nice"] == BACKGROUND_NICE
 
 
+def test_the_loops_summary_thread_runs_fifo_below_the_loop() -> None:
+    """Started from a SCHED_FIFO thread, below_the_loop makes a thread FIFO at priority 1 (a
+    loaded host cannot preempt it while it holds the interpreter lock the loop waits for);
+    from an ordinary one, a background thread."""
+    import threading
+
+    from sdc_hil.runtime.realtime import set_fifo
+    from sdc_hil.threads import BACKGROUND_NICE, BELOW_THE_LOOP_PRIORITY, below_the_loop
+
+    seen: dict[str, int] = {}
+
+    def worker(fifo: bool) -> None:
+        if fifo and (set_fifo(10) is not None or os.sched_getscheduler(0) != os.SCHED_FIFO):
+            return
+        below_the_loop()
+        key = "fifo" if fifo else "ordinary"
+        seen[key] = os.sched_getscheduler(0)
+        seen[key + " priority"] = os.sched_getparam(0).sched_priority
+        seen[key + " nice"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    for fifo in (False, True):
+        t = threading.Thread(target=worker, args=(fifo,))
+        t.start()
+        t.join()
+    assert seen["ordinary"] == os.SCHED_OTHER and seen["ordinary nice"] == BACKGROUND_NICE
+    if "fifo" not in seen:
+        pytest.skip("SCHED_FIFO not permitted here: run as root or with CAP_SYS_NICE")
+    assert seen["fifo"] == os.SCHED_FIFO and seen["fifo priority"] == BELOW_THE_LOOP_PRIORITY
+
+
 def test_the_emulated_rig_has_end_stops_beyond_the_hard_limits() -> None:
     """`run --emulate`: a joint left unpowered under a load comes to rest in an end stop, as
     on a rig, instead of spinning away (firmware_sim/plant.py has the contact)."""

@@ -95,6 +95,12 @@ class EmulatedDrive:
     placement: Placement = Placement.THREAD
 
 
+# The emulator stands in for a drive's firmware, which answers SYNC in microseconds whatever
+# else the host runs: SCHED_FIFO where permitted (ordinary scheduling otherwise), in its own
+# process or on its thread.
+EMULATOR_FIFO_PRIORITY = 50
+
+
 class EmulatorThread:
     """The emulator on its own event loop in a thread: in one process, but its work does not
     delay the control loop's event loop (python-can's virtual bus is thread-safe)."""
@@ -109,6 +115,12 @@ class EmulatorThread:
         self._thread = threading.Thread(target=self._main, name="firmware_sim", daemon=True)
 
     def _main(self) -> None:
+        # Ordinary, a CPU-bound job on the host starves this thread: the loop's feedback comes
+        # late, and a SCHED_FIFO loop waits on the interpreter lock while this thread holds it
+        # unscheduled. Its bus's receive thread, started from here, inherits the policy.
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(EMULATOR_FIFO_PRIORITY))
+
         async def serve() -> None:
             self._loop = asyncio.get_running_loop()
             self._stop = asyncio.Event()
@@ -185,9 +197,6 @@ async def emulating(drive: EmulatedDrive, bus: can.BusABC) -> AsyncIterator[Runn
 # private network namespace both are in (site.py).
 ProcessTransport = BusChannel | Multicast
 STOPPED = "STOPPED "  # the emulator's last stdout line: its drive's state, as JSON
-# The emulator stands in for a drive's firmware, which answers SYNC in microseconds whatever
-# else the host runs: SCHED_FIFO where permitted (ordinary scheduling otherwise).
-EMULATOR_FIFO_PRIORITY = 50
 
 
 class EmulatorProcess:

@@ -36,6 +36,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,6 +47,7 @@ from sdc_hil.core.controller import Controller
 from sdc_hil.core.model import N_JOINT
 from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.schema.loop import FEEDBACK_BUDGET, LoopSettings
+from sdc_hil.threads import below_the_loop
 
 from .cycle_row import CycleRecorder, CycleRow
 from .idle import IdleTime
@@ -271,6 +273,7 @@ class ControlLoop:
         counter = COUNTER_FIRST
         expirations = 0  # timer expirations consumed: the index of the present period + 1
         next_summary = time.monotonic() + s.summary_every_s if s.summary_every_s > 0 else math.inf
+        summarizer: ThreadPoolExecutor | None = None
         i = 0
         try:
             counter, first = await self._await_drive(counter)
@@ -308,9 +311,13 @@ class ControlLoop:
                 if time.monotonic() >= next_summary:
                     # Percentiles over the whole record take 5-30 ms: on a worker thread
                     # (numpy releases the interpreter lock while it sorts), between cycles.
-                    asyncio.get_running_loop().run_in_executor(None, self._log_summary)
+                    if summarizer is None:
+                        summarizer = ThreadPoolExecutor(1, "loop-summary", below_the_loop)
+                    asyncio.get_running_loop().run_in_executor(summarizer, self._log_summary)
                     next_summary += s.summary_every_s
         finally:
+            if summarizer is not None:
+                summarizer.shutdown(wait=False)
             self.idle.release()
             if timer is not None:
                 timer.close()
