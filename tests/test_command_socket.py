@@ -487,9 +487,17 @@ def test_when_full_the_client_idle_longest_makes_room(sock_path: Path) -> None:
 
 
 def test_an_evicted_client_makes_room_once(sock_path: Path) -> None:
-    with serving(sock_path, max_clients=2, evict_after_s=0.2) as server:
+    # The idle ones are made idle for longer than evict_after_s by moving their last activity
+    # back, not by a wait: the burst's clients, new, then stay far from idle however long a
+    # loaded host takes between their connects and their requests.
+    with serving(sock_path, max_clients=2, evict_after_s=10.0) as server:
         idle = [connect(server.path), connect(server.path)]
-        time.sleep(0.4)
+        deadline = time.monotonic() + 10
+        while len(server._clients) < 2:
+            assert time.monotonic() < deadline, "the idle clients were not accepted"
+            time.sleep(0.01)
+        for _, client in server._clients.values():
+            client.active -= 20.0
         burst = [connect(server.path) for _ in range(3)]  # at once: in the same accept
         time.sleep(0.1)  # all three accepted before any request
         try:
@@ -500,7 +508,7 @@ def test_an_evicted_client_makes_room_once(sock_path: Path) -> None:
             assert sorted(r["ok"] for r in replies) == [False, True, True], replies
             assert sum("too many clients (2)" in r.get("error", "") for r in replies) == 1
             for s in idle:
-                assert "closed after 0.2 s idle" in read_lines(s, 1)[0]["error"]
+                assert "closed after 10 s idle" in read_lines(s, 1)[0]["error"]
                 assert closed_by_server(s)
         finally:
             for s in idle + burst:
