@@ -29,7 +29,7 @@ from sdc_hil.schema.limits import AngleLimits
 from sdc_hil.service.command.client import request
 from sdc_hil.service.command.operator import load_soft_limits
 from tests.conftest import RERUN
-from tests.test_service import PERIOD_MS, REPO, Daemon, start_daemon
+from tests.test_service import PERIOD_MS, REPO, Daemon, start_daemon, wait_cycles
 from tests.test_telemetry import read_series
 
 pytestmark = pytest.mark.timeout(300)
@@ -330,14 +330,13 @@ def test_sigterm_in_motion_leaves_complete_recordings(tmp_path: Path, daemons: l
     ramps to zero and the drive is disabled; the Rerun recording verifies and holds every
     cycle the loop ran, the CAN capture reads back with python-can, and the PNG is there."""
     rrd, blf, png = tmp_path / "run.rrd", tmp_path / "run.blf", tmp_path / "run.png"
+    sock = tmp_path / "sdc-hil.sock"
     d = start_daemon(tmp_path, None, "--record", str(rrd), "--capture", str(blf),
-                     "--summary", str(png))
+                     "--summary", str(png), "--socket", str(sock))
     daemons.append(d)
-    deadline = time.monotonic() + 60
-    while "running: sdc_mpc" not in d.stderr:
-        assert d.proc.poll() is None and time.monotonic() < deadline, d.stderr
-        time.sleep(0.1)
-    time.sleep(2.5)  # past the 6.66 N m load step of 1.6 s: in motion, the torque far from 0
+    # 2.5 s of plant time (cycles; a loaded host's skipped periods do not advance the plant):
+    # past the 6.66 N m load step of 1.6 s, in motion, the torque far from 0.
+    wait_cycles(d, sock, round(2.5 / (PERIOD_MS / 1e3)))
     d.proc.send_signal(signal.SIGTERM)
     assert d.wait() == 0, d.stderr
     run = d.result()
