@@ -836,6 +836,42 @@ def test_the_loops_summary_thread_runs_fifo_below_the_loop() -> None:
     assert seen["fifo"] == os.SCHED_FIFO and seen["fifo priority"] == BELOW_THE_LOOP_PRIORITY
 
 
+def _fifo_permitted() -> bool:
+    """Can a thread of this process take SCHED_FIFO? (Tried on a thread of its own.)"""
+    from sdc_hil.runtime.realtime import set_fifo
+
+    permitted: list[bool] = []
+    probe = threading.Thread(target=lambda: permitted.append(set_fifo(1) is None))
+    probe.start()
+    probe.join()
+    return permitted == [True]
+
+
+def test_the_in_process_emulator_thread_runs_fifo_where_permitted() -> None:
+    """Its thread and its bus's receive thread at EMULATOR_FIFO_PRIORITY, as the emulator's own
+    process: ordinary, a CPU-bound job on the host starves them and the loop's feedback."""
+    from firmware_sim.emulator import Clock, Emulator
+    from sdc_hil.bus.emulated import EMULATOR_FIFO_PRIORITY, EmulatorThread, rig_of
+    from sdc_hil.experiments.reproduce import load_named
+
+    rig = rig_of(load_named("table2_group1", None), 1)
+    bus = can.Bus(interface="virtual", channel=f"fifo-{uuid.uuid4().hex}")
+    before = set(threading.enumerate())
+    thread = EmulatorThread(Emulator(rig, bus, clock=Clock.LOCKSTEP))
+    thread.start()
+    try:
+        started = [t for t in threading.enumerate() if t not in before]
+        seen = {t.name: (os.sched_getscheduler(t.native_id),
+                         os.sched_getparam(t.native_id).sched_priority)
+                for t in started if t.native_id is not None}
+    finally:
+        thread.stop()
+    assert "firmware_sim" in seen and len(seen) >= 2, seen  # it and its bus's receive thread
+    if not _fifo_permitted():
+        pytest.skip("SCHED_FIFO not permitted here: run as root or with CAP_SYS_NICE")
+    assert all(v == (os.SCHED_FIFO, EMULATOR_FIFO_PRIORITY) for v in seen.values()), seen
+
+
 def test_the_emulated_rig_has_end_stops_beyond_the_hard_limits() -> None:
     """`run --emulate`: a joint left unpowered under a load comes to rest in an end stop, as
     on a rig, instead of spinning away (firmware_sim/plant.py has the contact)."""
