@@ -10,12 +10,16 @@ from numpy.testing import assert_allclose
 
 from sdc_hil.core.cbf import AdaptiveMargin, horizon_rows
 from sdc_hil.core.model import Discretization, JointParams, continuous, discretize
+from sdc_hil.core.mpc import build_qp
+from sdc_hil.core.observer import DisturbanceObserver
 from sdc_hil.core.prediction import condense
 from sdc_hil.experiments.delays import delayed
 from sdc_hil.experiments.experiment import run_experiment
 from sdc_hil.runtime.jitter import JitterLog, format_summary
+from sdc_hil.schema.controller import ControllerSettings
 from sdc_hil.schema.drive import Application, DriveTiming
 from sdc_hil.schema.scenario import find_scenario
+from sdc_hil.service.daemon import at_period
 
 PARAMS = JointParams(J_0=0.54e-3, I_m=1.0e-3, K_m=38.5, N_m=1.0)
 TS = 1e-3
@@ -166,3 +170,50 @@ def test_the_demo_judges_a_run_against_its_targets() -> None:
     assert "2.500 mrad" in bad[1].text and "safe stop: no valid feedback" in bad[3].text
     short = judge(s, {"max_violation": 0.0, "settling_time": None}, jitter, None, 1.0)
     assert short[2].passed and "no load step in this run" in short[2].text
+
+
+def _unconstrained_loop_radius(ts: float, r: float) -> float:
+    """Spectral radius of SDC-MPC without its CBF rows (the law the QP gives off the limits:
+    its terminal cost makes it the LQR) with the DOB, on a synchronous drive, on the true motor
+    inertia 0.54e-3 of the built-in rigs while the model has J_0 = 0.70e-3."""
+    s = ControllerSettings(r=r)
+    m = discretize(JointParams(), ts, Discretization.ZOH, ts)
+    true = discretize(JointParams(J_0=0.54e-3), ts, Discretization.ZOH, ts)
+    qp = build_qp(m, s, with_cbf=False)
+    Kx, Kd = (-np.linalg.solve(qp.P, c)[0] for c in (qp.c_x, qp.c_d))  # u = Kx x + Kd d_hat
+    obs = DisturbanceObserver(m, s.pole)
+    L, n = obs.L, m.n
+    E, LB = np.eye(2) - L @ m.Bd, L @ m.B
+    Ku_x = Kx + Kd @ L  # d_hat = z + L x
+    A = np.zeros((n + 2, n + 2))  # [x; z]
+    A[:n, :n] = true.A + np.outer(true.B, Ku_x)
+    A[:n, n:] = np.outer(true.B, Kd)
+    A[n:, :n] = -L @ m.A + E @ L - np.outer(LB, Ku_x)
+    A[n:, n:] = E - np.outer(LB, Kd)
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def test_at_500_hz_the_paper_input_weight_leaves_the_delayed_loop_unstable_on_the_rig() -> None:
+    """docs/controller.md, "500 Hz": the weights ask for the same bandwidth at any rate; one
+    period of 2 ms in flight leaves too little gain margin for the 30 % input-gain error."""
+    assert _unconstrained_loop_radius(1e-3, 0.01) < 0.99  # 1 kHz: stable
+    assert _unconstrained_loop_radius(2e-3, 0.01) > 1.05  # 500 Hz: the 145 Hz limit cycle
+    assert _unconstrained_loop_radius(2e-3, 0.16) < 0.99  # the 500 Hz input weight
+
+
+TUNED_500HZ = {"r": 0.16, "pole_link": -300.0}  # docs/controller.md, "500 Hz"
+
+
+def test_at_500_hz_on_a_synchronous_drive_the_link_pole_holds_the_limit_under_the_load_step(
+        ) -> None:
+    """Lockstep, 2 ms, one period in flight. With the link channel of the DOB at its own faster
+    pole the load step is met in time; with the paper's one pole it crosses the limit."""
+    s = at_period(replace(find_scenario("table2_group1"), trials=1), 2e-3)
+    sync = delayed(s, DriveTiming(Application.SYNCHRONOUS), aware=True)
+    tuned = replace(sync, controller=replace(sync.controller, **TUNED_500HZ))
+    held = run_experiment(tuned, ("sdc_mpc",))[0].summary
+    assert held["max_violation"] <= 1e-3
+    assert held["rmse"] < 0.004  # 1 kHz: 0.0028 rad
+    assert held["mvf"] < 10.0  # no limit cycle (the paper's r at 500 Hz: 58 rad/s)
+    one_pole = replace(tuned, controller=replace(tuned.controller, pole_link=None))
+    assert run_experiment(one_pole, ("sdc_mpc",))[0].summary["max_violation"] > 5e-3

@@ -139,3 +139,28 @@ def test_reset_restarts_from_zero() -> None:
     obs.reset()
     again = run_observer(obs, x, u)
     assert_allclose(again, first, rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("delay", [0.0, 2e-3])
+def test_the_link_channel_can_have_its_own_pole(delay: float) -> None:
+    """pole_link places the d2 eigenvalue apart from d1's; left out, the gain is the paper's."""
+    ts = 2e-3
+    m = discretize(NOMINAL, ts, Discretization.ZOH, delay)
+    E = np.eye(2) - observer_gain(m, -100.0, -300.0) @ m.Bd
+    assert_allclose(E, np.diag([math.exp(-100.0 * ts), math.exp(-300.0 * ts)]), atol=1e-12)
+    assert np.array_equal(observer_gain(m, -100.0, None), observer_gain(m, -100.0))
+    assert np.array_equal(observer_gain(m, -100.0), observer_gain(m, -100.0, -100.0))
+    obs = DisturbanceObserver(m, -100.0, -300.0)
+    assert_allclose(obs.eigenvalues, np.diag(E), rtol=1e-12)
+    with pytest.raises(ValueError, match="negative"):
+        observer_gain(m, -100.0, 0.0)
+
+
+def test_each_channel_converges_at_its_own_rate() -> None:
+    m = model(Discretization.ZOH)
+    d_true = np.array([40.0, -300.0])
+    x, u = simulate_nominal(m, d_true, 60, seed=5)
+    obs = DisturbanceObserver(m, -100.0, -400.0)
+    err = run_observer(obs, x, u) - d_true
+    t = np.arange(60)
+    assert_allclose(err, -d_true * obs.eigenvalues**t[:, None], rtol=1e-6, atol=1e-6)

@@ -78,6 +78,10 @@ BAD = [
                  id="cbf-rate-out-of-range"),
     pytest.param("controller: {pole: 100}", "controller.pole", "negative",
                  id="unstable-observer-pole"),
+    pytest.param("controller: {pole_link: 300}", "controller.pole_link", "negative",
+                 id="unstable-link-observer-pole"),
+    pytest.param("controller: {pole_link: .nan}", "controller.pole_link", "finite",
+                 id="non-finite-link-observer-pole"),
 ]
 
 

@@ -200,10 +200,10 @@ class AdaptiveMargin:
 
     `lag` M: e_hat from the increment over M samples, lam^M / (1 - lam^M) |d_hat(t) -
     d_hat(t-M)|, exact for a step disturbance from M samples after it on; M = 1 is the
-    one-sample estimate.
+    one-sample estimate. `eigenvalue`: the observer's, one for both channels or one per channel.
     """
 
-    def __init__(self, rows: CbfRows, eigenvalue: float, scale: float, cap: float,
+    def __init__(self, rows: CbfRows, eigenvalue: float | np.ndarray, scale: float, cap: float,
                  lag: int = 1) -> None:
         if lag < 1:
             raise ValueError(f"margin lag must be at least one sample, got {lag}")
@@ -213,8 +213,9 @@ class AdaptiveMargin:
         self._cap = cap
         self._step = np.zeros(2)  # |d_hat(t) - d_hat(t-M)| of the two channels (d1, d2)
         self._past: deque[tuple[float, float]] = deque(maxlen=lag)  # d_hat(t-M) .. d_hat(t-1)
-        self._decay = np.where(rows.margin_held, eigenvalue, 0.0) if rows.margin_held.any() \
-            else None
+        # Held entries decay at the slower channel's rate (one channel's error may still last).
+        slow = float(np.max(eigenvalue))
+        self._decay = np.where(rows.margin_held, slow, 0.0) if rows.margin_held.any() else None
         self._prev = np.zeros(rows.margin_held.size)
 
     def reset(self) -> None:

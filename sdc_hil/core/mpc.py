@@ -231,7 +231,8 @@ class MpcController(Controller):
         # d_hat (estimated into a scratch buffer, the d_hat of w stays 0).
         self.observer: DisturbanceObserver | KalmanObserver | None = (
             KalmanObserver(model, kalman) if kalman is not None
-            else DisturbanceObserver(model, settings.pole) if features.dob else None)
+            else DisturbanceObserver(model, settings.pole, settings.pole_link) if features.dob
+            else None)
         self._d_unused = None if features.dob else np.zeros(model.Bd.shape[1])
         self._margin_fn: AdaptiveMargin | None = None
         n_profile = self.qp.cbf.margin_gain.shape[0] if self.qp.cbf is not None else N + 1
@@ -239,9 +240,12 @@ class MpcController(Controller):
         if self.qp.cbf is not None:
             if (features.margin is Margin.ADAPTIVE and features.dob
                     and self.observer is not None):
-                # With a torque in flight, the increment over two samples (cbf module doc).
+                # With a torque in flight, the increment over two samples (cbf module doc). The
+                # DOB's eigenvalue per channel (pole_link), the Kalman filter's equivalent one.
+                obs = self.observer
+                lam = obs.eigenvalues if isinstance(obs, DisturbanceObserver) else obs.eigenvalue
                 self._margin_fn = AdaptiveMargin(
-                    self.qp.cbf, self.observer.eigenvalue, settings.margin_scale,
+                    self.qp.cbf, lam, settings.margin_scale,
                     settings.margin_cap, lag=2 if model.delayed else 1,
                 )
             elif features.margin is Margin.FIXED:

@@ -4,9 +4,10 @@
     d_hat(t) = z(t) + L x(t)
 
 Working (19)-(20) through gives the error dynamics e(t+1) = (I - L Bd) e(t) (the paper prints
-the opposite sign). L = (1 - lambda) pinv(Bd) places both eigenvalues of
-(I - L Bd) at lambda = exp(p Ts) for the continuous pole p. The observer needs the full state
-x(t): positions from the encoders, velocities from the drive's estimate.
+the opposite sign). L = diag(1 - lambda_i) pinv(Bd) makes I - L Bd = diag(lambda_1, lambda_2),
+lambda_i = exp(p_i Ts): the paper's one pole p for both channels unless the link channel is
+given its own (docs/controller.md, "500 Hz"). The observer needs the full state x(t): positions
+from the encoders, velocities from the drive's estimate.
 """
 
 from __future__ import annotations
@@ -16,20 +17,27 @@ import numpy as np
 from .model import DiscreteModel
 
 
-def observer_gain(m: DiscreteModel, pole: float) -> np.ndarray:
-    """Gain L (2x4) with eig(I - L Bd) = exp(pole * Ts) (a double eigenvalue)."""
-    if not pole < 0:
-        raise ValueError(f"observer pole must be negative, got {pole}")
-    lam = float(np.exp(pole * m.ts))
-    return (1.0 - lam) * np.linalg.pinv(m.Bd)
+def observer_gain(m: DiscreteModel, pole: float, pole_link: float | None = None) -> np.ndarray:
+    """Gain L (2 x n) with I - L Bd = diag(exp(pole Ts), exp(pole_link Ts)); pole_link None:
+    the same pole for both channels (a double eigenvalue)."""
+    return (1.0 - eigenvalues(m, pole, pole_link))[:, None] * np.linalg.pinv(m.Bd)
+
+
+def eigenvalues(m: DiscreteModel, pole: float, pole_link: float | None = None) -> np.ndarray:
+    """The error eigenvalues (motor channel d1, link channel d2) for the continuous poles."""
+    poles = np.array([pole, pole if pole_link is None else pole_link], dtype=float)
+    if not np.all(poles < 0):
+        raise ValueError(f"observer poles must be negative, got {pole}, {pole_link}")
+    return np.exp(poles * m.ts)
 
 
 class DisturbanceObserver:
     """Discrete DOB on the full measured state; one `estimate` and one `advance` per sample."""
 
-    def __init__(self, m: DiscreteModel, pole: float) -> None:
-        self.L = observer_gain(m, pole)
-        self.eigenvalue = float(np.exp(pole * m.ts))
+    def __init__(self, m: DiscreteModel, pole: float, pole_link: float | None = None) -> None:
+        self.L = observer_gain(m, pole, pole_link)
+        self.eigenvalues = eigenvalues(m, pole, pole_link)  # (d1, d2)
+        self.eigenvalue = float(self.eigenvalues[0])  # the motor channel's (the paper's one)
         n_d = m.Bd.shape[1]
         E = np.eye(n_d) - self.L @ m.Bd  # (I - L Bd)
         # z(t+1) = E d_hat(t) - L A x(t) - L B u(t) = W [x(t); d_hat(t); u(t)]: one product.

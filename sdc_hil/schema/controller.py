@@ -51,6 +51,9 @@ class ControllerSettings:
     # while riding a link limit under load (docs/controller.md, "Link-side limits").
     r_link: float = 1e-1
     pole: float = -100.0  # DOB continuous pole, 1/s
+    # The link channel's own pole (d2, the load side), 1/s; None: `pole` for both channels, as
+    # the paper. Faster is what a load step needs at 500 Hz (docs/controller.md, "500 Hz").
+    pole_link: float | None = None
     gamma1: float = 0.5  # CBF rates in (0, 1] (the paper's rho_1, rho_2)
     gamma2: float = 0.5
     # 1/s: the rate of the link angle's fourth-order barrier (core/cbf.py), per second so it
@@ -97,6 +100,10 @@ class ControllerSettings:
             raise ValueError(f"horizon N must be at least 1, got {self.horizon}")
         if not self.pole < 0:
             raise ValueError(f"pole must be negative (a stable observer), got {self.pole}")
+        if self.pole_link is not None and not (
+                math.isfinite(self.pole_link) and self.pole_link < 0):
+            raise ValueError(f"pole_link must be negative (a stable observer), got "
+                             f"{self.pole_link}")
         for name in ("r", "r_link"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} (input weight) must be positive, got "
