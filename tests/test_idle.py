@@ -12,7 +12,7 @@ import pytest
 from sdc_hil.bus.frames import ControlWord
 from sdc_hil.bus.link import ControllerLink
 from sdc_hil.runtime.idle import IdleTime
-from sdc_hil.runtime.loop import ControlLoop, LoopSettings
+from sdc_hil.runtime.loop import WARM_UP_STEPS, ControlLoop, LoopSettings
 from sdc_hil.service.command.client import request
 from sdc_hil.service.command.server import CommandServer
 from tests.harness import responding
@@ -170,7 +170,8 @@ def test_the_paced_loop_opens_its_idle_time_between_cycles_only() -> None:
                 control.fault)
 
     open_in_step, turns, starved, open_after, fault = asyncio.run(main())
-    assert fault is None and len(open_in_step) == 300 and not any(open_in_step)
+    # every cycle stepped, after the warm-up steps taken before the first (loop._warm_up)
+    assert fault is None and len(open_in_step) == 300 + WARM_UP_STEPS and not any(open_in_step)
     # The worker had its turns, and none of them while a cycle was under way (the starved
     # ones excepted: none on an idle machine, but a loaded host takes whole milliseconds).
     assert len(turns) > 100 and sum(turns) <= starved, (sum(turns), starved)

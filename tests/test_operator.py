@@ -607,3 +607,17 @@ def test_the_daemon_bounds_the_link_and_refuses_soft_limits_the_link_cannot_reac
         plan(load_service_config(cfg), emulate=True)
     cfg.write_text("scenario: table2_group1\nstart: scenario\nlimits: {output: motor}\n")
     assert plan(load_service_config(cfg), emulate=True).hard.output is LimitOutput.MOTOR
+
+
+def test_a_joint_the_barrier_has_lost_trips_the_safe_stop():
+    """A load beyond what the torque can hold (30 N m on the link against 12 N m) pushes the
+    joint through its limit: once measured trip_rad past it, the loop safe-stops with the
+    cause instead of pushing on, and the drive ends disabled."""
+    load = LoadProfile(kind=LoadKind.STEP, time=0.05, magnitude=30.0)
+    loop, result, _, emulator = run({10: lambda op: op.enable()}, cycles=1500, load=load)
+    assert result.fault is not None and "past its upper limit" in result.fault, result.fault
+    rec = loop.record
+    tripped = result.fault_cycle
+    assert tripped is not None and 60 < tripped < 1500
+    assert np.all(rec.u[tripped + 1:1500] == 0.0)  # torque off from the trip on
+    assert emulator.drive.state.value == "disabled"

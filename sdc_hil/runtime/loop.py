@@ -57,6 +57,7 @@ from .supervisor import Mode, Supervisor
 from .timer import PeriodicTimer
 
 log = logging.getLogger(__name__)
+WARM_UP_STEPS = 20  # before a paced loop's first cycle (ControlLoop._warm_up)
 RESET_GRACE_CYCLES = 10  # after FAULT_RESET, cycles the drive may still report the fault
 # The idle time (idle.py) ends this fraction of a period before the next wake: a margin for what
 # runs on the event loop unasked (asyncio's socket reads, the timer's wake) and for a command that
@@ -285,6 +286,9 @@ class ControlLoop:
                 # its plant on every SYNC after the first, so a fresh SYNC would skip a step).
                 self._pending = first
             else:
+                if first is not None:
+                    self.idle.close()  # busy: the warm-up is the loop's work
+                    self._warm_up(first)
                 counter = next_counter(counter)
                 self.idle.open_until(timer.start())
             while answered and self._go_on(i):
@@ -421,6 +425,10 @@ class ControlLoop:
         ref = self._reference_at(i, t)
         # An abort that came while this cycle waited for feedback: no torque any more.
         x = self._measurement(i, fb) if self.fault is None and not self._aborted() else None
+        if x is not None and fb is not None and sup.mode is Mode.ENABLED:
+            self._trip_beyond_the_limits(i, x)
+            if self.fault is not None:
+                x = None
         c0 = time.monotonic_ns()
         word, u = self._command(i, x, ref, fb is not None and bool(fb.status & StatusBits.FAULT))
         if sup.reference is not asked:  # an enable or a fade began to hold: record the hold
@@ -615,6 +623,27 @@ class ControlLoop:
             self._safe_stop(i, f"no valid feedback for {self._misses_in_row} cycles")
             return None
         return predict(self.controller, self._x_last, self._u_last, self._u_before)
+
+    def _warm_up(self, fb: Feedback) -> None:
+        """A controller's first steps take milliseconds (first solves, first uses of numpy's
+        paths): a paced loop skipped two periods at its start for it. Taken before the timer
+        starts, on the drive's first sample, then forgotten (reset: the first cycle starts
+        the controller afresh, as an enable does)."""
+        x = fb.x - self.zero if self.zero is not None else fb.x
+        y = joint_angle(self.controller, x)
+        for _ in range(WARM_UP_STEPS):
+            self.controller.step(x, y)
+        self.controller.reset()
+
+    def _trip_beyond_the_limits(self, i: int, x: np.ndarray) -> None:
+        """A measured angle past the soft limits by more than trip_rad: the safe stop."""
+        lim, trip = self.supervisor.limits, self.settings.trip_rad
+        y = joint_angle(self.controller, x)
+        if not lim.lower - trip <= y <= lim.upper + trip:  # NaN too
+            side, by = (("upper", y - lim.upper) if y > lim.upper else ("lower", lim.lower - y))
+            self._safe_stop(i, f"the joint angle {y:.4f} rad is {by * 1e3:.0f} mrad past its "
+                               f"{side} limit (trip at {trip * 1e3:.0f} mrad): the limit is "
+                               "lost, torque off")
 
     def _safe_stop(self, i: int, cause: str) -> None:
         if self.fault is None:

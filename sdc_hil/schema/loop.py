@@ -24,6 +24,11 @@ class LoopSettings:
     summary_every_s: float = 5.0  # periodic jitter summary in the log (0: only at the end)
     startup_timeout_s: float = 5.0  # the drive must answer a SYNC within this before we start
     stop_ramp_s: float = 0.2  # asked to stop (or disable): the torque fades to 0 over this
+    # Measured beyond the soft limits by more than this, rad, while enabled: the barrier has lost
+    # the joint, and the loop safe-stops rather than push on (a load beyond the torque bound,
+    # a controller gone unstable). Above the ~0.08 rad a 6.66 N m load step may carry the link
+    # past a limit it holds (docs/results.md, "Link-side limits").
+    trip_rad: float = 0.2
     # Per-cycle record kept: the last this many seconds (None: every cycle of a run of given
     # length, as the experiments want; 60 s for an open-ended one).
     record_s: float | None = None
@@ -36,7 +41,7 @@ class LoopSettings:
         if self.watchdog_cycles < 1:
             raise ValueError(f"watchdog_cycles must be at least 1, got {self.watchdog_cycles}")
         values.in_range("stop_ramp_s", self.stop_ramp_s, 0.0, values.MAX_STOP_RAMP_S, "s")
-        for name in ("lockstep_timeout_s", "startup_timeout_s"):
+        for name in ("lockstep_timeout_s", "startup_timeout_s", "trip_rad"):
             values.finite_positive(name, getattr(self, name))
         if self.record_s is not None and not 0 < self.record_s < math.inf:
             raise ValueError(f"record_s must be finite and positive, got {self.record_s}")
