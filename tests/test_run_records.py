@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sdc_hil.bus.capture import FLUSH_INTERVAL_S
 from sdc_hil.cli import main
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.experiments.replay import CapturedRun
@@ -289,7 +290,12 @@ def test_a_sigkill_mid_run_keeps_the_run_and_its_replay_reports_the_live_metrics
     # Without the sidecar: the scenario's reference at the period given, as before (its cycle
     # times from the SYNC timestamps, which a loaded machine can blur: not compared here).
     old = replay_json(killed / "capture.blf", tmp_path, "--no-sidecar", "--period-s", "0.002")
-    assert old["steps"] == r["cycles"]
+    # It reads the capture to its last complete cycle, the sidecar's replay stops with the
+    # cycle log: each file was handed to the OS every FLUSH_INTERVAL_S, at its own moments, so
+    # the two ends differ by at most that much (1528 against 1501 cycles in one run). Its
+    # steps are periods on the capture's SYNC timestamps, which a loaded host spreads.
+    assert abs(old["cycles"] - r["cycles"]) <= FLUSH_INTERVAL_S / 2e-3 + 1
+    assert old["steps"] >= old["cycles"]
 
 
 def test_a_start_disabled_run_replays_its_enabled_stretches(tmp_path: Path,
