@@ -321,15 +321,21 @@ def test_limits_changed_with_an_enable_pending_are_checked_against_the_joint(tmp
     np.testing.assert_allclose(loop.record.x[11:200, 0], 0.0, atol=2e-3)  # held, not driven
 
 
+def _asker(replies: dict):
+    """ask(i, args): an action that sends the `reference` request args, its reply replies[i]."""
+    def ask(i, args):
+        def act(op):
+            replies[i] = asyncio.ensure_future(op.reference(args))
+        return act
+    return ask
+
+
 def test_references_are_held_to_the_jog_speed_and_must_start_where_the_joint_is(tmp_path):
     fast = tmp_path / "fast.csv"
     fast.write_text("0, 0\n0.01, 0.3\n")
     replies: dict[int, asyncio.Task] = {}
 
-    def ask(i, args):
-        def act(op):
-            replies[i] = asyncio.ensure_future(op.reference(args))
-        return act
+    ask = _asker(replies)
 
     run({
         10: lambda op: op.enable(),
@@ -505,10 +511,7 @@ def test_references_are_checked_as_the_loop_evaluates_them():
     traj = Trajectory(np.array([0.0, 1.0]), np.array([0.0, math.nan]))
     replies: dict[int, object] = {}
 
-    def ask(i, args):
-        def act(op):
-            replies[i] = asyncio.ensure_future(op.reference(args))
-        return act
+    ask = _asker(replies)
 
     _, result, script, _ = run({
         10: lambda op: op.enable(),
@@ -563,10 +566,7 @@ def test_a_reference_refused_while_a_trajectory_runs_says_what_runs(tmp_path):
     """Not "the joint is held at": the joint follows a sine."""
     replies: dict[int, asyncio.Task] = {}
 
-    def ask(i, args):
-        def act(op):
-            replies[i] = asyncio.ensure_future(op.reference(args))
-        return act
+    ask = _asker(replies)
 
     run({
         10: lambda op: op.enable(),

@@ -260,16 +260,17 @@ class EmulatorProcess:
 
 @contextlib.asynccontextmanager
 async def emulator_process(drive: EmulatedDrive, transport: ProcessTransport,
-                           trace: Path | None = None,
-                           ready_timeout_s: float = 60.0) -> AsyncIterator[EmulatorProcess]:
+                           trace: Path | None = None, ready_timeout_s: float = 60.0,
+                           extra: list[str] | None = None) -> AsyncIterator[EmulatorProcess]:
     """The drive's rig served by `python -m firmware_sim` on `transport` until the block ends;
     then it has SETTLE_S to take the final DISABLE, and is stopped by SIGTERM (its trace
-    written to `trace`, if given)."""
+    written to `trace`, if given). `extra`: more of its flags (fault injection)."""
     if drive.faults is not None:
         raise BusError("fault injection is for an emulator in this process")
     with tempfile.TemporaryDirectory(prefix="sdc-hil-emulator-") as tmp:
         rig_file = write_rig(drive.rig, Path(tmp) / "rig.yaml")
-        proc = EmulatorProcess(rig_file, transport, drive.clock, trace or Path(tmp) / "trace.npz")
+        proc = EmulatorProcess(rig_file, transport, drive.clock, trace or Path(tmp) / "trace.npz",
+                               extra)
         try:
             await asyncio.to_thread(proc.wait_ready, ready_timeout_s)
             yield proc

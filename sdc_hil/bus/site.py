@@ -44,9 +44,9 @@ def vcan_available(channel: str = VCAN) -> bool:
 
 def in_process(reason: str) -> EmulatorSite:
     return EmulatorSite(Where.IN_PROCESS, InProcess(),
-                     f"drive emulator: in this process on python-can's virtual bus ({reason}); "
-                     "WARNING: both ends share one interpreter lock, so timing figures are not "
-                     "meaningful for a rig")
+                        f"drive emulator: in this process on python-can's virtual bus ({reason}); "
+                        "WARNING: both ends share one interpreter lock, so timing figures are "
+                        "not meaningful for a rig")
 
 
 def place_emulator(*, in_process_only: bool = False,
@@ -60,7 +60,7 @@ def place_emulator(*, in_process_only: bool = False,
         return in_process(why_in_process)
     if vcan_available():
         return EmulatorSite(Where.SOCKETCAN, BusChannel("socketcan", VCAN),
-                         f"drive emulator: its own process on SocketCAN {VCAN}")
+                            f"drive emulator: its own process on SocketCAN {VCAN}")
     reason = why_not_private_network()
     if reason is None:
         try:
@@ -70,6 +70,7 @@ def place_emulator(*, in_process_only: bool = False,
         else:
             m = Multicast()
             return EmulatorSite(Where.NAMESPACE, m,
-                             "drive emulator: its own process, in a private network namespace "
-                             f"(only lo) on python-can's udp_multicast {m.channel}:{m.port}")
+                                "drive emulator: its own process, in a private network "
+                                "namespace (only lo) on python-can's udp_multicast "
+                                f"{m.channel}:{m.port}")
     return in_process(f"no {VCAN}, and no private network namespace: {reason}")

@@ -13,7 +13,6 @@ link saw and sent (sdc_hil/capture.py), closed however the run ends.
 from __future__ import annotations
 
 import asyncio
-import os
 import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -26,11 +25,10 @@ from firmware_sim.trace import RigTrace
 from sdc_hil.bus.emulated import (
     LOCKSTEP_WATCHDOG_S,
     EmulatedDrive,
-    EmulatorProcess,
     Placement,
     ProcessTransport,
+    emulator_process,
     rig_of,
-    write_rig,
 )
 from sdc_hil.bus.session import DriveSession, InProcess
 from sdc_hil.core.controller import Controller
@@ -120,20 +118,18 @@ async def _run_against_process(s: Scenario, name: str, seed: int, transport: Pro
                                capture: Path | None) -> BusRun:
     rig = rig_of(s, seed)
     with tempfile.TemporaryDirectory(prefix="sdc-hil-") as tmp:
-        rig_file = write_rig(rig, Path(tmp) / "rig.yaml")
-        emu = EmulatorProcess(rig_file, transport, clock, Path(tmp) / "trace.npz", extra)
-        try:
-            emu.wait_ready(ready_timeout_s)
+        trace = Path(tmp) / "trace.npz"
+        async with emulator_process(EmulatedDrive(rig, clock), transport, trace,
+                                    ready_timeout_s, extra) as emu:
             ctrl = scenario_controller(s, name)
             async with DriveSession(transport, rig.ids, capture=capture) as session:
                 result = await run_in_foreground(ControlLoop(
                     session.link, ctrl, lambda t: float(s.reference(t)), settings, cycles,
                     plant_waits=clock is Clock.LOCKSTEP))
-        finally:
-            code = emu.stop()
-        if not os.path.exists(emu.trace_path):
+        code = emu.proc.returncode
+        if not trace.exists():
             raise BusError(f"the drive emulator left no trace (exit code {code})")
-        rig_trace = RigTrace.from_file(emu.trace_path)
+        rig_trace = RigTrace.from_file(trace)
     return _bus_run(name, seed, result, rig_trace, ctrl, f"emulator exit code {code}")
 
 
