@@ -136,7 +136,8 @@ def test_the_daemon_runs_under_the_units_sandbox(tmp_path: Path) -> None:
               "--emulate", "--emulate-watchdog-ms", "100000", "--watchdog-cycles", "100000",
               "--seconds", "2", "--cpu", str(cpu), "--socket", str(tmp_path / "s.sock"),
               "--recording-dir", str(tmp_path / "runs"), "--json", str(out)]
-    cmd = ["strace", "-f", "-qq", "-o", str(trace), "chrt", "-f", priority,
+    # -s: whole strings in the trace (the default 32 bytes cut a long checkout path short)
+    cmd = ["strace", "-f", "-qq", "-s", "4096", "-o", str(trace), "chrt", "-f", priority,
            "setpriv", "--no-new-privs", "--bounding-set=-all", "--inh-caps=-all",
            sys.executable, str(wrapper), *daemon]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=240)
