@@ -8,8 +8,11 @@ so any violation is the controller's, not the plant's.
 from __future__ import annotations
 
 import math
+import re
+import sys
 
 import numpy as np
+import piqp
 import pytest
 import quadprog
 from numpy.testing import assert_allclose
@@ -17,7 +20,7 @@ from numpy.testing import assert_allclose
 from sdc_hil.core.controller import Controller
 from sdc_hil.core.lqr import input_weight
 from sdc_hil.core.model import DiscreteModel, Discretization, JointParams, discretize
-from sdc_hil.core.mpc import MpcController, state_weight, terminal_weight
+from sdc_hil.core.mpc import PIQP_UPDATE_NAMES, MpcController, state_weight, terminal_weight
 from sdc_hil.core.registry import make_controller
 from sdc_hil.experiments.runner import run
 from sdc_hil.schema.controller import ControllerSettings
@@ -582,3 +585,15 @@ def test_gear_ratio_respects_the_limit_in_joint_units(method: Discretization) ->
     # Without the CBF the same run overshoots, so the bound above is the CBF's doing.
     free = run(s, "mpc", seed=0)
     assert (free.x[:, 0] / 6.0).max() > 0.52
+
+
+def test_every_name_piqp_interns_per_update_is_held() -> None:
+    """DenseSolver.update interns its parameters' names on each call; a name nobody holds
+    churns CPython's interned-string table into a periodic 2 ms resize inside a cycle."""
+    signature = piqp.DenseSolver.update.__doc__.split("\n")[0]
+    names = re.findall(r"[(,] (\w+):", signature)
+    assert names[:2] == ["P", "c"]  # the signature was parsed
+    held = set(PIQP_UPDATE_NAMES)
+    assert [n for n in names if n not in held] == []
+    # Held means interned: the table's entry is the tuple's object, whatever built the string.
+    assert all(sys.intern("".join(list(n))) is n for n in PIQP_UPDATE_NAMES)

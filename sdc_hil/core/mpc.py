@@ -25,6 +25,7 @@ there").
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass, replace
 
@@ -54,6 +55,13 @@ from .prediction import OutputPrediction, condense, link_row, output_prediction
 # every scenario and horizon; 32 is a power of two, so exact. Ruiz on top only adds iterations.
 ROW_SCALE = 32.0
 PRECONDITIONER_ITER = 0
+
+# PIQP's binding interns the names of DenseSolver.update's parameters on every call. A name no
+# other code holds dies again at once, and each such insert uses up a slot of CPython's table of
+# interned strings until the table is rebuilt: 2-2.5 ms inside one cycle every ~1000 cycles in
+# the demo (docs/realtime.md). Holding the names makes each of those lookups a hit.
+PIQP_UPDATE_NAMES = tuple(sys.intern(n) for n in ("P", "c", "A", "b", "G", "h_l", "h_u", "x_l",
+                                                  "x_u"))
 
 
 def _power_of_two(x: float) -> float:
