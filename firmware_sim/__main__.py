@@ -19,6 +19,7 @@ import argparse
 import asyncio
 import ctypes
 import ctypes.util
+import gc
 import json
 import logging
 import os
@@ -116,6 +117,11 @@ def main(argv: list[str] | None = None) -> int:
             RuntimeError) as exc:
         return _fail(f"cannot open {args.interface} bus {args.channel!r}: {exc}", 1)
     emulator = Emulator(rig, bus, clock=Clock(args.clock), faults=faults)
+    # Setup's objects out of the collector's way (as the daemon does): the first gen-1 pass
+    # over them took 1.3 ms and pushed a SYNC's answer past the controller's feedback budget
+    # at ~0.47 s of every demo.
+    gc.collect()
+    gc.freeze()
     return asyncio.run(_serve(emulator, args.duration, args.trace))
 
 

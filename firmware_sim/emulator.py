@@ -1,7 +1,8 @@
 """The emulated rig on a CAN bus: Plant + Encoders + DriveFirmware behind python-can.
 
-Receiving goes through python-can's own machinery (``can.Notifier(bus, [reader], loop=...)``
-feeding a ``can.AsyncBufferedReader``); every frame is built and parsed by
+Receiving goes through python-can's own machinery: ``can.Notifier(bus, [listener], loop=...)``
+hands each frame to :meth:`Emulator.handle` in its own event-loop callback (through a queue and a
+task, a SYNC waited ~10 us longer for its answer); every frame is built and parsed by
 :mod:`sdc_hil.bus.frames`. Per SYNC the emulator answers with FEEDBACK_POS then FEEDBACK_VEL
 (echoing the SYNC counter, status and fault code); TORQUE_CMD goes to the drive logic, whose
 ``application`` says when its torque takes effect (on receipt, or at the next SYNC: see
@@ -109,6 +110,24 @@ class EmulatorStats:
         )
 
 
+class _Handler(can.Listener):  # type: ignore[misc]
+    """The Notifier's listener: each frame to ``handle`` at once; an error ends ``run``."""
+
+    def __init__(self, emulator: Emulator) -> None:
+        self.emulator = emulator
+        self.error: BaseException | None = None
+        self.failed = asyncio.Event()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self.error is not None:
+            return
+        try:
+            self.emulator.handle(msg, self.emulator._time())
+        except Exception as exc:  # noqa: BLE001  # raised by run(), not lost in a callback
+            self.error = exc
+            self.failed.set()
+
+
 def _saturate(value: float, scaling: Scaling) -> float:
     # A real drive reports its measurement range's end, it does not stop talking.
     return min(max(value, -scaling.maximum), scaling.maximum)
@@ -189,23 +208,25 @@ class Emulator:
             raise RuntimeError("an Emulator runs once: its bus is shut down at the end")
         self._started = True
         self._loop = loop = asyncio.get_running_loop()
-        reader = can.AsyncBufferedReader()
+        handler = _Handler(self)
         tasks: list[asyncio.Task[Any]] = []
         try:
             # A short notifier timeout: stop() joins the receive thread of thread-based buses
             # (virtual) and would otherwise wait up to a second.
-            self._notifier = can.Notifier(self._bus, [reader], timeout=0.05, loop=loop)
+            self._notifier = can.Notifier(self._bus, [handler], timeout=0.05, loop=loop)
             self._start = self._time()
             self.ready.set()
             if on_ready is not None:
                 on_ready()
-            tasks = [loop.create_task(self._receive(reader)), loop.create_task(self._ticker())]
+            tasks = [loop.create_task(handler.failed.wait()), loop.create_task(self._ticker())]
             if stop is not None:
                 tasks.append(loop.create_task(stop.wait()))
             done, _ = await asyncio.wait(
                 tasks, timeout=duration, return_when=asyncio.FIRST_COMPLETED
             )
-            for task in done:  # the receiver and the ticker end only by an exception
+            if handler.error is not None:
+                raise handler.error
+            for task in done:  # the ticker ends only by an exception
                 if not task.cancelled() and (error := task.exception()) is not None:
                     raise error
         finally:
@@ -219,10 +240,6 @@ class Emulator:
                 self._notifier.stop()
             self._bus.shutdown()
         return self.stats
-
-    async def _receive(self, reader: can.AsyncBufferedReader) -> None:
-        async for msg in reader:
-            self.handle(msg, self._time())
 
     async def _ticker(self) -> None:
         while True:
