@@ -70,7 +70,7 @@ def test_passes_that_ran_different_loops_are_refused(monkeypatch: pytest.MonkeyP
     monkeypatch.setattr(bench, "record_loop", drifting)
     s = load_scenario(bench.default_scenario())
     with pytest.raises(RuntimeError, match="differed between passes"):
-        bench._record_passes(s, 5, 20, 2)
+        bench.record_passes(s, 5, 20, 2)
 
 
 def test_cli_rejects_a_bad_pass_count() -> None:
@@ -97,3 +97,20 @@ def test_cli_rejects_a_bad_estimator(args: list[str]) -> None:
     run = subprocess.run([sys.executable, "-m", "sdc_hil.cli", "bench", *args],
                          cwd=REPO, capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and "--estimator" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_the_loop_bench_sets_the_loops_compute_beside_the_benchs_step() -> None:
+    """`bench --loop` compares the loop's compute with the same controller's step as `sdc-hil
+    bench` times it; the figures only (how fast is the host's business, not a test's)."""
+    from sdc_hil.bus.site import place_emulator
+    from sdc_hil.experiments import loop_bench
+
+    out = io.StringIO()
+    report = loop_bench.run_loop_bench(out, place_emulator(in_process_only=True), "none",
+                                       seconds=0.05, rates=(500.0,), bench_steps=20)
+    (run,) = report["runs"]
+    compute = run["jitter"]["compute"]["p50"]
+    assert run["bench_step_p50_us"] > 0 and run["paced_step_p50_us"] > 0
+    assert run["compute_over_bench"] == pytest.approx(compute / run["bench_step_p50_us"])
+    verdict = "PASS" if run["compute_over_bench"] <= loop_bench.TARGET_COMPUTE_RATIO else "MISS"
+    assert f"{verdict}  compute p50 <= 1.5x the bench's step p50" in out.getvalue()

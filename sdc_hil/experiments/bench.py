@@ -132,8 +132,12 @@ class LoopRecord:
     qp: QpSequence
 
 
-def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
-    """Lockstep closed loop; times every step and records the QP solved at it."""
+def record_loop(scenario: Scenario, warmup: int, steps: int, pace_s: float = 0.0) -> LoopRecord:
+    """Lockstep closed loop; times every step and records the QP solved at it.
+
+    With `pace_s` > 0 each step starts on a grid of that period, the thread asleep in between
+    as a live loop's is (the plant still steps in lockstep): what sleeping alone costs a step.
+    """
     plant, enc = plant_of(scenario), encoders_of(scenario, scenario.seed)
     ctrl = scenario_controller(scenario, CONTROLLER)
     if not isinstance(ctrl, MpcController):  # pragma: no cover - CONTROLLER is an MPC
@@ -153,9 +157,13 @@ def record_loop(scenario: Scenario, warmup: int, steps: int) -> LoopRecord:
     info = ctrl.info
     clock = time.perf_counter_ns
     held = 0.0  # the drive's previous command, acting until the new one lands
+    tick = time.monotonic()
     with _quiet():
         for k in range(total):
             meas = np.asarray(enc.measure(plant.state))
+            if pace_s > 0.0:
+                tick += pace_s
+                time.sleep(max(tick - time.monotonic(), 0.0))
             t0 = clock()
             torque = ctrl.step(meas, ref[k])
             t1 = clock()
@@ -437,7 +445,7 @@ def _quiet() -> Iterator[None]:
 
 
 @contextmanager
-def _pinned(pin: bool) -> Iterator[str]:
+def pinned(pin: bool) -> Iterator[str]:
     """Run on one core where the OS allows it; yields a note of what was done."""
     getter = getattr(os, "sched_getaffinity", None)
     setter = getattr(os, "sched_setaffinity", None)
@@ -471,7 +479,7 @@ def _best(passes: Sequence[np.ndarray]) -> np.ndarray:
     return padded.min(axis=0)
 
 
-def _record_passes(scenario: Scenario, warmup: int, steps: int,
+def record_passes(scenario: Scenario, warmup: int, steps: int,
                    passes: int) -> tuple[LoopRecord, np.ndarray, np.ndarray]:
     """The closed loop `passes` times: (first pass, best step ns, best solve ns per step)."""
     recs = [record_loop(scenario, warmup, steps) for _ in range(passes)]
@@ -509,7 +517,7 @@ def _solver_passes(spec: SolverSpec, qp: QpSequence,
 def bench_horizon(scenario: Scenario, horizon: int, warmup: int, steps: int,
                   solvers: Sequence[SolverSpec], passes: int = PASSES) -> dict[str, Any]:
     s = replace(scenario, controller=replace(scenario.controller, horizon=horizon))
-    rec, step_ns, solve_ns = _record_passes(s, warmup, steps, passes)
+    rec, step_ns, solve_ns = record_passes(s, warmup, steps, passes)
     qp = rec.qp
     results: dict[str, Any] = {}
     v_ref: np.ndarray | None = None
@@ -583,7 +591,7 @@ def run_bench(
     load_before = _loadavg()
     started = time.perf_counter()
     per_n: dict[int, dict[str, Any]] = {}
-    with _pinned(pin_cpu) as pin_note:
+    with pinned(pin_cpu) as pin_note:
         for n in horizons:
             per_n[n] = bench_horizon(sc, n, warmup, steps, available, passes)
     elapsed = time.perf_counter() - started
