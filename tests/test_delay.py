@@ -217,3 +217,12 @@ def test_at_500_hz_on_a_synchronous_drive_the_link_pole_holds_the_limit_under_th
     assert held["mvf"] < 10.0  # no limit cycle (the paper's r at 500 Hz: 58 rad/s)
     one_pole = replace(tuned, controller=replace(tuned.controller, pole_link=None))
     assert run_experiment(one_pole, ("sdc_mpc",))[0].summary["max_violation"] > 5e-3
+
+
+def test_a_demo_at_another_rate_says_the_weights_are_not_tuned_for_it() -> None:
+    from sdc_hil.experiments.cli import _tuning_note
+
+    note = _tuning_note("table2_group1", 1e-3, 2e-3)
+    assert note.startswith("note: table2_group1's controller is tuned at 1000 Hz; at 500 Hz")
+    assert note.endswith("(tuned for 500 Hz: --scenario table2_group1_500hz)")
+    assert "--scenario" not in _tuning_note("table2_group1", 1e-3, 5e-4)  # no 2 kHz variant

@@ -6,6 +6,7 @@ Building the parsers imports nothing of the controller stack; each handler impor
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -126,11 +127,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .demo import DEMO_WATCHDOG_CYCLES, run_demo
 
     s = _with_drive(find_scenario(args.scenario), args, "demo")
+    note = None
     if args.period_s is not None:
+        tuned_ts = s.ts
         try:
             s = replace(s, ts=args.period_s)
         except ValueError as exc:
             raise SdcError(f"demo: --period-s: {exc}") from None
+        if not math.isclose(s.ts, tuned_ts):
+            note = _tuning_note(s.name, tuned_ts, s.ts)
     if args.clock == "realtime" and s.drive.latency_s > 0:
         raise SdcError("demo: --latency-s places a command in a lockstep period; under "
                        "--clock realtime the command lands when it arrives")
@@ -141,7 +146,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
                     Path(args.json) if args.json else None,
                     site=site, realtime=realtime,
                     clock=Clock(args.clock), capture=args.capture,
-                    watchdog_cycles=args.watchdog_cycles or DEMO_WATCHDOG_CYCLES)
+                    watchdog_cycles=args.watchdog_cycles or DEMO_WATCHDOG_CYCLES, note=note)
+
+
+def _tuning_note(name: str, tuned_ts: float, ts: float) -> str:
+    """A scenario's weights are tuned for its own period: said when --period-s changes it (the
+    paper's tuning, one period late at 2 ms, limit-cycles: docs/controller.md, item 15)."""
+    from sdc_hil.schema.scenario import scenario_dir
+
+    rate = f"{1 / ts:g}"
+    note = (f"note: {name}'s controller is tuned at {1 / tuned_ts:g} Hz; at {rate} Hz the same "
+            "weights make another controller")
+    variant = scenario_dir() / f"{name}_{rate}hz.yaml"
+    if variant.exists():
+        note += f" (tuned for {rate} Hz: --scenario {variant.stem})"
+    return note
 
 
 def _with_drive(s: Scenario, args: argparse.Namespace, command: str) -> Scenario:

@@ -55,7 +55,9 @@ TRACKING = (("rmse", 1e3, " mrad"), ("mae", 1e3, " mrad"), ("mad", 1e3, " mrad")
 def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
              plot: Path | None, json_path: Path | None, site: EmulatorSite,
              realtime: str = "none", clock: Clock = Clock.REALTIME, capture: Path | None = None,
-             watchdog_cycles: int = DEMO_WATCHDOG_CYCLES) -> int:
+             watchdog_cycles: int = DEMO_WATCHDOG_CYCLES, note: str | None = None) -> int:
+    """`note`: a line for the operator after the first two (what the emulator and the host
+    run on)."""
     # Feedback until 0.8 of the period: in one process the virtual bus round trip alone takes
     # about half of it (docs/realtime.md, "What limits it"); the step fits in the rest.
     settings = LoopSettings(period_s=s.ts, watchdog_cycles=watchdog_cycles,
@@ -63,6 +65,8 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
     cycles = int(round(seconds / s.ts))
     out.write(site.line + "\n")
     out.write(f"real time: {realtime}\n")
+    if note is not None:
+        out.write(note + "\n")
     out.flush()
     if not isinstance(site.transport, InProcess):
         run: BusRun = run_against_process(s, controller, s.seed, transport=site.transport,
