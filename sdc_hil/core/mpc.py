@@ -58,8 +58,8 @@ PRECONDITIONER_ITER = 0
 
 # PIQP's binding interns the names of DenseSolver.update's parameters on every call. A name no
 # other code holds dies again at once, and each such insert uses up a slot of CPython's table of
-# interned strings until the table is rebuilt: 2-2.5 ms inside one cycle every ~1000 cycles in
-# the demo (docs/realtime.md). Holding the names makes each of those lookups a hit.
+# interned strings until the table is rebuilt: 2.1-2.6 ms inside one cycle ~1100 cycles into
+# every demo (docs/realtime.md). Holding the names makes each of those lookups a hit.
 PIQP_UPDATE_NAMES = tuple(sys.intern(n) for n in ("P", "c", "A", "b", "G", "h_l", "h_u", "x_l",
                                                   "x_u"))
 

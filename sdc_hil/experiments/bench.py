@@ -480,7 +480,7 @@ def _best(passes: Sequence[np.ndarray]) -> np.ndarray:
 
 
 def record_passes(scenario: Scenario, warmup: int, steps: int,
-                   passes: int) -> tuple[LoopRecord, np.ndarray, np.ndarray]:
+                  passes: int) -> tuple[LoopRecord, np.ndarray, np.ndarray]:
     """The closed loop `passes` times: (first pass, best step ns, best solve ns per step)."""
     recs = [record_loop(scenario, warmup, steps) for _ in range(passes)]
     first = recs[0]
