@@ -133,8 +133,9 @@ def test_recording_round_trip(tmp_path: Path, rerun_env: dict[str, str], n: int)
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
 def test_interrupted_run_leaves_a_readable_file(tmp_path: Path,
                                                 rerun_env: dict[str, str]) -> None:
-    """SIGKILL without close(): every block the writer finished is in a valid file, only its
-    footer (the chunk manifest close() writes) is missing."""
+    """SIGKILL without close(): the writer process dies with its parent; every block it
+    finished is in a valid file, only its footer (the chunk manifest close() writes) is
+    missing."""
     path = tmp_path / "killed.rrd"
     script = """
 import os, signal, sys, time
@@ -160,19 +161,20 @@ os.kill(os.getpid(), signal.SIGKILL)
     np.testing.assert_array_equal(u, np.arange(1000.0))
 
 
-def test_writer_errors_are_counted_not_raised(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                              caplog: pytest.LogCaptureFixture) -> None:
-    def disk_full(*args: object, **kwargs: object) -> None:
-        raise OSError("No space left on device")
-
-    monkeypatch.setattr(recorder_module.rr, "send_columns", disk_full)
-    r = Recorder(RecordingTarget(tmp_path / "full.rrd", block=500, blocks=8))
+def test_a_writer_process_gone_is_counted_not_raised(tmp_path: Path,
+                                                    caplog: pytest.LogCaptureFixture) -> None:
+    """The Rerun writer process killed before any block: every block fails, each counted,
+    one error logged, nothing raised into the loop."""
+    r = Recorder(RecordingTarget(tmp_path / "gone.rrd", block=500, blocks=8))
+    r._proc.kill()
+    r._proc.wait()
     with caplog.at_level(logging.ERROR, logger=recorder_module.__name__):
         feed(r, synthetic(1200))  # two full blocks, and the partial one at close
         stats = r.close()
     assert (stats.rows, stats.blocks, stats.failed, stats.dropped) == (0, 0, 1200, 0)
-    assert stats.error_count == 3
-    assert stats.errors == ("writer: No space left on device",)
+    assert stats.error_count == 4  # three blocks and the close
+    assert stats.errors == ("writer: the Rerun writer ended (Broken pipe)",
+                            f"close: exit {-signal.SIGKILL}")
     assert len([rec for rec in caplog.records if rec.name == recorder_module.__name__]) == 1
 
 
@@ -181,10 +183,10 @@ def test_rows_dropped_while_the_writer_is_blocked(tmp_path: Path,
     entered, release = threading.Event(), threading.Event()
     send = Recorder._send
 
-    def blocked_send(self: Recorder, cols: np.ndarray) -> None:
+    def blocked_send(self: Recorder, raw: bytes) -> str:
         entered.set()
         release.wait(20)
-        send(self, cols)
+        return send(self, raw)
 
     monkeypatch.setattr(Recorder, "_send", blocked_send)
     r = Recorder(RecordingTarget(tmp_path / "slow.rrd", block=10, blocks=2))
@@ -322,3 +324,39 @@ def test_summary_png_of_no_cycles(tmp_path: Path) -> None:
                              empty, empty, np.zeros((0, 2)), empty, empty, empty, empty,
                              PERIOD, "nothing ran")
     _check_png(path)
+
+
+def test_the_rerun_sdk_stays_out_of_the_loops_process(tmp_path: Path) -> None:
+    """Its sends hold the interpreter lock for milliseconds: only the writer process has it."""
+    script = """
+import sys
+from pathlib import Path
+import numpy as np
+from sdc_hil.runtime.cycle_row import CycleRow
+from sdc_hil.telemetry.recorder import Recorder, RecordingTarget
+r = Recorder(RecordingTarget(Path(sys.argv[1]), block=10))
+for i in range(25):
+    r.append(CycleRow(i * 1e-3, np.zeros(4), 0.0, -1.0, 1.0, 0.0, np.zeros(2), 0, 0, 0, 0, 0,
+                      0, 0, 0, True, 1))
+s = r.close()
+assert (s.rows, s.errors) == (25, ()), s
+print("rerun" in sys.modules)
+"""
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path / "r.rrd")], cwd=REPO,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"
+
+
+def test_a_stop_signal_to_the_writer_leaves_the_recording_to_the_recorder(
+        tmp_path: Path, rerun_env: dict[str, str]) -> None:
+    """systemd's stop and a terminal's Ctrl-C signal the whole group: the writer goes on until
+    the recorder closes it, so the last block and the footer are written."""
+    path = tmp_path / "stopped.rrd"
+    r = Recorder(RecordingTarget(path, block=500))
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        r._proc.send_signal(sig)
+    feed(r, synthetic(700))
+    stats = r.close()
+    assert (stats.rows, stats.blocks, stats.errors) == (700, 2, ())
+    verify(path, rerun_env)  # closed: the footer is there

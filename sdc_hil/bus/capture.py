@@ -36,7 +36,7 @@ import can
 
 from sdc_hil.errors import FileError, SdcError
 from sdc_hil.fileio import check_output_path
-from sdc_hil.threads import background_thread
+from sdc_hil.threads import below_the_loop
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +93,7 @@ class CaptureWriter(can.Listener):
 
     # -- the writer thread ---------------------------------------------------------------------
     def _drain(self) -> None:
-        background_thread()
+        below_the_loop()
         flushed = time.monotonic()
         while True:
             msg: object

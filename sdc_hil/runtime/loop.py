@@ -261,7 +261,7 @@ class ControlLoop:
     def _log_summary(self) -> None:
         """The periodic timing summary; read while the loop writes on, so a figure of the
         newest cycles may be missing (the summary at exit is exact)."""
-        log.info("loop timing:\n%s", format_summary(self.jitter.summary()))
+        log.info("loop timing:\n%s", format_summary(self.jitter.summary(histograms=False)))
 
     async def run(self, stop: asyncio.Event | None = None,
                   abort: asyncio.Event | None = None) -> LoopResult:

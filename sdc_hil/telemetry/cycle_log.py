@@ -28,7 +28,7 @@ import numpy as np
 from sdc_hil.bus.capture import FLUSH_INTERVAL_S
 from sdc_hil.errors import SdcError
 from sdc_hil.runtime.cycle_row import CycleRow
-from sdc_hil.threads import background_thread
+from sdc_hil.threads import below_the_loop
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +65,7 @@ class CycleLog:
                              row.valid, row.mode))
 
     def _drain(self) -> None:
-        background_thread()
+        below_the_loop()
         rows: list[tuple[object, ...]] = []
         flushed = time.monotonic()
         while True:

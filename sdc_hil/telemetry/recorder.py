@@ -2,27 +2,32 @@
 
 `Recorder.append` runs on the loop's hot path: it copies one cycle's CycleRow into a row of a
 preallocated block (allocating only the tuple it assigns) and never blocks or raises. Full
-blocks go through a queue to a writer thread, which sends each series with one
-`rr.send_columns` on the timelines "cycle" and "time" (the loop's t, seconds) and then
-flushes, so an interrupted run leaves a readable file of every block written so far. When the
-writer falls behind and no free block is left, rows are counted as dropped: the loop never
-waits for the recording and the memory stays bounded. The writer still shares the interpreter
-lock and the cores with the loop: each block costs it ~2-5 ms of CPU, in slices of one series.
+blocks go through a queue to a writer thread, which hands each one as raw bytes to a Rerun
+writer process (rerun_writer.py) and waits for its answer: the process sends each series with
+one `rr.send_columns` on the timelines "cycle" and "time" (the loop's t, seconds) and flushes,
+so an interrupted run leaves a readable file of every block written so far. The Rerun SDK
+holds the interpreter lock while it sends, 1-8 ms a series: in this process that was the
+loop's lock. When the writer falls behind and no free block is left, rows are counted as
+dropped: the loop never waits for the recording and the memory stays bounded.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
+import os
 import queue
+import struct
+import subprocess
 import sys
 import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import IO
 
 import numpy as np
-import rerun as rr
 
 from sdc_hil.errors import ConfigError, SdcError
 from sdc_hil.runtime.cycle_row import CycleRow
@@ -104,17 +109,7 @@ class Recorder:
         if not period_s > 0:
             raise ConfigError("recording", "period_s", f"must be positive, got {period_s}")
         self.target = target
-        # A stream of its own, not the global one: several recordings may share a process.
-        self._rec = rr.RecordingStream(application_id)
-        try:
-            self._rec.set_sinks(*_sinks(target))
-        except (RuntimeError, OSError) as exc:  # what rerun raises for a file or a URL
-            raise RecordingError(f"cannot record to {target.path or target.live}: {exc}") from exc
-        if recording_name:
-            self._rec.send_recording_name(recording_name)
-        self._rec.send_property("loop", rr.AnyValues(period_s=period_s))
-        for path, name in SERIES:
-            self._rec.log(path, rr.SeriesLines(names=name), static=True)
+        self._proc = _start_writer(target, application_id, recording_name, period_s)
 
         self._free: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()
         for _ in range(target.blocks - 1):
@@ -185,11 +180,19 @@ class Recorder:
         self._writer.join(timeout_s)
         if self._writer.is_alive():
             self._error(f"close: the writer did not finish within {timeout_s} s")
+        proc = self._proc
+        with contextlib.suppress(OSError):
+            proc.stdin.close()  # type: ignore[union-attr]  # the end: flush, footer, disconnect
         try:
-            self._rec.flush(timeout_sec=timeout_s)
-            self._rec.disconnect()  # ends the file (its footer) or the connection
-        except Exception as exc:
-            self._error(f"close: {exc}")
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            self._error(f"close: the Rerun writer did not close within {timeout_s} s")
+        else:
+            last = _lines(proc.stdout)[-1:]
+            if last != ["CLOSED"]:
+                self._error(f"close: {last[0] if last else f'exit {proc.returncode}'}")
         self._stats = self.stats()
         return self._stats
 
@@ -204,31 +207,26 @@ class Recorder:
         background_thread()
         while (item := self._full.get()) is not None:
             data, n = item
-            # Copied out before the block is reused: Rerun may keep views of its inputs.
-            cols = data[:n].T.copy()
+            raw = COUNT.pack(n) + data[:n].tobytes()  # copied out: the block goes back now
             self._free.put(data)
             try:
-                self._send(cols)
-            except Exception as exc:  # disk full, viewer gone: counted, the loop goes on
-                self._failed += n
-                self._error(f"writer: {exc}")
-            else:
+                answer = self._send(raw)
+            except OSError as exc:  # the writer process is gone
+                answer = f"FAIL {n} the Rerun writer ended ({exc.strerror or exc})"
+            if answer == f"OK {n}":
                 self._rows += n
                 self._blocks += 1
+            else:  # disk full, viewer gone: counted, the loop goes on
+                self._failed += n
+                self._error("writer: " + answer.removeprefix(f"FAIL {n} "))
 
-    def _send(self, cols: np.ndarray) -> None:
-        # Rerun keeps integer nanoseconds: rounded here, where it would truncate 2.094 s to
-        # 2.093999999.
-        ns = np.rint(cols[1] * 1e9).astype(np.int64).view("timedelta64[ns]")
-        indexes = [rr.TimeColumn("cycle", sequence=cols[0].astype(np.int64)),
-                   rr.TimeColumn("time", duration=ns)]
-        for k, (path, _) in enumerate(SERIES, start=2):
-            rr.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=cols[k]),
-                            recording=self._rec)
-            # Hand the GIL to a waiting loop thread between series: a block's 20 calls would
-            # otherwise hold it for milliseconds at a stretch.
-            time.sleep(0)
-        self._rec.flush(timeout_sec=5.0)  # on disk now: an interrupted run keeps this block
+    def _send(self, raw: bytes) -> str:
+        """One block to the writer process; its answer line ("OK n" once written)."""
+        stdin, stdout = self._proc.stdin, self._proc.stdout
+        assert stdin is not None and stdout is not None
+        stdin.write(raw)
+        stdin.flush()
+        return stdout.readline().decode(errors="replace").strip() or "FAIL the writer ended"
 
     def _error(self, text: str) -> None:
         with self._lock:
@@ -239,20 +237,36 @@ class Recorder:
                 self._errors.append(text)
 
 
-def _sinks(target: RecordingTarget) -> list[rr.FileSink | rr.GrpcSink]:
-    sinks: list[rr.FileSink | rr.GrpcSink] = []
-    if target.path is not None:
-        path = Path(target.path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(path))
-    if target.live == "spawn":
-        exe = Path(sys.executable).parent / "rerun"  # the venv's, also when it is not on PATH
-        rr.spawn(port=SPAWN_PORT, connect=False,
-                 executable_path=str(exe) if exe.exists() else None)
-        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"))
-    elif target.live is not None:
-        sinks.append(rr.GrpcSink(target.live))
-    return sinks
+COUNT = struct.Struct("<I")  # a block's row count, then its rows (rerun_writer.py)
+
+
+def _start_writer(target: RecordingTarget, application_id: str, recording_name: str | None,
+                  period_s: float) -> subprocess.Popen[bytes]:
+    """The Rerun writer process, its recording open; RecordingError if it cannot open it."""
+    header = {"path": str(target.path) if target.path is not None else None,
+              "live": target.live, "application_id": application_id,
+              "recording_name": recording_name, "period_s": period_s}
+    proc = subprocess.Popen([sys.executable, "-m", "sdc_hil.telemetry.rerun_writer",
+                             str(os.getpid())],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, close_fds=True)
+    assert proc.stdin is not None and proc.stdout is not None
+    with contextlib.suppress(OSError):  # it died at start: its answer (none) says so below
+        proc.stdin.write(json.dumps(header).encode() + b"\n")
+        proc.stdin.flush()
+    answer = proc.stdout.readline().decode(errors="replace").strip()
+    if answer != "READY":
+        proc.kill()
+        proc.wait()
+        why = answer.removeprefix("ERROR ") or f"the Rerun writer exited ({proc.returncode})"
+        raise RecordingError(f"cannot record to {target.path or target.live}: {why}")
+    return proc
+
+
+def _lines(stream: IO[bytes] | None) -> list[str]:
+    """What is left to read of the writer's answers, as lines."""
+    if stream is None:
+        return []
+    return [line.strip() for line in stream.read().decode(errors="replace").splitlines()]
 
 
 def recorder_from_options(path: str | Path | None, live: str | None, *, block: int = 500,
