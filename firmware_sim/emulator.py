@@ -177,6 +177,10 @@ class Emulator:
             log.warning("drive.latency_s = %g s is ignored under the realtime clock: a command "
                         "lands when it arrives", self._latency)
         self._start: float | None = None  # wall-clock origin: run() start, else first event
+        # Realtime: the plant's time 0 is the first SYNC, the master's first cycle. Set up at
+        # run() start it ran on while the master set up (0.5-4 s for a daemon) and the load
+        # profile acted before the controller's first cycle.
+        self._plant_start: float | None = None
         self._closed = False  # the bus is shut down: delayed feedback is not sent any more
         self._notifier: can.Notifier | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -280,6 +284,8 @@ class Emulator:
 
     def _on_sync(self, counter: int, now: float) -> None:
         self.stats.syncs += 1
+        if self._plant_start is None:
+            self._plant_start = now
         if self.clock is Clock.LOCKSTEP and len(self._trace):
             self._step()  # the period of the previous SYNC ends now
         self._trace.close(self.drive.applied_torque, self._last_load)
@@ -332,9 +338,9 @@ class Emulator:
         Plant time is set to the elapsed wall-clock time, not summed, so nothing drifts; an
         event stamped before the plant's time (a clock that stepped back) advances nothing.
         """
-        if self.clock is not Clock.REALTIME:
-            return
-        target = self._elapsed(now)
+        if self.clock is not Clock.REALTIME or self._plant_start is None:
+            return  # before the first SYNC the rig rests
+        target = now - self._plant_start
         if not target > self.plant.time:
             return
         # The load profile's edges are events too: the plant stops there and the load switches.

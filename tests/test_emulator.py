@@ -602,12 +602,18 @@ def test_heartbeat_period_on_the_bus() -> None:
 def test_realtime_plant_advances_exactly_to_each_event() -> None:
     bus = can.Bus(interface="virtual", channel=f"test-emulator-{next(_channels)}")
     try:
-        emu = Emulator(rig_with(ts=1e-3, drive_heartbeat_s=0.0), bus, clock=Clock.REALTIME)
-        times = []
-        for now in (100.0, 100.0025, 100.0034, 100.0041, 100.0099):
+        rig = rig_with(ts=1e-3, drive_heartbeat_s=0.0)
+        emu = Emulator(rig, bus, clock=Clock.REALTIME)
+        emu.tick(99.0)  # before the master's first SYNC the rig rests: no plant time passes
+        assert emu.plant.time == 0.0
+        arbitration_id, data = encode(Sync(1), rig.ids)
+        emu.handle(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False),
+                   100.0)
+        times = [emu.plant.time]
+        for now in (100.0025, 100.0034, 100.0041, 100.0099):
             emu.tick(now)
             times.append(emu.plant.time)
-        # not whole steps: the time elapsed since the first event, to the last bit
+        # not whole steps: the time elapsed since the first SYNC, to the last bit
         assert times == [now - 100.0 for now in (100.0, 100.0025, 100.0034, 100.0041, 100.0099)]
         emu.tick(100.0050)  # a clock that stepped back advances nothing
         assert emu.plant.time == times[-1]
@@ -624,11 +630,13 @@ def test_realtime_plant_follows_the_wall_clock() -> None:
         while time.monotonic() - t0 < 0.3:
             await h.cycle(ControlWord.ENABLE, 0.2)
             await asyncio.sleep(0.01)
-        lag = (time.monotonic() - emu._start) - emu.plant.time  # type: ignore[operator]
+        lag = (time.monotonic() - emu._plant_start) - emu.plant.time  # type: ignore[operator]
         assert -1e-9 <= lag <= rig.ts + TICK + 0.02, lag
         trace = emu.trace()
         assert np.all(np.diff(trace.t) > 5e-3)  # several periods between SYNCs
-        assert_array_equal(trace.t, trace.wall)  # sampled exactly at each SYNC's arrival
+        # Sampled exactly at each SYNC's arrival, on a clock that starts at the first SYNC.
+        assert trace.t[0] == 0.0
+        np.testing.assert_allclose(trace.t, trace.wall - trace.wall[0], rtol=0, atol=1e-9)
 
     with_rig(rig, body, clock=Clock.REALTIME)
 
