@@ -213,6 +213,8 @@ class Recorder:
                 answer = self._send(raw)
             except OSError as exc:  # the writer process is gone
                 answer = f"FAIL {n} the Rerun writer ended ({exc.strerror or exc})"
+            except ValueError:  # close() gave up waiting and closed the pipe
+                answer = f"FAIL {n} the Rerun writer was closed"
             if answer == f"OK {n}":
                 self._rows += n
                 self._blocks += 1
@@ -242,7 +244,10 @@ COUNT = struct.Struct("<I")  # a block's row count, then its rows (rerun_writer.
 
 def _start_writer(target: RecordingTarget, application_id: str, recording_name: str | None,
                   period_s: float) -> subprocess.Popen[bytes]:
-    """The Rerun writer process, its recording open; RecordingError if it cannot open it."""
+    """The Rerun writer process, its recording open; RecordingError if it cannot open it.
+
+    It dies with the thread that starts it (PR_SET_PDEATHSIG follows the creating thread):
+    start it from one that outlives the recording, as the daemon's main thread does."""
     header = {"path": str(target.path) if target.path is not None else None,
               "live": target.live, "application_id": application_id,
               "recording_name": recording_name, "period_s": period_s}
