@@ -226,3 +226,14 @@ def test_a_demo_at_another_rate_says_the_weights_are_not_tuned_for_it() -> None:
     assert note.startswith("note: table2_group1's controller is tuned at 1000 Hz; at 500 Hz")
     assert note.endswith("(tuned for 500 Hz: --scenario table2_group1_500hz)")
     assert "--scenario" not in _tuning_note("table2_group1", 1e-3, 5e-4)  # no 2 kHz variant
+
+
+def test_the_loops_periodic_summary_has_the_printed_figures_without_histograms() -> None:
+    log = JitterLog(capacity=16, period_us=1000.0, histogram_us=1000)
+    for k in range(10):
+        log.record(10.0 + k, 300.0, 60.0 + k, 700.0 + 50 * k)
+    full, brief = log.summary(), log.summary(histograms=False)
+    assert full["cycle_total"]["histogram_us"] == {str(700 + 50 * k): 1 for k in range(6)}
+    assert full["cycle_total"]["overflow"] == brief["cycle_total"]["overflow"] == 4
+    assert "histogram_us" not in brief["cycle_total"]
+    assert format_summary(brief) == format_summary(full)

@@ -98,8 +98,10 @@ class JitterLog:
                 "overflow": int(np.count_nonzero(v >= self.histogram_us)),
             }
             if histograms:
-                hist, _ = np.histogram(np.clip(v, 0, None), bins=self.histogram_us,
-                                       range=(0, self.histogram_us))
+                # Below 0 in the first bucket; from histogram_us on in the overflow only (NumPy's
+                # last bucket would also take a value exactly at its right edge).
+                inside = np.clip(v[v < self.histogram_us], 0, None)
+                hist, _ = np.histogram(inside, bins=self.histogram_us, range=(0, self.histogram_us))
                 (filled,) = np.nonzero(hist)
                 figures["histogram_us"] = dict(zip(map(str, filled.tolist()),
                                                    hist[filled].tolist(), strict=True))
