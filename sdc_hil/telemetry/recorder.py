@@ -215,6 +215,7 @@ class Recorder:
                 answer = f"FAIL {n} the Rerun writer ended ({exc.strerror or exc})"
             except ValueError:  # close() gave up waiting and closed the pipe
                 answer = f"FAIL {n} the Rerun writer was closed"
+            answer = answer or f"FAIL {n} the Rerun writer ended"
             if answer == f"OK {n}":
                 self._rows += n
                 self._blocks += 1
@@ -223,12 +224,13 @@ class Recorder:
                 self._error("writer: " + answer.removeprefix(f"FAIL {n} "))
 
     def _send(self, raw: bytes) -> str:
-        """One block to the writer process; its answer line ("OK n" once written)."""
+        """One block to the writer process; its answer line ("OK n" once written, "" if it
+        ended)."""
         stdin, stdout = self._proc.stdin, self._proc.stdout
         assert stdin is not None and stdout is not None
         stdin.write(raw)
         stdin.flush()
-        return stdout.readline().decode(errors="replace").strip() or "FAIL the writer ended"
+        return stdout.readline().decode(errors="replace").strip()
 
     def _error(self, text: str) -> None:
         with self._lock:
@@ -260,8 +262,11 @@ def _start_writer(target: RecordingTarget, application_id: str, recording_name: 
         proc.stdin.flush()
     answer = proc.stdout.readline().decode(errors="replace").strip()
     if answer != "READY":
-        proc.kill()
-        proc.wait()
+        try:
+            proc.wait(5.0)  # it ends after its answer (or has ended: no answer)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
         why = answer.removeprefix("ERROR ") or f"the Rerun writer exited ({proc.returncode})"
         raise RecordingError(f"cannot record to {target.path or target.live}: {why}")
     return proc
