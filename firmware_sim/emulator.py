@@ -113,8 +113,9 @@ class EmulatorStats:
 class _Handler(can.Listener):  # type: ignore[misc]
     """The Notifier's listener: each frame to ``handle`` at once; an error ends ``run``."""
 
-    def __init__(self, emulator: Emulator) -> None:
-        self.emulator = emulator
+    def __init__(self, handle: Callable[[can.Message, float], None],
+                 clock: Callable[[], float]) -> None:
+        self.handle, self.clock = handle, clock
         self.error: BaseException | None = None
         self.failed = asyncio.Event()
 
@@ -122,7 +123,7 @@ class _Handler(can.Listener):  # type: ignore[misc]
         if self.error is not None:
             return
         try:
-            self.emulator.handle(msg, self.emulator._time())
+            self.handle(msg, self.clock())
         except Exception as exc:  # noqa: BLE001  # raised by run(), not lost in a callback
             self.error = exc
             self.failed.set()
@@ -212,7 +213,7 @@ class Emulator:
             raise RuntimeError("an Emulator runs once: its bus is shut down at the end")
         self._started = True
         self._loop = loop = asyncio.get_running_loop()
-        handler = _Handler(self)
+        handler = _Handler(self.handle, self._time)
         tasks: list[asyncio.Task[Any]] = []
         try:
             # A short notifier timeout: stop() joins the receive thread of thread-based buses
