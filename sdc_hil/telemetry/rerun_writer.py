@@ -9,7 +9,8 @@ this process's lock only. The loop's process never imports rerun.
 Protocol on stdin/stdout (binary in, text lines out):
   in:  one JSON line {"path", "live", "application_id", "recording_name", "period_s"};
        then per block a little-endian uint32 row count n and n x COLUMNS float64, row-major;
-       end of input (the recorder closed, or its process died) closes the recording.
+       the end of input (Recorder.close) closes the recording. When the recorder's process
+       dies, this one is killed with it (`_as_a_child_of`).
   out: "READY" or "ERROR <text>" once; "OK n" or "FAIL n <text>" per block;
        "CLOSED" or "ERROR <text>" at the end.
 """
@@ -22,7 +23,6 @@ import ctypes.util
 import json
 import os
 import signal
-import struct
 import sys
 from pathlib import Path
 from typing import IO, Any
@@ -30,9 +30,7 @@ from typing import IO, Any
 import numpy as np
 import rerun as rr
 
-from .recorder import COLUMNS, SERIES, SPAWN_PORT
-
-COUNT = struct.Struct("<I")
+from .recorder import COLUMNS, COUNT, SERIES, SPAWN_PORT
 
 
 def _sinks(path: str | None, live: str | None) -> list[rr.FileSink | rr.GrpcSink]:
