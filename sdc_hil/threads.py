@@ -32,10 +32,11 @@ BELOW_THE_LOOP_PRIORITY = 1  # SCHED_FIFO's lowest: the loop and the emulator pr
 
 def below_the_loop() -> None:
     """For short Python work that a SCHED_FIFO loop must not wait for (its periodic timing
-    summary, runtime/loop.py): SCHED_FIFO at the lowest priority when started from a
-    SCHED_FIFO thread, else `background_thread`. Ordinary, a loaded host preempts it while it
-    holds the interpreter lock, and the loop waits for the lock as long (up to ~1 s measured
-    at a load of 9 on 2 cores); at FIFO 1 it hands the lock over within the switch interval."""
+    summary, runtime/loop.py; the capture's and the cycle log's writers): SCHED_FIFO at the
+    lowest priority when started from a SCHED_FIFO thread, else `background_thread`.
+    Ordinary, a loaded host preempts it while it holds the interpreter lock, and the loop
+    waits for the lock as long (up to ~1 s measured at a load of 9 on 2 cores); at FIFO 1 it
+    hands the lock over within the switch interval."""
     if os.sched_getscheduler(0) != os.SCHED_FIFO:
         background_thread()
         return
