@@ -56,11 +56,10 @@ def _step_off_the_loop(s: Scenario, steps: int) -> tuple[float, float]:
     return float(np.percentile(best, 50)) / 1e3, float(np.percentile(paced, 50)) / 1e3
 
 
-def _one_rate(rate: float, seconds: float, site: EmulatorSite) -> tuple[BusRun, float, float]:
-    s = _scenario(rate)
+def _one_rate(s: Scenario, seconds: float, site: EmulatorSite) -> tuple[BusRun, float, float]:
     settings = LoopSettings(period_s=s.ts, watchdog_cycles=10**9, feedback_budget=0.8,
                             summary_every_s=0)  # timing run: never stop on misses
-    cycles = int(round(seconds * rate))
+    cycles = int(round(seconds / s.ts))
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.monotonic()
     if isinstance(site.transport, InProcess):
@@ -86,10 +85,11 @@ def run_loop_bench(out: TextIO, site: EmulatorSite, realtime: str, seconds: floa
     runs: list[dict[str, object]] = []
     for rate in rates:
         load = os.getloadavg()
-        run, wall, cpu = _one_rate(rate, seconds, site)
+        s = _scenario(rate)
+        run, wall, cpu = _one_rate(s, seconds, site)
         j = run.loop.jitter
         ratio = float(j["deadline_miss_ratio"])  # type: ignore[arg-type]
-        hot, paced = _step_off_the_loop(_scenario(rate), bench_steps)
+        hot, paced = _step_off_the_loop(s, bench_steps)
         compute = j["compute"]["p50"] if j["compute"] else math.nan  # type: ignore[index]
         runs.append({"rate_hz": rate, "seconds": seconds, "wall_s": wall,
                      "load_average_before": list(load), "controller_cpu_cores": cpu,

@@ -313,8 +313,8 @@ class ControlLoop:
                 i += 1
                 self.cycle = i
                 if time.monotonic() >= next_summary:
-                    # Percentiles over the whole record take 5-30 ms: on a worker thread
-                    # (numpy releases the interpreter lock while it sorts), between cycles.
+                    # Percentiles over the whole record take 2-8 ms: on a thread below the
+                    # loop (numpy releases the interpreter lock while it sorts), between cycles.
                     if summarizer is None:
                         summarizer = ThreadPoolExecutor(1, "loop-summary", below_the_loop)
                     asyncio.get_running_loop().run_in_executor(summarizer, self._log_summary)

@@ -30,6 +30,8 @@ from typing import IO, Any
 import numpy as np
 import rerun as rr
 
+from sdc_hil.threads import background_thread
+
 from .recorder import COLUMNS, COUNT, SERIES, SPAWN_PORT
 
 
@@ -104,10 +106,8 @@ def main() -> int:
     if not _as_a_child_of(int(sys.argv[1])):
         return 1
     # Below the loop on a shared core (a FIFO daemon's child inherits its policy), as the
-    # recorder's thread was.
-    with contextlib.suppress(OSError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        os.nice(10)
+    # recorder's thread was; Rerun's threads, started after, inherit it.
+    background_thread()
     src = sys.stdin.buffer
     try:
         header = json.loads(src.readline())
