@@ -66,44 +66,61 @@ class RigTrace:
 
 
 class TraceRecorder:
-    """Collects rows as the SYNCs come; cheap appends, arrays built on demand."""
+    """Collects rows as the SYNCs come into fixed-size NumPy blocks; arrays built on demand.
+
+    Blocks, not lists of Python rows: a list the collector walks grows by a row a SYNC, and
+    every full collection walked it (1 million rows of tuples: 84 ms with the drive's enum
+    members in them, 12.6 ms with plain numbers), a stall that grew with the run and held
+    SYNC answers. Nor one growing array: copying it to grow is as long a stall.
+    """
+
+    BLOCK = 4096  # rows: 4 s at 1 kHz
 
     def __init__(self) -> None:
-        self._rows: list[tuple[float, float, int, np.ndarray, int, int]] = []
-        self._u: list[float] = []
-        self._load: list[float] = []
+        self._blocks: list[np.ndarray] = []  # each (BLOCK, _COLS)
+        self._n = 0  # rows opened
+        self._closed = 0  # rows whose u and load are in
+
+    _COLS = 11  # t, wall, counter, x0..x3, status, fault, u, load
 
     def __len__(self) -> int:
-        return len(self._rows)
+        return self._n
 
     def open(
         self, t: float, wall: float, counter: int, x: np.ndarray, status: int, fault: int
     ) -> None:
         """Start row k at SYNC k; the previous row must have been closed."""
-        assert len(self._u) == len(self._rows), "close the previous row first"
-        self._rows.append((t, wall, counter, x, status, fault))
+        assert self._closed == self._n, "close the previous row first"
+        i = self._n % self.BLOCK
+        if i == 0:
+            self._blocks.append(np.empty((self.BLOCK, self._COLS)))
+        row = self._blocks[-1][i]
+        row[0], row[1], row[2] = t, wall, counter
+        row[3:7] = x
+        row[7], row[8] = status, fault
+        self._n += 1
 
     def close(self, u: float, load: float) -> None:
         """Finish the open row (if any) with what acted on the plant after its SYNC."""
-        if len(self._u) < len(self._rows):
-            self._u.append(u)
-            self._load.append(load)
+        if self._closed < self._n:
+            row = self._blocks[-1][(self._n - 1) % self.BLOCK]
+            row[9], row[10] = u, load
+            self._closed = self._n
 
     def snapshot(self, u: float, load: float) -> RigTrace:
         """The rows so far; an open row gets ``u`` and ``load`` (the values held right now)."""
-        n = len(self._rows)
-        us, loads = list(self._u), list(self._load)
-        if len(us) < n:
-            us.append(u)
-            loads.append(load)
-        t, wall, counter, x, status, fault = zip(*self._rows, strict=True) if n else ([],) * 6
+        n = self._n
+        rows = (np.concatenate(self._blocks)[:n] if self._blocks
+                else np.empty((0, self._COLS)))
+        if self._closed < n:
+            rows[n - 1, 9], rows[n - 1, 10] = u, load
         return RigTrace(
-            t=np.array(t, dtype=float),
-            wall=np.array(wall, dtype=float),
-            sync_counter=np.array(counter, dtype=np.uint8),
-            x=np.array(x, dtype=float).reshape(n, 4),
-            u=np.array(us, dtype=float),
-            load=np.array(loads, dtype=float),
-            status=np.array(status, dtype=np.uint8),
-            fault_code=np.array(fault, dtype=np.uint8),
+            t=rows[:, 0].copy(),
+            wall=rows[:, 1].copy(),
+            sync_counter=rows[:, 2].astype(np.uint8),
+            x=rows[:, 3:7].copy(),
+            u=rows[:, 9].copy(),
+            load=rows[:, 10].copy(),
+            status=rows[:, 7].astype(np.uint8),
+            fault_code=rows[:, 8].astype(np.uint8),
         )

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import itertools
 import json
 import math
@@ -34,7 +35,7 @@ from firmware_sim.emulator import Clock, Emulator
 from firmware_sim.faults import UNKNOWN_ID, FaultInjection, FaultInjector
 from firmware_sim.plant import Encoders
 from firmware_sim.rig import RigConfig
-from firmware_sim.trace import RigTrace
+from firmware_sim.trace import RigTrace, TraceRecorder
 from sdc_hil.bus.frames import (
     ControlWord,
     EmcyCode,
@@ -397,6 +398,31 @@ def test_trace_is_saved_atomically_and_reads_back(tmp_path: Path) -> None:
     assert_array_equal(back.sync_counter, np.arange(1, 21))
     assert_array_equal(back.u, np.full(20, 0.25))
     assert np.all(np.diff(back.wall) > 0)
+
+
+def test_the_trace_gives_the_collector_nothing_to_walk() -> None:
+    # A row per SYNC that the collector tracks made every full collection of the emulator's
+    # process longer as the run went on: the rows, drive enums and all, must leave no object
+    # tracked, whatever the run's length; and the rows come back as written, across blocks.
+    recorder = TraceRecorder()
+    n = TraceRecorder.BLOCK + 10
+    gc.collect()
+    before = len(gc.get_objects())
+    for k in range(n):
+        recorder.close(0.5 * k, -0.25 * k)
+        recorder.open(1e-3 * k, 2e-3 * k, k % 240 + 1, np.full(4, float(k)),
+                      StatusBits.ENABLED, FaultCode.WATCHDOG_TIMEOUT)
+    gc.collect()
+    assert len(gc.get_objects()) - before <= 2  # the block list, and at most one stray
+    trace = recorder.snapshot(7.0, 8.0)
+    k = np.arange(n)
+    assert_array_equal(trace.t, 1e-3 * k)
+    assert_array_equal(trace.sync_counter, k % 240 + 1)
+    assert_array_equal(trace.x, np.repeat(k[:, None], 4, axis=1).astype(float))
+    assert_array_equal(trace.u, np.append(0.5 * k[1:], 7.0))  # the open row: what is held now
+    assert_array_equal(trace.load, np.append(-0.25 * k[1:], 8.0))
+    assert np.all(trace.status == StatusBits.ENABLED)
+    assert np.all(trace.fault_code == FaultCode.WATCHDOG_TIMEOUT)
 
 
 def test_trace_save_leaves_nothing_behind_on_failure(tmp_path: Path) -> None:

@@ -132,8 +132,12 @@ def test_the_daemon_runs_under_the_units_sandbox(tmp_path: Path) -> None:
     cpu = min(os.sched_getaffinity(0))
     priority = one(keys, "CPUSchedulingPriority")
     trace, out = tmp_path / "strace.txt", tmp_path / "run.json"
+    # Paced, as a rig runs, but the plant steps once per SYNC: under strace the loop misses
+    # nearly every deadline, and on the wall clock how far the joint drifts meanwhile (to a
+    # trip past its limit, or not) depended on how slow the machine was.
     daemon = [sys.executable, "-m", "sdc_hil.cli", "run", "--scenario", "table2_group1",
-              "--emulate", "--emulate-watchdog-ms", "100000", "--watchdog-cycles", "100000",
+              "--emulate", "--emulate-clock", "lockstep",
+              "--emulate-watchdog-ms", "100000", "--watchdog-cycles", "100000",
               "--seconds", "2", "--cpu", str(cpu), "--socket", str(tmp_path / "s.sock"),
               "--recording-dir", str(tmp_path / "runs"), "--json", str(out)]
     # -s: whole strings in the trace (the default 32 bytes cut a long checkout path short)
