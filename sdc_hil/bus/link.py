@@ -109,9 +109,8 @@ class ControllerLink:
         return self._send(self.ids.torque_cmd,
                           encode_torque_command(torque, control, counter, clip=True))
 
-    async def feedback(self, counter: int, deadline_ns: int) -> Feedback | None:
-        """The FEEDBACK_POS + FEEDBACK_VEL pair answering SYNC `counter`; None at the deadline
-        (time.monotonic_ns(); asyncio's clock is time.monotonic()).
+    async def feedback(self, counter: int, timeout_s: float) -> Feedback | None:
+        """The FEEDBACK_POS + FEEDBACK_VEL pair answering SYNC `counter`; None at the deadline.
 
         At the deadline the frames already received are still read (without waiting): a
         sample in hand is used. This also makes the wait's view exact in a capture: the frames
@@ -120,7 +119,7 @@ class ControllerLink:
         self._pos = None
         try:
             # One deadline for the whole wait: a wait_for per frame would cost a task each.
-            async with asyncio.timeout_at(deadline_ns / 1e9):
+            async with asyncio.timeout(timeout_s):
                 while True:
                     done, fb = self._take(await self.reader.get_message(), counter)
                     if done:

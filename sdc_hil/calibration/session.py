@@ -110,8 +110,7 @@ async def _read_at_rest(link: ControllerLink, cycles: int, period_s: float,
         if paced:
             await asyncio.sleep(max(start + i * period_s - time.monotonic(), 0.0))
         link.send_sync(counter)
-        fb = await link.feedback(counter, time.monotonic_ns()
-                                 + int((0.6 * period_s if paced else 1.0) * 1e9))
+        fb = await link.feedback(counter, 0.6 * period_s if paced else 1.0)
         link.send_torque(0.0, ControlWord.DISABLE, counter)
         if fb is not None:
             x[i], valid[i] = fb.x, True

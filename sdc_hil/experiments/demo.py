@@ -31,7 +31,6 @@ from sdc_hil.runtime.jitter import format_summary
 from sdc_hil.runtime.loop import LoopSettings
 from sdc_hil.schema.drive import Application
 from sdc_hil.schema.load import LoadKind
-from sdc_hil.schema.loop import IN_PROCESS_BUDGET
 from sdc_hil.schema.scenario import Scenario
 
 from .bus_runner import BusRun, run_against_process, run_paced_in_process
@@ -59,11 +58,10 @@ def run_demo(s: Scenario, controller: str, seconds: float, out: TextIO,
              watchdog_cycles: int = DEMO_WATCHDOG_CYCLES, note: str | None = None) -> int:
     """`note`: a line for the operator after the first two (what the emulator and the host
     run on)."""
-    # The daemon's feedback budget, as run --emulate has it at this site.
-    in_process = isinstance(site.transport, InProcess)
+    # Feedback until 0.8 of the period: in one process the virtual bus round trip alone takes
+    # about half of it (docs/realtime.md, "What limits it"); the step fits in the rest.
     settings = LoopSettings(period_s=s.ts, watchdog_cycles=watchdog_cycles,
-                            feedback_budget=IN_PROCESS_BUDGET if in_process else None,
-                            summary_every_s=0)
+                            feedback_budget=0.8, summary_every_s=0)
     cycles = int(round(seconds / s.ts))
     out.write(site.line + "\n")
     out.write(f"real time: {realtime}\n")

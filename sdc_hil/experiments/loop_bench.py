@@ -30,7 +30,6 @@ from sdc_hil.fileio import write_json_atomic
 from sdc_hil.runtime.jitter import format_summary
 from sdc_hil.runtime.loop import LoopSettings
 from sdc_hil.schema.drive import Application, DriveTiming
-from sdc_hil.schema.loop import IN_PROCESS_BUDGET
 from sdc_hil.schema.scenario import Scenario
 
 from .bench import PASSES, pinned, record_loop, record_passes
@@ -58,19 +57,16 @@ def _step_off_the_loop(s: Scenario, steps: int) -> tuple[float, float]:
 
 
 def _one_rate(s: Scenario, seconds: float, site: EmulatorSite) -> tuple[BusRun, float, float]:
-    transport = site.transport
-    in_process = isinstance(transport, InProcess)
-    settings = LoopSettings(period_s=s.ts, watchdog_cycles=10**9,  # timing: never stop on misses
-                            feedback_budget=IN_PROCESS_BUDGET if in_process else None,
-                            summary_every_s=0)
+    settings = LoopSettings(period_s=s.ts, watchdog_cycles=10**9, feedback_budget=0.8,
+                            summary_every_s=0)  # timing run: never stop on misses
     cycles = int(round(seconds / s.ts))
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.monotonic()
-    if isinstance(transport, InProcess):
+    if isinstance(site.transport, InProcess):
         run = run_paced_in_process(s, "sdc_mpc", s.seed, settings=settings, cycles=cycles,
                                    clock=Clock.REALTIME)
     else:
-        run = run_against_process(s, "sdc_mpc", s.seed, transport=transport,
+        run = run_against_process(s, "sdc_mpc", s.seed, transport=site.transport,
                                   settings=settings, cycles=cycles, clock=Clock.REALTIME)
     wall = time.monotonic() - t0
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)

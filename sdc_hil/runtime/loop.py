@@ -54,7 +54,7 @@ from .idle import IdleTime
 from .jitter import JitterLog, format_summary
 from .references import Hold, Scripted
 from .supervisor import Mode, Supervisor
-from .timer import LoopWaker, PeriodicTimer
+from .timer import PeriodicTimer
 
 log = logging.getLogger(__name__)
 WARM_UP_STEPS = 20  # before a paced loop's first cycle (ControlLoop._warm_up)
@@ -270,7 +270,6 @@ class ControlLoop:
         s = self.settings
         period_ns = int(round(self.period_s * 1e9))
         timer = PeriodicTimer(period_ns) if not s.lockstep else None
-        waker: LoopWaker | None = None
         budget = s.feedback_budget if s.feedback_budget is not None else FEEDBACK_BUDGET
         counter = COUNTER_FIRST
         expirations = 0  # timer expirations consumed: the index of the present period + 1
@@ -291,12 +290,7 @@ class ControlLoop:
                     self.idle.close()  # busy: the warm-up is the loop's work
                     self._warm_up(first)
                 counter = next_counter(counter)
-                # The feedback wait's timeout wakes nothing by itself: asyncio sleeps in epoll,
-                # whole milliseconds, and a feedback miss ran the cycle past its period.
-                waker = LoopWaker(period_ns)
-                waker.watch(asyncio.get_running_loop())
                 self.idle.open_until(timer.start())
-                waker.start(timer.start_ns + int(budget * period_ns))
             while answered and self._go_on(i):
                 if timer is not None:
                     n = await timer.wait()
@@ -331,8 +325,6 @@ class ControlLoop:
             self.idle.release()
             if timer is not None:
                 timer.close()
-            if waker is not None:
-                waker.close()
             self._disable(counter)
         summary = self.jitter.summary()
         # DEBUG: the caller prints this summary (the daemon, on stdout, which under systemd goes
@@ -400,7 +392,7 @@ class ControlLoop:
                 log.info("stopped before the drive answered")
                 return counter, None
             self.link.send_sync(counter)
-            fb = await self.link.feedback(counter, time.monotonic_ns() + int(wait * 1e9))
+            fb = await self.link.feedback(counter, wait)
             if fb is not None:
                 self.link.rejects.clear()  # stale answers to the probes are not link faults
                 return counter, fb
@@ -420,7 +412,8 @@ class ControlLoop:
         else:
             link.send_sync(counter)
             sent = time.monotonic_ns()
-            fb = await link.feedback(counter, feedback_deadline)
+            timeout = max(feedback_deadline - sent, 0) / 1e9
+            fb = await link.feedback(counter, timeout)
             latency = (fb.received_ns - sent) / 1e3 if fb is not None else math.nan
         if fb is not None:
             self.last_feedback = fb

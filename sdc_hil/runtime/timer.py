@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import ctypes
 import ctypes.util
-import functools
 import os
 import struct
 import time
@@ -30,7 +29,6 @@ class _Itimerspec(ctypes.Structure):
     _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
 
 
-@functools.cache  # find_library runs ldconfig: milliseconds, once
 def _libc() -> ctypes.CDLL:
     libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
     libc.timerfd_create.argtypes = [ctypes.c_int, ctypes.c_int]
@@ -119,13 +117,3 @@ class PeriodicTimer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-class LoopWaker(PeriodicTimer):
-    """Wakes the event loop at start_ns + k * period_ns and does nothing else: what is due on
-    the loop then (an asyncio timeout at that instant) runs then, not at epoll's next
-    millisecond."""
-
-    def watch(self, loop: asyncio.AbstractEventLoop) -> None:
-        loop.add_reader(self.fd, self._read)  # reading drains the expirations: nothing waits
-        self._loop = loop

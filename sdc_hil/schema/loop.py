@@ -9,9 +9,6 @@ from dataclasses import dataclass
 from . import values
 
 FEEDBACK_BUDGET = 0.6  # of the period, where the settings leave it open
-# With the drive emulator in the controller's process: the virtual bus round trip alone takes
-# about half of a 1 kHz period (docs/realtime.md, "What limits it").
-IN_PROCESS_BUDGET = 0.8
 
 
 @dataclass(frozen=True)
@@ -19,8 +16,8 @@ class LoopSettings:
     period_s: float | None = None  # None: the controller's sample time, the scenario's ts
     lockstep: bool = False  # unpaced: the next cycle as soon as the last is done, for an
     #                         emulator that steps its plant one period per SYNC
-    # Paced: wait for feedback until this fraction of the period. None: FEEDBACK_BUDGET, or
-    # IN_PROCESS_BUDGET with the drive emulator in the controller's process.
+    # Paced: wait for feedback until this fraction of the period. None: FEEDBACK_BUDGET, or 0.8
+    # with the daemon's in-process emulator (`run --emulate`).
     feedback_budget: float | None = None
     watchdog_cycles: int = 10  # K: cycles without valid feedback before the safe stop
     lockstep_timeout_s: float = 1.0  # lockstep: how long one feedback may take

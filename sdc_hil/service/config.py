@@ -15,7 +15,7 @@ from sdc_hil.runtime.realtime import RealtimeSettings
 from sdc_hil.schema import values
 from sdc_hil.schema.limits import AngleLimits, LimitOutput
 from sdc_hil.schema.loader import build, load_yaml
-from sdc_hil.schema.loop import IN_PROCESS_BUDGET, LoopSettings
+from sdc_hil.schema.loop import LoopSettings
 from sdc_hil.schema.values import DEFAULT_SOCKET
 from sdc_hil.service.command.operator import JogSettings
 
@@ -80,10 +80,12 @@ class RecordingSettings:
                              f"{self.keep_runs!r}")
 
 
-def loop_settings(loop: LoopSettings, ts: float, emulate_in_process: bool) -> LoopSettings:
+def loop_settings(loop: LoopSettings, ts: float, emulate: bool) -> LoopSettings:
     """The daemon's loop at the scenario's ts (which `plan` set to loop.period_s if given)."""
+    # In one process the virtual bus round trip takes much of a 1 kHz period (as in `demo`):
+    # with the emulator in here, wait for feedback until 0.8 of the period.
     budget = (loop.feedback_budget if loop.feedback_budget is not None
-              else IN_PROCESS_BUDGET if emulate_in_process else None)
+              else 0.8 if emulate else None)
     return replace(loop, period_s=ts, feedback_budget=budget)
 
 

@@ -182,8 +182,7 @@ class Plan:
 
 
 def plan(cfg: ServiceConfig, emulate: bool,
-         emulated_drive: Application = Application.SYNCHRONOUS, in_process: bool = True) -> Plan:
-    """`in_process`: an emulator (`emulate`) runs in this process, on python-can's virtual bus."""
+         emulated_drive: Application = Application.SYNCHRONOUS) -> Plan:
     s = find_scenario(cfg.scenario)
     if emulate:  # the controller predicts with the emulated drive's delay
         s = replace(s, drive=DriveTiming(emulated_drive))
@@ -195,7 +194,7 @@ def plan(cfg: ServiceConfig, emulate: bool,
         s, zero = apply_calibration(s, cal), zero_offsets(cal)
     if cfg.loop.period_s is not None:
         s = at_period(s, cfg.loop.period_s)
-    settings = loop_settings(cfg.loop, s.ts, emulate and in_process)
+    settings = loop_settings(cfg.loop, s.ts, emulate)
     out = cfg.limits.output  # the daemon's, over the scenario's: the link by default
     s = replace(s, limits=replace(s.limits, output=out))
     hard = replace(cfg.limits.hard or s.limits.angle, output=out)
@@ -425,9 +424,8 @@ def _how_it_ended(result: LoopResult) -> str:
 
 def run_daemon(cfg: ServiceConfig, out: TextIO, options: ServiceOptions | None = None) -> int:
     options = options or ServiceOptions()
+    p = plan(cfg, options.emulate, options.emulate_drive)
     site = options.emulate_site
-    p = plan(cfg, options.emulate, options.emulate_drive,
-             in_process=site is None or isinstance(site.transport, InProcess))
     transport: Transport = (
         BusChannel(cfg.bus.interface, cfg.bus.channel) if not options.emulate
         else site.transport if site is not None and not isinstance(site.transport, InProcess)
