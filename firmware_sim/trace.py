@@ -68,20 +68,19 @@ class RigTrace:
 class TraceRecorder:
     """Collects rows as the SYNCs come into fixed-size NumPy blocks; arrays built on demand.
 
-    Blocks, not lists of Python rows: a list the collector walks grows by a row a SYNC, and
-    every full collection walked it (1 million rows of tuples: 84 ms with the drive's enum
-    members in them, 12.6 ms with plain numbers), a stall that grew with the run and held
-    SYNC answers. Nor one growing array: copying it to grow is as long a stall.
+    Blocks, not a list of Python rows: every full collection walked such a list (1 million
+    rows of tuples: 84 ms with the drive's enum members in them, 12.6 ms with plain numbers), a
+    stall that grew with the run and held SYNC answers. Nor one growing array, which would copy
+    the whole run each time it grows.
     """
 
     BLOCK = 4096  # rows: 4 s at 1 kHz
+    _COLS = 11  # t, wall, counter, x0..x3, status, fault, u, load
 
     def __init__(self) -> None:
         self._blocks: list[np.ndarray] = []  # each (BLOCK, _COLS)
         self._n = 0  # rows opened
         self._closed = 0  # rows whose u and load are in
-
-    _COLS = 11  # t, wall, counter, x0..x3, status, fault, u, load
 
     def __len__(self) -> int:
         return self._n

@@ -413,7 +413,7 @@ def test_the_trace_gives_the_collector_nothing_to_walk() -> None:
         recorder.open(1e-3 * k, 2e-3 * k, k % 240 + 1, np.full(4, float(k)),
                       StatusBits.ENABLED, FaultCode.WATCHDOG_TIMEOUT)
     gc.collect()
-    assert len(gc.get_objects()) - before <= 2  # the block list, and at most one stray
+    assert len(gc.get_objects()) - before <= 2  # the recorder and its list of blocks
     trace = recorder.snapshot(7.0, 8.0)
     k = np.arange(n)
     assert_array_equal(trace.t, 1e-3 * k)
