@@ -1,12 +1,18 @@
 """The emulated rig on a CAN bus: Plant + Encoders + DriveFirmware behind python-can.
 
 Receiving goes through python-can's own machinery: ``can.Notifier(bus, [listener], loop=...)``
-hands each frame to :meth:`Emulator.handle` in its own event-loop callback (through a queue and a
-task, a SYNC waited ~10 us longer for its answer); every frame is built and parsed by
+hands each frame to the listener in its own event-loop callback (through a queue and a task, a
+SYNC waited ~10 us longer for its answer); every frame is built and parsed by
 :mod:`sdc_hil.bus.frames`. Per SYNC the emulator answers with FEEDBACK_POS then FEEDBACK_VEL
 (echoing the SYNC counter, status and fault code); TORQUE_CMD goes to the drive logic, whose
 ``application`` says when its torque takes effect (on receipt, or at the next SYNC: see
 :mod:`firmware_sim.drive`), held until the next one; LOAD_CMD overrides the rig's load profile.
+
+On a bus the notifier watches by file descriptor (socketcan, udp_multicast) the listener also
+takes the frames already waiting behind that one, and :meth:`Emulator.handle_batch` leaves a
+SYNC unanswered when a newer one is among them. After a stall of the emulator's process those
+answers would all come too late (the controller sends a SYNC only once it has given up on the
+previous one), and each would hold back the newest one's answer.
 
 Two clocks:
 
@@ -78,6 +84,7 @@ class EmulatorStats:
     rejected: RejectCounters = field(default_factory=RejectCounters)  # by reason
     ignored: int = 0  # valid frames that are not for the drive (e.g. another node's)
     syncs: int = 0
+    superseded_syncs: int = 0  # not answered: a newer SYNC was already waiting behind them
     load_commands: int = 0
     plant_steps: int = 0  # plant integrations: lockstep, one per period; realtime, one per event
     feedback_sent: int = 0
@@ -100,7 +107,8 @@ class EmulatorStats:
     def __str__(self) -> str:
         d = self.drive
         return (
-            f"received {self.received} ({self.rejected}), syncs {self.syncs}, commands "
+            f"received {self.received} ({self.rejected}), syncs {self.syncs} (superseded "
+            f"{self.superseded_syncs}), commands "
             f"{d.commands} (stale {d.stale_commands}, late {d.late_commands}, missed "
             f"{d.missed_commands}, malformed "
             f"{sum(d.malformed.values())}), faults {d.faults}, feedback sent "
@@ -111,11 +119,12 @@ class EmulatorStats:
 
 
 class _Handler(can.Listener):  # type: ignore[misc]
-    """The Notifier's listener: each frame to ``handle`` at once; an error ends ``run``."""
+    """The Notifier's listener: each frame, with those waiting behind it when ``waiting``
+    reads them, to ``handle`` at once; an error ends ``run``."""
 
-    def __init__(self, handle: Callable[[can.Message, float], None],
-                 clock: Callable[[], float]) -> None:
-        self.handle, self.clock = handle, clock
+    def __init__(self, handle: Callable[[list[can.Message]], None],
+                 waiting: Callable[[], can.Message | None] | None) -> None:
+        self.handle, self.waiting = handle, waiting
         self.error: BaseException | None = None
         self.failed = asyncio.Event()
 
@@ -123,10 +132,23 @@ class _Handler(can.Listener):  # type: ignore[misc]
         if self.error is not None:
             return
         try:
-            self.handle(msg, self.clock())
+            batch = [msg]
+            if self.waiting is not None:
+                while (more := self.waiting()) is not None:
+                    batch.append(more)
+            self.handle(batch)
         except Exception as exc:  # noqa: BLE001  # raised by run(), not lost in a callback
             self.error = exc
             self.failed.set()
+
+
+def _watched_by_fd(bus: can.BusABC) -> bool:
+    """Whether can.Notifier reads ``bus`` in the event loop (its test), not on a thread: only
+    then may the listener read the bus too without taking frames out of order."""
+    try:
+        return bool(bus.fileno() >= 0)
+    except NotImplementedError:
+        return False
 
 
 def _saturate(value: float, scaling: Scaling) -> float:
@@ -213,7 +235,9 @@ class Emulator:
             raise RuntimeError("an Emulator runs once: its bus is shut down at the end")
         self._started = True
         self._loop = loop = asyncio.get_running_loop()
-        handler = _Handler(self.handle, self._time)
+        bus = self._bus
+        handler = _Handler(self.handle_batch,
+                           (lambda: bus.recv(0.0)) if _watched_by_fd(bus) else None)
         tasks: list[asyncio.Task[Any]] = []
         try:
             # A short notifier timeout: stop() joins the receive thread of thread-based buses
@@ -258,18 +282,38 @@ class Emulator:
 
     def handle(self, msg: can.Message, now: float) -> None:
         """One received frame."""
+        self._dispatch(msg, self._decode(msg), now)
+
+    def handle_batch(self, msgs: list[can.Message]) -> None:
+        """Frames that were waiting together, in order, each at its own handling time.
+
+        A SYNC with a newer one behind it is taken (plant, drive, trace) but not answered:
+        the controller sent the newer one only after it had stopped waiting for the older
+        one's answer, so that answer could only be rejected there.
+        """
+        frames = [self._decode(msg) for msg in msgs]
+        newest = max((i for i, f in enumerate(frames) if isinstance(f, Sync)), default=-1)
+        for i, (msg, frame) in enumerate(zip(msgs, frames, strict=True)):
+            self._dispatch(msg, frame, self._time(), answer=i >= newest)
+
+    def _decode(self, msg: can.Message) -> Frame | FrameError:
         self.stats.received += 1
-        self._follow_wall_clock(now)
         try:
-            frame = decode_message(msg, self.ids)
+            return decode_message(msg, self.ids)
         except FrameError as exc:
             self.stats.rejected.record(exc)
+            return exc
+
+    def _dispatch(self, msg: can.Message, frame: Frame | FrameError, now: float,
+                  answer: bool = True) -> None:
+        self._follow_wall_clock(now)
+        if isinstance(frame, FrameError):
             if msg.arbitration_id == self.ids.torque_cmd and not msg.is_extended_id:
-                self._send_frames(self.drive.on_malformed(exc, now), now)
+                self._send_frames(self.drive.on_malformed(frame, now), now)
             return
         match frame:
             case Sync():
-                self._on_sync(frame.counter, now)
+                self._on_sync(frame.counter, now, answer)
             case TorqueCommand():
                 self._send_frames(self.drive.on_command(frame, now), now)
             case LoadCommand():
@@ -283,7 +327,7 @@ class Emulator:
         self._follow_wall_clock(now)
         self._send_frames(self.drive.tick(now), now)
 
-    def _on_sync(self, counter: int, now: float) -> None:
+    def _on_sync(self, counter: int, now: float, answer: bool) -> None:
         self.stats.syncs += 1
         if self._plant_start is None:
             self._plant_start = now
@@ -300,7 +344,10 @@ class Emulator:
         vel = FeedbackVel(
             _saturate(theta_dot, VELOCITY), _saturate(q_dot, VELOCITY), status, fault, counter
         )
-        self._send_feedback(pos, vel, now)
+        if answer:
+            self._send_feedback(pos, vel, now)
+        else:
+            self.stats.superseded_syncs += 1
         self._send_frames(emcy, now)
 
     # --- plant ------------------------------------------------------------------------------

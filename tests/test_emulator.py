@@ -15,7 +15,9 @@ import itertools
 import json
 import math
 import os
+import select
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -31,7 +33,7 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from firmware_sim.drive import DriveConfig, DriveState
-from firmware_sim.emulator import Clock, Emulator
+from firmware_sim.emulator import Clock, Emulator, EmulatorStats
 from firmware_sim.faults import UNKNOWN_ID, FaultInjection, FaultInjector
 from firmware_sim.plant import Encoders
 from firmware_sim.rig import RigConfig
@@ -229,6 +231,115 @@ def test_each_sync_gets_both_feedback_frames_with_its_counter() -> None:
         assert emu.stats.feedback_sent == 12
 
     with_rig(rig, body)
+
+
+class DatagramBus(can.BusABC):  # type: ignore[misc]
+    """One end of a Unix datagram socket pair: a bus with a file descriptor, which
+    can.Notifier reads in the event loop, as it does socketcan and udp_multicast."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        super().__init__(channel="socketpair")
+        self.sock = sock
+        sock.setblocking(False)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sock.send(msg.arbitration_id.to_bytes(2, "big") + bytes(msg.data))
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if not select.select([self.sock], [], [], timeout)[0]:
+            return None, False
+        raw = self.sock.recv(16)
+        return can.Message(arbitration_id=int.from_bytes(raw[:2], "big"), data=raw[2:],
+                           is_extended_id=False, timestamp=time.time()), False
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.sock.close()
+
+
+@pytest.mark.timeout(30)
+def test_a_sync_with_a_newer_one_waiting_behind_it_is_taken_but_not_answered() -> None:
+    """After a stall of the emulator, only the newest waiting SYNC gets an answer: the
+    controller has given up on the others. Nothing here depends on timing: the frames are
+    all in the socket before the emulator, which runs in this loop, gets to read them."""
+    rig = rig_with(drive_heartbeat_s=0.0)
+    ids = rig.ids
+
+    async def main() -> tuple[list[int], list[int], EmulatorStats]:
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        bus = DatagramBus(ours)
+        emulator = Emulator(rig, DatagramBus(theirs))
+        stop = asyncio.Event()
+        running = asyncio.create_task(emulator.run(stop))
+
+        def send(frame: Frame) -> None:
+            arbitration_id, data = encode(frame, ids)
+            bus.send(can.Message(arbitration_id=arbitration_id, data=data))
+
+        async def answered(n: int) -> list[int]:
+            counters: list[int] = []
+            while len(counters) < n:
+                msg = await asyncio.get_running_loop().run_in_executor(None, bus.recv, 2.0)
+                assert msg is not None, f"answers {counters}, wanted {n}"
+                frame = decode_message(msg, ids)
+                if isinstance(frame, FeedbackVel):
+                    counters.append(frame.sync_counter)
+            return counters
+
+        try:
+            await asyncio.wait_for(emulator.ready.wait(), 5.0)
+            for counter in (1, 2, 3):  # a backlog: no await in between
+                send(Sync(counter))
+                send(TorqueCommand(0.0, ControlWord.ENABLE, counter))
+            send(Sync(4))
+            first = await answered(1)
+            send(Sync(5))
+            second = await answered(1)
+            return first, second, emulator.stats
+        finally:
+            stop.set()
+            await running
+            bus.shutdown()
+
+    first, second, stats = asyncio.run(main())
+    assert first == [4] and second == [5]
+    assert stats.syncs == 5 and stats.superseded_syncs == 3
+    assert stats.feedback_sent == 4 and stats.commands == 3
+    assert stats.drive.stale_commands == 0, "the backlog's commands still met their SYNCs"
+
+
+def test_a_batch_answers_its_newest_sync_only() -> None:
+    channel = f"test-emulator-{next(_channels)}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    listener = can.Bus(interface="virtual", channel=channel)
+    try:
+        rig = rig_with(drive_heartbeat_s=0.0)
+        emu = Emulator(rig, bus)
+
+        def msg(frame: Frame) -> can.Message:
+            arbitration_id, data = encode(frame, rig.ids)
+            return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+
+        emu.handle_batch([msg(Sync(7)), msg(Sync(8)), msg(LoadCommand(0.5, 8))])
+        emu.handle_batch([msg(Sync(9))])
+        got = [f.sync_counter for f in decoded(_all(listener), rig.ids)
+               if isinstance(f, FeedbackVel)]
+        assert got == [8, 9]
+        assert len(emu.trace()) == 3, "a superseded SYNC still steps the plant and the trace"
+        assert emu.stats.superseded_syncs == 1 and emu.stats.load_commands == 1
+    finally:
+        listener.shutdown()
+        bus.shutdown()
+
+
+def _all(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    while (msg := bus.recv(0.0)) is not None:
+        out.append(msg)
+    return out
 
 
 @pytest.mark.timeout(30)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import can
 import pytest
+from can.interfaces.udp_multicast import UdpMulticastBus
 
 from sdc_hil.bus.multicast import LoopbackMulticastBus, interfaces
 from sdc_hil.bus.netns import why_not_private_network
@@ -31,6 +32,26 @@ def test_the_multicast_bus_refuses_a_namespace_with_a_way_out() -> None:
         pytest.skip("this process's namespace has only lo")
     with pytest.raises(can.CanInitializationError, match="private network namespace"):
         LoopbackMulticastBus()
+
+
+def test_the_multicast_bus_skips_its_own_echoes_within_one_receive(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """None from recv(0) means nothing is waiting, not "our own frame came first": the
+    emulator drains a backlog until None. The socket is replaced by a list of datagrams."""
+    waiting = [can.Message(arbitration_id=i) for i in (0x181, 0x281, 0x080, 0x181)]
+    timeouts: list[float | None] = []
+
+    def datagram(self: UdpMulticastBus, timeout: float | None) -> tuple[can.Message | None,
+                                                                         bool]:
+        timeouts.append(timeout)
+        return (waiting.pop(0) if waiting else None), False
+
+    monkeypatch.setattr(UdpMulticastBus, "_recv_internal", datagram)
+    bus = object.__new__(LoopbackMulticastBus)  # no socket: only the echo logic runs
+    bus._sent = {0x181, 0x281}  # the frames this end sends
+    assert bus._recv_internal(0.5)[0].arbitration_id == 0x080
+    assert timeouts == [0.5, 0.0, 0.0], "only the first wait may block"
+    assert bus._recv_internal(0.0) == (None, False)  # an echo, then nothing
 
 
 def test_asked_for_in_process_says_so_and_warns() -> None:
@@ -57,7 +78,7 @@ def test_namespace_closed_loop_carries_the_frames_both_ways(tmp_path: Path) -> N
     assert r["feedback_misses"] == 0 and r["rejects"] == {}
     assert r["rig_rows"] == CYCLES, "one trace row per SYNC the emulator received"
     assert r["torque_error"] <= 1e-3, "the drive applied the controller's torques"
-    assert "no rejects" in done.stderr and f"syncs {CYCLES}," in done.stderr
+    assert "no rejects" in done.stderr and f"syncs {CYCLES} (superseded 0)," in done.stderr
     bus, ref = r["bus"], r["ref"]
     for key in ("rmse", "mae", "iae"):
         assert bus[key] == pytest.approx(ref[key], rel=REL_TRACKING), key

@@ -48,8 +48,10 @@ class LoopbackMulticastBus(UdpMulticastBus):  # type: ignore[misc]
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg, filtered = super()._recv_internal(timeout)
-        if msg is not None and msg.arbitration_id in self._sent:
-            return None, False  # our own frame, looped back by the kernel
+        while msg is not None and msg.arbitration_id in self._sent:
+            # Our own frame, looped back by the kernel: skipped in this call, so that None
+            # from recv(0) means nothing is waiting (the emulator drains a backlog that way).
+            msg, filtered = super()._recv_internal(0.0)
         return msg, filtered
 
 
