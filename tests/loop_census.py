@@ -6,11 +6,11 @@ inside the daemon's event loop (test_service_commands.py).
 Saved in OUT.npz at exit:
 - cycles:   (deadline, end) of every control cycle in time.monotonic_ns(): its timer's
             expiration, and the cycle's end (after its torque write);
-- pieces:   (start, cpu, starved) of every piece of the command server's work that waits
-            for idle time (a request answered, a client hung up on): its start once the wait
-            is over, in time.monotonic_ns(); the thread CPU time it took (not wall time: a
+- pieces:   (start, cpu, starved, need) of every piece of the command server's work that
+            waits for idle time (a request answered, a client hung up on): its start once the
+            wait is over, in time.monotonic_ns(); the thread CPU time it took (not wall time: a
             preemption by the host is not work the daemon did); 1 if it had found no
-            idle time in max_wait_s;
+            idle time in max_wait_s; the idle time it waited for (its expected cost), ns;
 - full:     True if a table filled up (rows past it were not kept).
 
 Rows go into arrays allocated up front: a growing list of tuples would itself make the
@@ -51,32 +51,33 @@ class _Rows:
         return self.a[:self.n]
 
 
-cycles, pieces = _Rows(2), _Rows(3)
+cycles, pieces = _Rows(2), _Rows(4)
 
 
 _wait, _turn, _took = IdleTime.wait, CommandServer._turn, CommandServer._took
-_found: dict[int, bool] = {}  # id(task) -> did its last wait find idle time?
-_begun: dict[int, tuple[int, int, int]] = {}  # id(task) -> (start, CPU, starved) of its piece
+_found: dict[int, tuple[bool, int]] = {}  # id(task) -> its last wait: found idle time?, need
+_begun: dict[int, tuple[int, int, int, int]] = {}  # id(task) -> (start, CPU, starved, need)
 
 
 async def _waited(self, need_ns=0):  # noqa: ANN001, ANN202
     found = await _wait(self, need_ns)
-    _found[id(asyncio.current_task())] = found
+    _found[id(asyncio.current_task())] = found, need_ns
     return found
 
 
 async def _turned(self):  # noqa: ANN001, ANN202
     began = await _turn(self)
     task = id(asyncio.current_task())
-    _begun[task] = time.monotonic_ns(), time.thread_time_ns(), int(not _found.pop(task, True))
+    found, need = _found.pop(task, (True, 0))
+    _begun[task] = time.monotonic_ns(), time.thread_time_ns(), int(not found), need
     return began
 
 
 def _counted(self, began):  # noqa: ANN001, ANN202
     """The end of a piece of work (a request answered, a client hung up on)."""
     _took(self, began)
-    w0, c0, starved = _begun.pop(id(asyncio.current_task()))
-    pieces.add(w0, time.thread_time_ns() - c0, starved)
+    w0, c0, starved, need = _begun.pop(id(asyncio.current_task()))
+    pieces.add(w0, time.thread_time_ns() - c0, starved, need)
 
 
 IdleTime.wait = _waited  # type: ignore[method-assign]

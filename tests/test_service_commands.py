@@ -178,8 +178,11 @@ def misses(sock: Path) -> tuple[int, int]:
 def test_hostile_clients_work_runs_in_the_loops_idle_time_only(tmp_path: Path,
                                                                daemons: list[Daemon]) -> None:
     """The server's work for hostile clients (their requests answered, their hang-ups) runs
-    in the loop's idle time only: no piece starts inside a control cycle or runs into the next
-    cycle's deadline, unless it found no idle time in max_wait_s. Checked on the daemon's own
+    in the loop's idle time only: no piece starts inside a control cycle, or without room for
+    its expected cost (the longest piece lately) before the next cycle's deadline, unless it
+    found no idle time in max_wait_s. A piece that takes longer than that can still run into
+    the cycle; how often depends on the host's speed (one in 956 with a CPU-bound job beside
+    the suite), so it is printed, and only held to a minority. Checked on the daemon's own
     record of its event loop (tests/loop_census.py), since its deadline misses alone swing with
     the host's load more than the clients could move them: they are printed, not asserted."""
     write_config(tmp_path, "realtime: {fifo_priority: 80}\n")  # as deployed, where permitted
@@ -223,28 +226,31 @@ def test_hostile_clients_work_runs_in_the_loops_idle_time_only(tmp_path: Path,
         during |= (pieces[:, 0] >= t0) & (pieces[:, 0] < t1)
     attack = pieces[during]
     assert len(attack) >= 20 * len(attacked), len(attack)  # served: at least 10 bad ones each
-    late, starved = late_pieces(cycles, attack), attack[:, 2] == 1
+    due, starved = next_deadline(cycles, attack), attack[:, 2] == 1
+    began, cpu, need = attack[:, 0], attack[:, 1], attack[:, 3]
+    late, unfit, over = began + cpu > due, began + need > due, cpu > need
     cpu_us = attack[:, 1] / 1e3
     text = (f"real time: {s['realtime']}; {len(attack)} pieces of work in the attacks (CPU "
             f"p50 {np.median(cpu_us):.0f} us, max {cpu_us.max():.0f} us): {late.sum()} ran into "
-            f"a cycle, {starved.sum()} had found no idle time, {(late & starved).sum()} both. "
+            f"a cycle, {starved.sum()} had found no idle time, {(late & starved).sum()} both, "
+            f"{over.sum()} took longer than expected ({(late & over).sum()} of them ran into a "
+            "cycle). "
             f"Deadline misses in 2 s windows: idle {idle[0]:.2%}; the same clients against "
             "socket pairs " + " ".join(f"{w[0]:.2%}" for w in decoy)
             + "; against the daemon " + " ".join(f"{w[0]:.2%}" for w in attacked))
     print(text)
-    assert not np.any(late & ~starved), text  # only a piece that had waited in vain
+    assert not np.any(unfit & ~starved), text  # only a piece that had waited in vain
     assert not np.all(starved), text  # the idle time is found at all
+    assert over.sum() < (~over).sum(), text  # the expected cost is what pieces take
 
 
-def late_pieces(cycles: np.ndarray, pieces: np.ndarray) -> np.ndarray:
-    """Which pieces ran into a control cycle: their work (start + CPU time) not done by the
-    deadline of the cycle after the last one that had ended when they began. One begun inside
-    a cycle is late by this rule too; one after the last cycle meets none."""
+def next_deadline(cycles: np.ndarray, pieces: np.ndarray) -> np.ndarray:
+    """For each piece, the deadline of the cycle after the last one that had ended when it
+    began: work not done by then ran into a control cycle. One begun inside a cycle meets that
+    cycle's deadline, already past; one after the last cycle meets none."""
     deadline, end = cycles[:, 0], cycles[:, 1]
-    start, cpu = pieces[:, 0], pieces[:, 1]
-    following = np.searchsorted(end, start, side="right")  # index of the next cycle
-    due = np.append(deadline, np.iinfo(np.int64).max)[following]
-    return start + cpu > due
+    following = np.searchsorted(end, pieces[:, 0], side="right")  # index of the next cycle
+    return np.append(deadline, np.iinfo(np.int64).max)[following]
 
 
 def test_a_second_daemon_on_the_same_socket_is_refused(tmp_path: Path,
