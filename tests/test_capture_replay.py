@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 from can.io.blf import FILE_HEADER_STRUCT
 
+from firmware_sim.drive import DriveConfig
 from firmware_sim.faults import FaultInjection
 from sdc_hil.bus.capture import CaptureError, CaptureWriter
 from sdc_hil.bus.emulated import rig_of
@@ -214,7 +215,9 @@ def test_feedback_arriving_at_the_deadline_is_replayed_as_the_loop_saw_it(
 
 def test_a_stopped_run_is_replayed_with_its_stop_ramp(tmp_path: Path) -> None:
     s = load_named("table2_group1", trials=None)
-    rig = rig_of(s, s.seed)
+    # The drive's watchdog runs on the wall clock: at 50 ms a loaded host once faulted the
+    # drive before the stop, and a disabled drive has no ramp to replay.
+    rig = rig_of(s, s.seed, drive=DriveConfig(watchdog_s=1.0))
     path = tmp_path / "stopped.blf"
     settings = LoopSettings(period_s=s.ts, lockstep=True, stop_ramp_s=0.05)
 

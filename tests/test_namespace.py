@@ -92,10 +92,14 @@ def test_run_emulate_defaults_to_a_synchronous_drive_on_the_wall_clock(tmp_path:
     as root, else in process with the warning), a synchronous drive and the realtime plant;
     the final DISABLE reaches the emulator, which reports its state and writes its trace."""
     trace = tmp_path / "rig.npz"
-    # A stall of the host must not end the run: 10^6 cycles and a 1 s drive watchdog.
+    # A stall of the host must not end the run: 10^6 cycles and a 1 s drive watchdog. And
+    # SCHED_FIFO where permitted (as deployed): beside a CPU-bound job on a 2-core VM the
+    # loop missed 49-90 % of its deadlines without it, and the wall-clock plant once drifted
+    # past the trip.
     done = subprocess.run(
         [sys.executable, "-m", "sdc_hil.cli", "run", "--scenario", "table2_group1",
          "--start", "scenario", "--seconds", "0.3", "--watchdog-cycles", "1000000",
+         "--sched-fifo", "50",
          "--emulate", "--emulate-trace", str(trace), "--emulate-watchdog-ms", "1000",
          "--json", str(tmp_path / "run.json")],
         capture_output=True, text=True, timeout=540, check=False)
