@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import grp
 import json
 import logging
@@ -725,12 +726,14 @@ def test_hostile_client_cannot_stall_the_event_loop(sock_path: Path, case: str,
 
     async def main() -> list[float]:
         stop, late = asyncio.Event(), []
-        beat = asyncio.create_task(heartbeat(stop, late))
         async with CommandServer(sock_path, handler, idle_timeout_s=0.3) as server:
             # Another process, as a hostile client would be: a thread would share our GIL.
             hostile = multiprocessing.get_context("fork").Process(target=client,
                                                                   args=(sock_path, data))
             hostile.start()
+            # The heartbeat from here: forking the test process (the whole suite's memory)
+            # is our work, not the client's; with a CPU-bound job beside CI it took 84 ms.
+            beat = asyncio.create_task(heartbeat(stop, late))
             t0 = time.monotonic()
             while time.monotonic() - t0 < 10 and (time.monotonic() - t0 < 0.5
                                                    or logged not in caplog.text):
@@ -744,8 +747,15 @@ def test_hostile_client_cannot_stall_the_event_loop(sock_path: Path, case: str,
         hostile.join()
         return late
 
-    with caplog.at_level(logging.WARNING, logger="sdc_hil.service.command.server"):
-        late = asyncio.run(main())
+    # The suite's objects out of the collector's way, as the daemon freezes its setup's: a
+    # full collection over them is this process's pause, not the server's.
+    gc.collect()
+    gc.freeze()
+    try:
+        with caplog.at_level(logging.WARNING, logger="sdc_hil.service.command.server"):
+            late = asyncio.run(main())
+    finally:
+        gc.unfreeze()
     assert logged in caplog.text
     assert len(late) > 50
     assert max(late) < HEARTBEAT_MAX_LATE_S, f"heartbeat late by up to {max(late) * 1e3:.1f} ms"

@@ -200,6 +200,8 @@ def test_a_bad_cycle_log_is_a_clear_error(tmp_path: Path) -> None:
 
 
 def write_config(tmp: Path, start_mode: str) -> Path:
+    # SCHED_FIFO where permitted, as deployed: without it, beside a CPU-bound job in CI, the
+    # killed run's enabled stretch ended at cycle 807 of 1508.
     cfg = tmp / "daemon.yaml"
     cfg.write_text(textwrap.dedent(f"""\
         scenario: table2_group1
@@ -208,6 +210,7 @@ def write_config(tmp: Path, start_mode: str) -> Path:
         limits: {{hard: {{lower: -0.6, upper: 0.6}}, soft_file: limits.yaml}}
         jog: {{speed: 0.5}}
         recording: {{dir: runs}}
+        realtime: {{fifo_priority: 50}}
     """))
     return cfg
 
