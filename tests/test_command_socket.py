@@ -732,7 +732,8 @@ def test_hostile_client_cannot_stall_the_event_loop(sock_path: Path, case: str,
                                                                   args=(sock_path, data))
             hostile.start()
             # The heartbeat from here: forking the test process (the whole suite's memory)
-            # is our work, not the client's; with a CPU-bound job beside CI it took 84 ms.
+            # is our work, not the client's (beside a CPU-bound job in CI one tick came 84 ms
+            # late: this fork or a collection, not told apart).
             beat = asyncio.create_task(heartbeat(stop, late))
             t0 = time.monotonic()
             while time.monotonic() - t0 < 10 and (time.monotonic() - t0 < 0.5
