@@ -93,7 +93,7 @@ def test_run_emulate_defaults_to_a_synchronous_drive_on_the_wall_clock(tmp_path:
     the final DISABLE reaches the emulator, which reports its state and writes its trace."""
     trace = tmp_path / "rig.npz"
     # A stall of the host must not end the run: 10^6 cycles and a 1 s drive watchdog. And
-    # SCHED_FIFO where permitted (as deployed): beside a CPU-bound job on a 2-core VM the
+    # SCHED_FIFO where permitted (as deployed): beside two CPU-bound jobs on a 2-core VM the
     # loop missed 49-90 % of its deadlines without it, and the wall-clock plant once drifted
     # past the trip.
     done = subprocess.run(
