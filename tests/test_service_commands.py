@@ -229,7 +229,7 @@ def test_hostile_clients_work_runs_in_the_loops_idle_time_only(tmp_path: Path,
     due, starved = next_deadline(cycles, attack), attack[:, 2] == 1
     began, cpu, need = attack[:, 0], attack[:, 1], attack[:, 3]
     late, unfit, over = began + cpu > due, began + need > due, cpu > need
-    cpu_us = attack[:, 1] / 1e3
+    cpu_us = cpu / 1e3
     text = (f"real time: {s['realtime']}; {len(attack)} pieces of work in the attacks (CPU "
             f"p50 {np.median(cpu_us):.0f} us, max {cpu_us.max():.0f} us): {late.sum()} ran into "
             f"a cycle, {starved.sum()} had found no idle time, {(late & starved).sum()} both, "
